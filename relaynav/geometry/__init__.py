@@ -1,0 +1,1 @@
+"""Camera model, rotations, collineations and two-view geometry (pure numpy)."""
