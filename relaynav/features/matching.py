@@ -1,0 +1,315 @@
+"""Pairwise matching of features and geometric verification by a homography.
+
+:func:`match_features` (features stored earlier, e.g. in a database) and
+:func:`match_images` (two images) return a :class:`PairMatch`:
+
+1. candidate matches: nearest neighbour of each descriptor of A among those of B
+   (Euclidean on whitened invariants = Mahalanobis; ``scipy.spatial.cKDTree``), across
+   all pyramid levels; kept if it passes a ratio test against the nearest neighbour
+   lying elsewhere in B (the same corner detected at two adjacent levels does not count
+   as an ambiguity) and is mutual (up to the same tolerance on location);
+2. a robust homography (``cv2.findHomography`` with USAC_MAGSAC by default);
+3. guided matching: every keypoint of A is mapped by the homography and paired with the
+   closest-in-descriptor keypoint of B within ``guided_radius_px``, at a consistent scale;
+4. least-squares + Levenberg–Marquardt refit (``cv2.findHomography(method=0)``) on the
+   matches within ``inlier_threshold_px``, repeated ``refine_iterations`` times.
+
+Convention: ``x_b ~ H_b_a x_a`` in homogeneous pixel coordinates ``(u, v, 1)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from relaynav.errors import DegenerateGeometryError, InputError
+from relaynav.features.extract import FeatureConfig, Features, extract_features
+from relaynav.features.whitening import Whitening
+
+_METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC, "usac": cv2.USAC_DEFAULT}
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Parameters of :func:`match_features`.
+
+    Attributes
+    ----------
+    ratio : float
+        Lowe-style ratio: nearest / nearest-elsewhere descriptor distance must be below.
+    mutual : bool
+        Keep only matches that are also nearest neighbours from B to A.
+    n_neighbors : int
+        Neighbours searched for the ratio test.
+    distinct_radius : float
+        Two keypoints closer than ``distinct_radius * scale`` (input px) are the same corner.
+    method : str
+        ``"magsac"`` (``cv2.USAC_MAGSAC``), ``"ransac"`` or ``"usac"``.
+    ransac_threshold_px : float
+        Reprojection threshold of the robust estimator, input pixels of B.
+    ransac_confidence : float
+    ransac_max_iters : int
+    guided : bool
+        Run guided matching after the first homography.
+    guided_radius_px : float
+        Search radius of guided matching around the mapped point, pixels of B.
+    guided_max_distance : float
+        Largest whitened descriptor distance accepted by guided matching.
+    guided_scale_ratio : float
+        Largest ratio between a B keypoint's scale and the A scale mapped by H (1.32 =
+        1.5 pyramid levels).
+    inlier_threshold_px : float
+        Reprojection error of the final inliers, pixels of B.
+    refine_iterations : int
+        Refit / re-select rounds.
+    min_inliers : int
+        Fewer verified matches raise :class:`DegenerateGeometryError`.
+    seed : int
+        OpenCV RNG seed set before the robust estimation (reproducible results).
+    """
+
+    ratio: float = 0.9
+    mutual: bool = True
+    n_neighbors: int = 6
+    distinct_radius: float = 4.0
+    method: str = "magsac"
+    ransac_threshold_px: float = 3.0
+    ransac_confidence: float = 0.999
+    ransac_max_iters: int = 20000
+    guided: bool = True
+    guided_radius_px: float = 3.0
+    guided_max_distance: float = 6.0
+    guided_scale_ratio: float = 1.32
+    inlier_threshold_px: float = 1.5
+    refine_iterations: int = 3
+    min_inliers: int = 8
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in _METHODS:
+            raise InputError(f"method must be one of {sorted(_METHODS)}, got {self.method!r}")
+        if not 0 < self.ratio <= 1:
+            raise InputError(f"ratio must be in (0, 1], got {self.ratio}")
+        if self.n_neighbors < 2 or self.min_inliers < 4:
+            raise InputError(f"need n_neighbors >= 2 and min_inliers >= 4, got {self.n_neighbors}, {self.min_inliers}")
+
+
+@dataclass(frozen=True, eq=False)
+class PairMatch:
+    """Verified matches between images A and B.
+
+    Attributes
+    ----------
+    n_keypoints_a, n_keypoints_b : int
+        Keypoints in each image.
+    n_candidates : int
+        Descriptor matches passing the ratio and mutual tests (before geometry).
+    n_inliers : int
+        Verified matches (after guided matching and refit).
+    H_b_a : ndarray, shape (3, 3)
+        Homography with ``x_b ~ H_b_a x_a``, normalized to ``H[2, 2] = 1``.
+    inlier_pairs : ndarray, shape (m, 2), int64
+        ``(index in A, index in B)`` of the verified matches.
+    x_a_px, x_b_px : ndarray, shape (m, 2)
+        Their pixel coordinates in A and B.
+    rms_error_px : float
+        RMS reprojection error ``|x_b - H x_a|`` of the inliers, pixels of B.
+    """
+
+    n_keypoints_a: int
+    n_keypoints_b: int
+    n_candidates: int
+    n_inliers: int
+    H_b_a: np.ndarray
+    inlier_pairs: np.ndarray
+    x_a_px: np.ndarray
+    x_b_px: np.ndarray
+    rms_error_px: float
+
+    @property
+    def inlier_ratio(self) -> float:
+        """Verified matches over candidate matches (can exceed 1 with guided matching)."""
+        return self.n_inliers / max(self.n_candidates, 1)
+
+
+def project_points(H_b_a: np.ndarray, x_a_px: np.ndarray) -> np.ndarray:
+    """Map (n, 2) pixel points by a 3x3 homography: (n, 2)."""
+    x = np.asarray(x_a_px, dtype=np.float64) @ H_b_a[:, :2].T + H_b_a[:, 2]
+    return x[:, :2] / x[:, 2:3]
+
+
+def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchConfig()) -> np.ndarray:
+    """Ratio-tested (mutual) nearest-neighbour matches, (m, 2) int64 index pairs (A, B)."""
+    _check_pair(fa, fb)
+    k = min(config.n_neighbors, len(fb))
+    tree_b = cKDTree(fb.descriptors)
+    dist, idx = tree_b.query(fa.descriptors, k=k)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    first = idx[:, 0]
+    # Nearest neighbour lying elsewhere: skip neighbours at the first one's location.
+    gap = np.linalg.norm(fb.keypoints_px[idx] - fb.keypoints_px[first][:, None, :], axis=2)
+    tol = config.distinct_radius * fb.scale[first][:, None]
+    elsewhere = gap > tol
+    elsewhere[:, 0] = False
+    has = elsewhere.any(axis=1)
+    j2 = np.where(has, np.argmax(elsewhere, axis=1), k - 1)
+    d2 = dist[np.arange(len(fa)), j2]
+    ok = dist[:, 0] < config.ratio * d2
+    pairs = np.stack([np.arange(len(fa)), first], axis=1)[ok]
+    if config.mutual and len(pairs):
+        tree_a = cKDTree(fa.descriptors)
+        _, back = tree_a.query(fb.descriptors[pairs[:, 1]], k=1)
+        gap_a = np.linalg.norm(fa.keypoints_px[back] - fa.keypoints_px[pairs[:, 0]], axis=1)
+        pairs = pairs[gap_a <= config.distinct_radius * fa.scale[pairs[:, 0]]]
+    return pairs.astype(np.int64)
+
+
+def _check_pair(fa: Features, fb: Features) -> None:
+    if not isinstance(fa, Features) or not isinstance(fb, Features):
+        raise InputError(f"expected two Features, got {type(fa).__name__} and {type(fb).__name__}")
+    if fa.descriptors.shape[1] != fb.descriptors.shape[1]:
+        raise InputError(f"descriptor dimensions differ: {fa.descriptors.shape[1]} vs {fb.descriptors.shape[1]}")
+    for name, f in (("A", fa), ("B", fb)):
+        if len(f) < 4:
+            raise DegenerateGeometryError(f"image {name} has {len(f)} keypoints; a homography needs at least 4")
+
+
+def _fit_homography(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray | None:
+    H, _ = cv2.findHomography(x_a, x_b, 0)
+    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return None
+    return H / H[2, 2]
+
+
+def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: MatchConfig) -> np.ndarray:
+    """Pairs (A, B) with B within ``guided_radius_px`` of ``H x_a`` and the closest descriptor."""
+    proj = project_points(H_b_a, fa.keypoints_px)
+    w, h = fb.image_size
+    r = config.guided_radius_px
+    inside = np.all(np.isfinite(proj), axis=1) & (proj[:, 0] > -r) & (proj[:, 0] < w + r) \
+        & (proj[:, 1] > -r) & (proj[:, 1] < h + r)
+    ia = np.nonzero(inside)[0]
+    if len(ia) == 0:
+        return np.zeros((0, 2), np.int64)
+    # Local scale of H at each point (sqrt of the Jacobian determinant) -> expected level ratio.
+    eps = 1.0
+    pa = fa.keypoints_px[ia]
+    jx = (project_points(H_b_a, pa + [eps, 0]) - proj[ia]) / eps
+    jy = (project_points(H_b_a, pa + [0, eps]) - proj[ia]) / eps
+    local_scale = np.sqrt(np.abs(jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]))
+    tree = cKDTree(fb.keypoints_px)
+    near = tree.query_ball_point(proj[ia], r)
+    lengths = np.array([len(c) for c in near])
+    if lengths.sum() == 0:
+        return np.zeros((0, 2), np.int64)
+    rep_a = np.repeat(ia, lengths)
+    rep_s = np.repeat(local_scale, lengths)
+    cand_b = np.concatenate([np.asarray(c, dtype=np.int64) for c in near if c])
+    dd = np.linalg.norm(fa.descriptors[rep_a] - fb.descriptors[cand_b], axis=1)
+    # Scale consistency: the B level should be the A level zoomed by H (one level slack).
+    expected = fa.scale[rep_a] * rep_s
+    ok = (dd < config.guided_max_distance) & (np.abs(np.log(fb.scale[cand_b] / expected))
+                                              < np.log(config.guided_scale_ratio))
+    rep_a, cand_b, dd = rep_a[ok], cand_b[ok], dd[ok]
+    if len(rep_a) == 0:
+        return np.zeros((0, 2), np.int64)
+    # Best B per A, then best A per B (one-to-one).
+    order = np.lexsort((dd, rep_a))
+    rep_a, cand_b, dd = rep_a[order], cand_b[order], dd[order]
+    first = np.r_[True, rep_a[1:] != rep_a[:-1]]
+    rep_a, cand_b, dd = rep_a[first], cand_b[first], dd[first]
+    order = np.lexsort((dd, cand_b))
+    rep_a, cand_b = rep_a[order], cand_b[order]
+    first = np.r_[True, cand_b[1:] != cand_b[:-1]]
+    return np.stack([rep_a[first], cand_b[first]], axis=1)
+
+
+def verify_homography(x_a_px: np.ndarray, x_b_px: np.ndarray, config: MatchConfig = MatchConfig()
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Robust homography of candidate matches: ``(H_b_a (3, 3), inlier mask (m,) bool)``.
+
+    Raises :class:`DegenerateGeometryError` if fewer than 4 matches are given or no
+    homography is found.
+    """
+    x_a = np.asarray(x_a_px, dtype=np.float64).reshape(-1, 2)
+    x_b = np.asarray(x_b_px, dtype=np.float64).reshape(-1, 2)
+    if len(x_a) < 4 or len(x_a) != len(x_b):
+        raise DegenerateGeometryError(f"need >= 4 candidate matches for a homography, got {len(x_a)}")
+    cv2.setRNGSeed(config.seed)
+    H, mask = cv2.findHomography(x_a, x_b, _METHODS[config.method], config.ransac_threshold_px,
+                                 maxIters=config.ransac_max_iters, confidence=config.ransac_confidence)
+    if H is None or mask is None or not np.all(np.isfinite(H)):
+        raise DegenerateGeometryError(f"no homography found from {len(x_a)} candidate matches")
+    return H / H[2, 2], mask.reshape(-1).astype(bool)
+
+
+def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig()) -> PairMatch:
+    """Match two feature sets and verify them by a homography (see module doc).
+
+    Raises
+    ------
+    InputError
+        Descriptor dimensions differ.
+    DegenerateGeometryError
+        Fewer than 4 keypoints in an image, too few candidate matches, or fewer than
+        ``config.min_inliers`` verified matches.
+    """
+    cand = candidate_matches(fa, fb, config)
+    if len(cand) < max(4, config.min_inliers):
+        raise DegenerateGeometryError(
+            f"only {len(cand)} candidate matches between {len(fa)} and {len(fb)} keypoints "
+            f"(need {max(4, config.min_inliers)})")
+    H, mask = verify_homography(fa.keypoints_px[cand[:, 0]], fb.keypoints_px[cand[:, 1]], config)
+    pairs = cand[mask]
+    if config.guided:
+        guided = _guided_matches(fa, fb, H, config)
+        if len(guided) >= len(pairs):
+            pairs = guided
+    for _ in range(config.refine_iterations):
+        err = np.linalg.norm(project_points(H, fa.keypoints_px[pairs[:, 0]]) - fb.keypoints_px[pairs[:, 1]], axis=1)
+        inl = pairs[err < config.inlier_threshold_px]
+        if len(inl) < 4:
+            break
+        H_new = _fit_homography(fa.keypoints_px[inl[:, 0]], fb.keypoints_px[inl[:, 1]])
+        if H_new is None:
+            break
+        H, pairs = H_new, inl
+        if config.guided:
+            guided = _guided_matches(fa, fb, H, config)
+            if len(guided) >= len(pairs):
+                pairs = guided
+    x_a, x_b = fa.keypoints_px[pairs[:, 0]], fb.keypoints_px[pairs[:, 1]]
+    err = np.linalg.norm(project_points(H, x_a) - x_b, axis=1)
+    keep = err < config.inlier_threshold_px
+    pairs, x_a, x_b, err = pairs[keep], x_a[keep], x_b[keep], err[keep]
+    if len(pairs) < config.min_inliers:
+        raise DegenerateGeometryError(
+            f"only {len(pairs)} verified matches (need {config.min_inliers}) from {len(cand)} candidates")
+    return PairMatch(
+        n_keypoints_a=len(fa), n_keypoints_b=len(fb), n_candidates=len(cand), n_inliers=len(pairs),
+        H_b_a=H, inlier_pairs=pairs, x_a_px=x_a, x_b_px=x_b,
+        rms_error_px=float(np.sqrt(np.mean(err ** 2))))
+
+
+def match_images(img_a: np.ndarray, img_b: np.ndarray, config: MatchConfig = MatchConfig(),
+                 feature_config: FeatureConfig = FeatureConfig(),
+                 whitening: Whitening | None = None) -> PairMatch:
+    """Extract features of two images and match them (:func:`match_features`).
+
+    Parameters
+    ----------
+    img_a, img_b : ndarray, shape (H, W) or (H, W, 3|4)
+        Gray or BGR images of any size, uint8 / uint16 / float.
+
+    Returns
+    -------
+    PairMatch
+        With ``x_b ~ H_b_a x_a``.
+    """
+    fa = extract_features(img_a, feature_config, whitening)
+    fb = extract_features(img_b, feature_config, whitening)
+    return match_features(fa, fb, config)
