@@ -24,6 +24,18 @@ class PlanningError(RelaynavError, ValueError):
     """A plan cannot be built from the data (e.g. points behind a camera)."""
 
 
+class PointsBehindCameraError(PlanningError):
+    """Some points get a non-positive depth after decomposition; ``rows`` lists them.
+
+    A wrong decomposition or wrong matches, or off-plane points under a very wrong K:
+    a caller may drop ``rows`` and plan again.
+    """
+
+    def __init__(self, message: str, rows):
+        super().__init__(message)
+        self.rows = list(rows)
+
+
 class SimulationError(RelaynavError):
     """The simulator cannot do what was asked (unknown scene, unreachable pose...)."""
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from relaynav.errors import DegenerateGeometryError, InputError, PlanningError
+from relaynav.errors import DegenerateGeometryError, InputError, PlanningError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, normalize_points, to_homogeneous
 from relaynav.geometry.homography import (
     CollineationEstimate,
@@ -300,9 +300,10 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
                                 "(no parallax: they lie on the baseline)")
     behind = (zeta_0 <= 0) | (zeta_f <= 0)
     if np.any(behind):
-        raise PlanningError(
+        rows = np.flatnonzero(behind)
+        raise PointsBehindCameraError(
             f"{int(behind.sum())} of {len(x0)} points are behind a camera after decomposition "
-            f"(rows {np.flatnonzero(behind)[:10].tolist()}): a wrong decomposition or wrong matches")
+            f"(rows {rows[:10].tolist()}): a wrong decomposition or wrong matches", rows.tolist())
     return TwoViewGeometry(
         motion=use, motion_detected=detected, G0=G0s, A0=A0, L0=L0, gamma0=gamma0, R0=R0,
         b0_scaled=b0, n=n, zeta_start=zeta_0, zeta_goal=zeta_f, plane_inliers=inl,

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import InputError
+from relaynav.errors import InputError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.geometry.two_view import TwoViewGeometry, estimate_two_view_geometry
@@ -43,6 +43,7 @@ class PlanDiagnostics:
     max_depth_residual_px: float
     theta0_deg: float
     translation_scaled: float  # |c̄0|, the start-goal distance over d^f
+    n_dropped_behind: int = 0  # points dropped with on_behind="drop"
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -66,6 +67,18 @@ def _exp_similar_to_skew(L: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.eye(3) + c1[:, None, None] * L + c2[:, None, None] * L2
 
 
+def _power_by_eigen(eigvals: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``A^s`` (m, 3, 3) for each scalar of ``s`` (m,), from ``A = V diag(λ) V^-1``.
+
+    Used for the pure-rotation plan, whose ``A0 = G0 / det(G0)^(1/3)`` comes from the
+    images alone: it is similar to a rotation only up to noise (or not at all when the
+    caller forces the case), so the closed Rodrigues form would break ``A0^-1 A0 = I``
+    and the exact end points. Principal branch of ``λ^s``.
+    """
+    lam_s = np.exp(np.asarray(s, dtype=float)[:, None] * np.log(eigvals.astype(complex))[None, :])
+    return np.real(np.einsum("ij,mj,jk->mik", V, lam_s, Vinv))
+
+
 @dataclass(frozen=True, eq=False)
 class TwoViewPlan:
     """Planned image trajectories between a start and a goal image.
@@ -81,8 +94,16 @@ class TwoViewPlan:
     x_start_px: np.ndarray
     x_goal_px: np.ndarray
     diagnostics: PlanDiagnostics
+    kept_rows: np.ndarray  # (n,) rows of the caller's arrays that the plan holds
     _a: np.ndarray  # (n, 3) ζ^f A0 x^f
     _b: np.ndarray  # (n, 3) ζ^0 x^0
+    _L: np.ndarray  # (3, 3) log A0, consistent with the power below
+    _eig: tuple | None  # (λ, V, V^-1) of A0 for the eigen form, None for the Rodrigues form
+
+    def _A0_power(self, s: np.ndarray) -> np.ndarray:
+        if self._eig is None:
+            return _exp_similar_to_skew(self._L, s)
+        return _power_by_eigen(*self._eig, s)
 
     @property
     def n_points(self) -> int:
@@ -99,7 +120,7 @@ class TwoViewPlan:
     def _h(self, t1: np.ndarray):
         """(m, n, 3) ``h_i(q(t))``, (m,) q and (m, 3, 3) ``A0^-q``."""
         q = timing_q(t1, self.criterion)
-        M = _exp_similar_to_skew(self.geometry.L0, -q)
+        M = self._A0_power(-q)
         p = q[:, None, None] * self._a + (1.0 - q)[:, None, None] * self._b
         return np.einsum("mij,mnj->mni", M, p), q, M
 
@@ -118,7 +139,7 @@ class TwoViewPlan:
         """
         t1, scalar = self._check_t(t)
         h, q, M = self._h(t1)
-        dh = -np.einsum("ij,mnj->mni", self.geometry.L0, h) + np.einsum("mij,nj->mni", M, self._a - self._b)
+        dh = -np.einsum("ij,mnj->mni", self._L, h) + np.einsum("mij,nj->mni", M, self._a - self._b)
         dq = timing_dq(t1, self.criterion)
         h3 = h[..., 2:3]
         v = dq[:, None, None] * (h3 * dh[..., :2] - h[..., :2] * dh[..., 2:3]) / (h3 * h3)
@@ -175,7 +196,7 @@ class TwoViewPlan:
 
 def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "energy",
                   normal_prior=None, motion: str = "auto", *, plane_mask=None,
-                  threshold_px: float = 1.0) -> TwoViewPlan:
+                  threshold_px: float = 1.0, on_behind: str = "raise") -> TwoViewPlan:
     """Plan the image trajectories of the optimal camera path between two images.
 
     Parameters
@@ -191,6 +212,10 @@ def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "ene
     motion : "auto", "general", "rotation" or "translation" (force a special case).
     plane_mask : optional (n,) bool, points known to lie on the reference plane.
     threshold_px : inlier threshold of the robust collineation, px.
+    on_behind : "raise" (default) or "drop": what to do with points that get a
+        non-positive depth after decomposition. With a K̂ far from K a few plane points
+        near the border can fail the in-front test for the right decomposition (spec §2);
+        "drop" plans the others (``plan.kept_rows`` says which rows remain).
 
     Raises
     ------
@@ -202,10 +227,25 @@ def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "ene
     if not isinstance(d_goal, (int, float, np.floating)) or not np.isfinite(d_goal) or d_goal <= 0:
         raise InputError(f"d_goal must be a positive distance, got {d_goal!r}")
     K = check_intrinsics(K)
-    g = estimate_two_view_geometry(x_start, x_goal, K, normal_prior=normal_prior, motion=motion,
-                                   plane_mask=plane_mask, threshold_px=threshold_px)
+    if on_behind not in ("raise", "drop"):
+        raise InputError(f"on_behind must be 'raise' or 'drop', got {on_behind!r}")
     x0 = np.asarray(x_start, dtype=float)
     xf = np.asarray(x_goal, dtype=float)
+    kept = np.arange(len(x0)) if x0.ndim == 2 else np.arange(0)
+    mask = None if plane_mask is None else np.asarray(plane_mask, dtype=bool)
+    while True:
+        try:
+            g = estimate_two_view_geometry(x0, xf, K, normal_prior=normal_prior, motion=motion,
+                                           plane_mask=mask, threshold_px=threshold_px)
+            break
+        except PointsBehindCameraError as exc:
+            if on_behind == "raise" or len(exc.rows) == 0:
+                raise
+            keep = np.setdiff1d(np.arange(len(x0)), exc.rows)
+            if len(keep) < 4:
+                raise
+            x0, xf, kept = x0[keep], xf[keep], kept[keep]
+            mask = None if mask is None else mask[keep]
     a = g.zeta_goal[:, None] * (to_homogeneous(xf) @ g.A0.T)
     b = g.zeta_start[:, None] * to_homogeneous(x0)
     diag = PlanDiagnostics(
@@ -215,6 +255,14 @@ def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "ene
         homography_rms_px=g.homography_rms_px,
         max_depth_residual_px=float(np.max(g.depth_residual_px)) if len(x0) else 0.0,
         theta0_deg=float(np.degrees(g.theta0_rad)),
-        translation_scaled=float(np.linalg.norm(g.c0_scaled)))
+        translation_scaled=float(np.linalg.norm(g.c0_scaled)),
+        n_dropped_behind=int(len(np.asarray(x_start)) - len(x0)))
+    if g.motion == "rotation":
+        lam, V = np.linalg.eig(g.A0)
+        Vinv = np.linalg.inv(V)
+        L = np.real(V @ np.diag(np.log(lam.astype(complex))) @ Vinv)
+        eig = (lam, V, Vinv)
+    else:
+        L, eig = g.L0, None
     return TwoViewPlan(geometry=g, K=K, d_goal=float(d_goal), criterion=criterion, x_start_px=x0,
-                       x_goal_px=xf, diagnostics=diag, _a=a, _b=b)
+                       x_goal_px=xf, diagnostics=diag, kept_rows=kept, _a=a, _b=b, _L=L, _eig=eig)

@@ -1,0 +1,62 @@
+"""``relaynav review``: summary, metrics and plots of a run log; repair of a truncated log."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from relaynav.errors import InputError
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "review",
+        help="summarize a run log (MCAP), recompute its metrics, plot it, repair it",
+        description="Summarize a relaynav run log: topics, message counts, duration, "
+                    "configuration, final status, and the run metrics recomputed from the "
+                    "log alone. A truncated log (killed run) is recovered up to its last "
+                    "complete chunk.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("log", nargs="?", metavar="LOG.mcap", help="run log to review")
+    parser.add_argument("--json", action="store_true",
+                        help="print the summary as one JSON object (with a 'metrics' key)")
+    parser.add_argument("--plots", metavar="DIR",
+                        help="write PNG figures (layout of the paper's figures 6-9, 19-21)")
+    parser.add_argument("--repair", nargs=2, metavar=("IN", "OUT"),
+                        help="rewrite the recoverable records of IN into a normal indexed "
+                             "MCAP file OUT (then review OUT unless LOG is given)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from relaynav.logs.plots import write_review_plots
+    from relaynav.logs.reader import repair_log
+    from relaynav.logs.review import format_review, review_log, review_to_dict
+
+    if args.log is None and args.repair is None:
+        raise InputError("give a log to review (LOG.mcap) or --repair IN OUT")
+    repaired = None
+    if args.repair is not None:
+        repaired = repair_log(*args.repair)
+        if not args.json:
+            print(repaired.message)
+    target = args.log if args.log is not None else (repaired.out_path if repaired else None)
+    review = review_log(target)
+    plots = []
+    if args.plots:
+        plots = write_review_plots(review.log, args.plots)
+    if args.json:
+        doc = review_to_dict(review)
+        if plots:
+            doc["plots"] = [str(p) for p in plots]
+        if repaired is not None:
+            doc["repair"] = {"out_path": str(repaired.out_path), "messages": repaired.messages,
+                             "was_complete": repaired.was_complete,
+                             "message": repaired.message}
+        print(json.dumps(doc, indent=2, default=str))
+    else:
+        print(format_review(review))
+        for p in plots:
+            print(f"  plot        {p}")
+    return 0

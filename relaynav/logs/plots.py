@@ -1,0 +1,266 @@
+"""Figures of a run, laid out like Mezouar & Chaumette (IJRR 2003), figures 6-9 and 19-21.
+
+(a) planned image trajectories, (b) followed image trajectories, (c) camera path in 3D,
+(d) error to the goal per image coordinate, (e) tracking error, (f) camera velocity;
+and the joint positions normalized to [-1, 1] (figures 19-21) for a robot run. Velocities
+are drawn in cm/s and deg/s, as in the paper. Matplotlib with the Agg backend only.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from relaynav.errors import LogError
+from relaynav.logs.reader import RunLog
+
+__all__ = ["write_review_plots", "PLOT_FILES"]
+
+C_PLANNED, C_CURRENT, C_GOAL = "#1a73ff", "#00a000", "#e02020"
+C_U, C_V = "tab:blue", "tab:orange"
+
+PLOT_FILES = {
+    "overview": "overview.png",
+    "planned": "planned_image_trajectories.png",
+    "followed": "followed_image_trajectories.png",
+    "path3d": "camera_path_3d.png",
+    "goal_error": "goal_error.png",
+    "tracking_error": "tracking_error.png",
+    "velocity": "camera_velocity.png",
+    "joints": "joints_normalized.png",
+}
+
+
+def _planned_image_trajectory(log: RunLog):
+    """(t (p,), s (p, n, 2)) of the planned image trajectory, or None if there is none."""
+    if log.planned_s_star_px is not None and np.isfinite(log.planned_s_star_px).any():
+        s = log.planned_s_star_px
+        t = log.planned_t_s if log.planned_t_s is not None else np.arange(len(s), dtype=float)
+        return t, s
+    s = log.s_star_px
+    if log.steps and np.isfinite(s).any():
+        same_as_goal = np.allclose(s, log.s_goal_px[None], equal_nan=True)
+        if not same_as_goal:
+            return log.t_s, s
+    return None
+
+
+def _draw_image_frame(ax, log: RunLog, title: str) -> None:
+    W, H = log.width, log.height
+    ax.plot([-0.5, W - 0.5, W - 0.5, -0.5, -0.5], [-0.5, -0.5, H - 0.5, H - 0.5, -0.5],
+            color="0.3", lw=1.0, label="image border")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.invert_yaxis()
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+
+
+def _draw_trajectories(ax, s: np.ndarray, color: str, label: str) -> None:
+    for i in range(s.shape[1]):
+        ax.plot(s[:, i, 0], s[:, i, 1], color=color, lw=1.0,
+                label=label if i == 0 else None)
+    first = np.array([s[np.isfinite(s[:, i, 0]), i][0] if np.isfinite(s[:, i, 0]).any()
+                      else [np.nan, np.nan] for i in range(s.shape[1])])
+    ax.plot(first[:, 0], first[:, 1], "o", color=color, mfc="none", ms=5,
+            label=f"{label}: start")
+
+
+def _draw_goal_points(ax, log: RunLog) -> None:
+    g = log.s_goal_px
+    ax.plot(g[:, 0], g[:, 1], "x", color=C_GOAL, ms=7, mew=1.5, label="goal points")
+
+
+def panel_planned(ax, log: RunLog) -> None:
+    plan = _planned_image_trajectory(log)
+    if plan is None:
+        _draw_image_frame(ax, log, f"(a) planned trajectories: none ({log.controller})")
+    else:
+        _draw_trajectories(ax, plan[1], C_PLANNED, "planned")
+        _draw_image_frame(ax, log, "(a) planned image trajectories")
+    _draw_goal_points(ax, log)
+    ax.legend(fontsize=7, loc="best")
+
+
+def panel_followed(ax, log: RunLog) -> None:
+    if log.steps:
+        _draw_trajectories(ax, log.s_px, C_CURRENT, "followed")
+    _draw_image_frame(ax, log, "(b) followed image trajectories")
+    _draw_goal_points(ax, log)
+    ax.legend(fontsize=7, loc="best")
+
+
+def panel_path3d(ax, log: RunLog) -> None:
+    pts = []
+    if log.planned_T_world_cam is not None:
+        c = log.planned_T_world_cam[:, :3, 3]
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], "--", color=C_PLANNED, lw=1.5, label="planned")
+        pts.append(c)
+    if log.steps:
+        c = log.T_world_cam[:, :3, 3]
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], color=C_CURRENT, lw=1.5, label="executed")
+        ax.scatter(*c[0], color=C_CURRENT, marker="o", s=30, label="start")
+        pts.append(c)
+    g = log.T_world_goal[:3, 3]
+    ax.scatter(*g, color=C_GOAL, marker="*", s=80, label="goal")
+    pts.append(g[None])
+    allp = np.vstack(pts)
+    allp = allp[np.isfinite(allp).all(axis=1)]
+    centre = (allp.max(0) + allp.min(0)) / 2
+    half = max(float((allp.max(0) - allp.min(0)).max()) / 2, 1e-3) * 1.1
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title("(c) camera trajectory (world)")
+    ax.legend(fontsize=7, loc="upper left")
+
+
+def _coords_vs_time(ax, t, d, title, ylabel) -> None:
+    n = d.shape[1]
+    for i in range(n):
+        ax.plot(t, d[:, i, 0], color=C_U, lw=0.8, label="u" if i == 0 else None)
+        ax.plot(t, d[:, i, 1], color=C_V, lw=0.8, label="v" if i == 0 else None)
+    ax.axhline(0.0, color="0.4", lw=0.6)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+
+
+def _empty(ax, title: str) -> None:
+    ax.set_title(title)
+    ax.text(0.5, 0.5, "no step recovered", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("time (s)")
+
+
+def panel_goal_error(ax, log: RunLog) -> None:
+    title = "(d) error to the goal per image coordinate"
+    if not log.steps:
+        return _empty(ax, title)
+    _coords_vs_time(ax, log.t_s, log.s_px - log.s_goal_px[None], title,
+                    "s(t) - s* (px)")
+    ax.legend(fontsize=7, title_fontsize=7, title="coordinate", loc="best")
+
+
+def panel_tracking_error(ax, log: RunLog) -> None:
+    title = "(e) tracking error s(t) - s*(t)"
+    if not log.steps:
+        return _empty(ax, title)
+    d = log.s_px - log.s_star_px
+    if not np.isfinite(d).any():
+        return _empty(ax, title + ": no planned positions")
+    _coords_vs_time(ax, log.t_s, d, title, "s(t) - s*(t) (px)")
+    norm = np.linalg.norm(d, axis=-1)
+    with np.errstate(invalid="ignore"):
+        mean = np.nanmean(np.where(np.isfinite(norm), norm, np.nan), axis=1)
+    ax.plot(log.t_s, mean, color="k", lw=1.8, label="mean |s - s*|")
+    ax.legend(fontsize=7, loc="best")
+
+
+def panel_velocity(ax, log: RunLog, ax_w=None) -> None:
+    """Camera velocity: v in cm/s and w in deg/s (on one axis, or two if ax_w is given)."""
+    title = "(f) camera velocity (camera frame)"
+    if not log.steps:
+        return _empty(ax, title)
+    v_cm = log.v_cam * 100.0
+    w_deg = np.degrees(log.w_cam)
+    styles = ("tab:red", "tab:green", "tab:blue")
+    target_w = ax if ax_w is None else ax_w
+    for i, axis in enumerate("xyz"):
+        ax.plot(log.t_s, v_cm[:, i], color=styles[i], lw=1.2, label=f"v{axis} (cm/s)")
+        target_w.plot(log.t_s, w_deg[:, i], color=styles[i], lw=1.2, ls="--",
+                      label=f"w{axis} (deg/s)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if ax_w is None:
+        ax.set_ylabel("v (cm/s), w (deg/s)")
+        ax.set_xlabel("time (s)")
+        ax.legend(fontsize=7, ncol=2, loc="best")
+    else:
+        ax.set_ylabel("translational v (cm/s)")
+        ax.legend(fontsize=7, loc="best")
+        ax_w.set_ylabel("rotational w (deg/s)")
+        ax_w.set_xlabel("time (s)")
+        ax_w.grid(alpha=0.3)
+        ax_w.legend(fontsize=7, loc="best")
+
+
+def panel_joints(ax, log: RunLog) -> None:
+    q = log.q_norm
+    names = log.joint_names or [f"q{i + 1}" for i in range(q.shape[1])]
+    for i in range(q.shape[1]):
+        ax.plot(log.t_s, q[:, i], lw=1.2, label=names[i] if i < len(names) else f"q{i + 1}")
+    for lim in (-1.0, 1.0):
+        ax.axhline(lim, color="k", ls="--", lw=0.8)
+    ax.set_ylim(-1.1, 1.1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("normalized joint position (limits at ±1)")
+    ax.set_title("joint positions normalized to [-1, 1]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="best")
+
+
+def write_review_plots(log: RunLog, out_dir, *, dpi: int = 110) -> list[Path]:
+    """Write the PNG figures of a run into ``out_dir`` (created); returns their paths.
+
+    Files: see :data:`PLOT_FILES` (``joints_normalized.png`` only for a robot run).
+    """
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(f"cannot create the plot directory {out}: {exc.strerror or exc}") from exc
+    written: list[Path] = []
+    suptitle = (f"{log.path.name}: controller {log.controller}, features {log.features}, "
+                f"status {log.status}" + (" (recovered log)" if log.recovered else ""))
+
+    def save(fig, key):
+        path = out / PLOT_FILES[key]
+        fig.savefig(path, dpi=dpi)
+        plt.close(fig)
+        written.append(path)
+
+    # Overview: the 2 x 3 layout of figures 6-9.
+    fig = plt.figure(figsize=(16, 9.5), layout="constrained")
+    axes = [fig.add_subplot(2, 3, 1), fig.add_subplot(2, 3, 2),
+            fig.add_subplot(2, 3, 3, projection="3d"), fig.add_subplot(2, 3, 4),
+            fig.add_subplot(2, 3, 5), fig.add_subplot(2, 3, 6)]
+    for panel, ax in zip((panel_planned, panel_followed, panel_path3d, panel_goal_error,
+                          panel_tracking_error, panel_velocity), axes):
+        panel(ax, log)
+    fig.suptitle(suptitle)
+    save(fig, "overview")
+
+    for key, panel in (("planned", panel_planned), ("followed", panel_followed),
+                       ("goal_error", panel_goal_error),
+                       ("tracking_error", panel_tracking_error)):
+        fig, ax = plt.subplots(figsize=(7, 5.5), layout="constrained")
+        panel(ax, log)
+        fig.suptitle(suptitle, fontsize=9)
+        save(fig, key)
+
+    fig = plt.figure(figsize=(7, 6.5), layout="constrained")
+    panel_path3d(fig.add_subplot(projection="3d"), log)
+    fig.suptitle(suptitle, fontsize=9)
+    save(fig, "path3d")
+
+    fig, (ax_v, ax_w) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True, layout="constrained")
+    panel_velocity(ax_v, log, ax_w=ax_w)
+    fig.suptitle(suptitle, fontsize=9)
+    save(fig, "velocity")
+
+    if log.q_norm is not None and log.steps:
+        fig, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+        panel_joints(ax, log)
+        fig.suptitle(suptitle, fontsize=9)
+        save(fig, "joints")
+    return written

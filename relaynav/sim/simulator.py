@@ -1,0 +1,570 @@
+"""PyBullet workspace: an eye-in-hand camera on an xArm6 (or a free-flying camera).
+
+Each :class:`Simulator` owns its own PyBullet DIRECT client, so several can coexist in
+one process. Kinematics only: joints are set with ``resetJointState`` (no dynamics, no
+gravity), which makes a step exactly ``q += qdot dt``.
+
+Frames (REP-103 names, as logged): ``world`` (robot base, z up) -> ``link6`` (the
+flange, z = tool axis) -> ``camera_optical`` (OpenCV: z forward, x right, y down), a
+fixed offset of :data:`CAMERA_OFFSET_LINK6_M` along link 6's z with the same axes, so
+the optical axis is the axis of joint 6. ``camera_link`` (x forward, y left, z up) shares
+the optical origin.
+
+Rendering: EGL (hardware OpenGL path, here Mesa's software rasterizer) when its plugin
+loads, else PyBullet's TinyRenderer. Their principal points differ (measured, see
+:data:`PRINCIPAL_POINT_OFFSET_PX` and ``tests/test_sim.py``): always use
+:attr:`Simulator.K`, which matches the renderer actually used.
+"""
+
+from __future__ import annotations
+
+import pkgutil
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from relaynav.errors import InputError, SimulationError
+from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
+from relaynav.sim.meshes import write_block_obj, write_plane_obj
+from relaynav.sim.scene import Scene, load_scene, sample_visible_points
+
+#: Camera origin on link 6's z axis, from the flange frame origin [m].
+CAMERA_OFFSET_LINK6_M = 0.06
+#: ``T_link6_cam``: optical axes = link 6 axes, origin 6 cm out along the tool axis.
+T_LINK6_CAM = make_pose(np.eye(3), [0.0, 0.0, CAMERA_OFFSET_LINK6_M])
+#: ``R_cam_cameralink``: REP-103 body frame (x forward, y left, z up) in the optical frame.
+R_CAM_CAMERALINK = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+#: Principal point of each renderer as (W/2 + dx, H/2 + dy) in OpenCV pixels (centre of
+#: the top-left pixel at (0, 0)). EGL is the textbook ((W-1)/2, (H-1)/2); the TinyRenderer
+#: is shifted (measured with rendered markers, < 0.1 px mean residual; see tests).
+PRINCIPAL_POINT_OFFSET_PX = {"egl": (-0.5, -0.5), "tiny": (0.0, -1.0)}
+
+XARM6_URDF = "xarm/xarm6_robot.urdf"
+XARM6_JOINTS = (1, 2, 3, 4, 5, 6)   # movable joints; joint 0 is the fixed world joint
+XARM6_FLANGE_LINK = 6
+#: Configuration from which the home view is solved: link 6 points straight down.
+XARM6_SEED_Q_RAD = (0.0, -0.3, -1.2, 0.0, 1.5, 0.0)
+
+IK_MAX_POSITION_ERROR_M = 5e-4
+IK_MAX_ANGLE_ERROR_DEG = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One rendered image.
+
+    ``rgb`` (H, W, 3) uint8; ``depth_m`` (H, W) float32 metric depth along the optical
+    axis (camera-frame z, not the ray length), ``inf`` where nothing was hit;
+    ``T_world_cam`` (4, 4) the camera pose it was rendered from; ``segmentation`` (H, W)
+    int32 PyBullet body ids (-1 background) when asked for, else None.
+    """
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    T_world_cam: np.ndarray
+    segmentation: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class TwistResult:
+    """Outcome of :meth:`Simulator.apply_camera_twist`.
+
+    ``T_world_cam`` (4, 4): camera pose after the step. ``qdot_rad_s`` (6,): joint
+    velocities applied (after clipping; (0,) for the free camera). ``velocity_scale``: the
+    factor (<= 1) the whole joint velocity vector was scaled by to respect the velocity
+    limits; ``clipped`` is ``velocity_scale < 1``. ``saturated``: a joint reached a
+    position limit and was stopped there. ``jacobian_min_singular_value``: smallest
+    singular value of the 6x6 camera Jacobian (nan for the free camera); near 0 means
+    near a singularity (the pseudo-inverse is damped there).
+    """
+
+    T_world_cam: np.ndarray
+    qdot_rad_s: np.ndarray
+    velocity_scale: float
+    clipped: bool
+    saturated: bool
+    jacobian_min_singular_value: float
+
+
+def _hat(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(4, 4) exponential of the twist ``xi = (v, w)`` (6,) [m, rad] (closed form).
+
+    ``T_a_b_new = T_a_b @ se3_exp(xi)`` moves frame b by a twist expressed in b.
+    """
+    v, w = np.asarray(xi[:3], dtype=float), np.asarray(xi[3:], dtype=float)
+    theta = np.linalg.norm(w)
+    W = _hat(w)
+    if theta < 1e-9:
+        R, V = np.eye(3) + W, np.eye(3) + W / 2
+    else:
+        a = np.sin(theta) / theta
+        b = (1 - np.cos(theta)) / theta ** 2
+        c = (1 - a) / theta ** 2
+        R = np.eye(3) + a * W + b * W @ W
+        V = np.eye(3) + b * W + c * W @ W
+    return make_pose(R, V @ v)
+
+
+def _rotation_log(R: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector [rad] of a rotation matrix (stable near 0 and pi)."""
+    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if theta < 1e-6:
+        return axis / 2
+    if np.pi - theta < 1e-4:
+        # Near pi the antisymmetric part vanishes: take the axis from R + I.
+        M = (R + np.eye(3)) / 2
+        k = M[:, np.argmax(np.diag(M))]
+        return theta * k / np.linalg.norm(k)
+    return theta * axis / (2 * np.sin(theta))
+
+
+def pose_error(T_target: np.ndarray, T_current: np.ndarray) -> tuple[float, float]:
+    """(position error [m], rotation angle error [deg]) between two 4x4 poses."""
+    dp = float(np.linalg.norm(T_target[:3, 3] - T_current[:3, 3]))
+    dR = T_target[:3, :3] @ T_current[:3, :3].T
+    return dp, float(np.rad2deg(np.linalg.norm(_rotation_log(dR))))
+
+
+def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{name} must be a finite 4x4 pose, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise InputError(f"{name} must have a proper rotation block, got {R.tolist()}")
+    return T
+
+
+def _quat_xyzw(R: np.ndarray) -> list[float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
+    t = np.trace(R)
+    if t > 0:
+        s = 2 * np.sqrt(1 + t)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2 * np.sqrt(1 + R[i, i] - R[j, j] - R[k, k])
+        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
+        q[i] = s / 4
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[k] = (R[k, i] + R[i, k]) / s
+    return [float(x) for x in q]
+
+
+def egl_plugin_path() -> str | None:
+    """File of PyBullet's EGL renderer plugin, or None if this install has none."""
+    loader = pkgutil.get_loader("eglRenderer")
+    return loader.get_filename() if loader is not None else None
+
+
+class Simulator:
+    """A scene in its own PyBullet client with an eye-in-hand (or free) camera.
+
+    Parameters
+    ----------
+    scene : Scene or str
+        A :class:`Scene` or a scene name/path for :func:`load_scene`.
+    robot : {"xarm6", "free"}
+        ``"xarm6"``: camera on the arm's flange, moved through the joints.
+        ``"free"``: camera posed exactly, no arm in the scene.
+    renderer : {"auto", "egl", "tiny"}
+        ``"auto"`` tries EGL and falls back to the TinyRenderer; ``"egl"`` raises
+        :class:`SimulationError` if the plugin cannot load.
+    width, height : int, optional
+        Image size [px]; defaults to the scene's camera. The vertical fov is kept.
+
+    The camera starts at the scene's home view (raises if the arm cannot reach it).
+    """
+
+    def __init__(self, scene: Scene | str = "poster-wall", robot: str = "xarm6",
+                 renderer: str = "auto", width: int | None = None, height: int | None = None):
+        if robot not in ("xarm6", "free"):
+            raise InputError(f"robot must be 'xarm6' or 'free', got {robot!r}")
+        if renderer not in ("auto", "egl", "tiny"):
+            raise InputError(f"renderer must be 'auto', 'egl' or 'tiny', got {renderer!r}")
+        self.scene = scene if isinstance(scene, Scene) else load_scene(scene)
+        self.robot = robot
+        self.width = int(width or self.scene.width_px)
+        self.height = int(height or self.scene.height_px)
+        if self.width < 8 or self.height < 8:
+            raise InputError(f"image size must be at least 8x8, got {self.width}x{self.height}")
+        self._client = pb.connect(pb.DIRECT)
+        if self._client < 0:
+            raise SimulationError("cannot connect to PyBullet (DIRECT)")
+        self._mesh_dir = Path(tempfile.mkdtemp(prefix="relaynav-sim-"))
+        try:
+            self.renderer_name = self._setup_renderer(renderer)
+            self._build_scene()
+            self._arm = None
+            self._T_world_cam = self.scene.T_world_home_cam.copy()
+            if robot == "xarm6":
+                self._load_arm()
+                self.set_camera_pose(self.scene.T_world_home_cam)
+        except BaseException:
+            self.close()
+            raise
+        dx, dy = PRINCIPAL_POINT_OFFSET_PX[self.renderer_name]
+        self._K = intrinsics_from_fov(self.width, self.height, self.scene.vfov_deg,
+                                      self.width / 2 + dx, self.height / 2 + dy)
+        self._K.setflags(write=False)
+        self._projection = pb.computeProjectionMatrixFOV(
+            self.scene.vfov_deg, self.width / self.height, self.scene.near_m, self.scene.far_m,
+            physicsClientId=self._client)
+
+    # ------------------------------------------------------------------ set-up
+
+    def _setup_renderer(self, renderer: str) -> str:
+        if renderer == "tiny":
+            return "tiny"
+        path = egl_plugin_path()
+        # The plugin must be loaded before any body exists, else EGL images come out empty.
+        plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
+                  if path else -1)
+        if plugin >= 0:
+            self._egl_plugin = plugin
+            return "egl"
+        if renderer == "egl":
+            raise SimulationError("renderer='egl' requested but PyBullet's EGL plugin "
+                                  f"could not be loaded (plugin file: {path})")
+        return "tiny"
+
+    def _visual_body(self, obj: Path, texture: Path, T_world_body: np.ndarray) -> int:
+        c = self._client
+        shape = pb.createVisualShape(pb.GEOM_MESH, fileName=str(obj), rgbaColor=[1, 1, 1, 1],
+                                     specularColor=[0, 0, 0], physicsClientId=c)
+        body = pb.createMultiBody(0, -1, shape, T_world_body[:3, 3].tolist(),
+                                  _quat_xyzw(T_world_body[:3, :3]), physicsClientId=c)
+        tex = pb.loadTexture(str(texture), physicsClientId=c)
+        if tex < 0:
+            raise SimulationError(f"PyBullet cannot load texture {texture}")
+        pb.changeVisualShape(body, -1, textureUniqueId=tex, physicsClientId=c)
+        return body
+
+    def _build_scene(self) -> None:
+        c, s = self._client, self.scene
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        pb.setGravity(0, 0, 0, physicsClientId=c)
+        if s.table is not None:
+            half = [s.table.size_m[0] / 2, s.table.size_m[1] / 2, 0.005]
+            shape = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half,
+                                         rgbaColor=s.table.rgba.tolist(),
+                                         specularColor=[0, 0, 0], physicsClientId=c)
+            pb.createMultiBody(0, -1, shape, [s.plane_point_world[0], s.plane_point_world[1],
+                                              s.table.height_m - 0.005], physicsClientId=c)
+        self.plane_body_id = self._visual_body(write_plane_obj(s, self._mesh_dir),
+                                               s.plane_texture_path, np.eye(4))
+        self.block_body_ids = tuple(
+            self._visual_body(write_block_obj(b, i, self._mesh_dir), b.texture_path,
+                              b.T_world_block)
+            for i, b in enumerate(s.blocks))
+
+    def _load_arm(self) -> None:
+        c = self._client
+        self._arm = pb.loadURDF(XARM6_URDF, [0, 0, 0], useFixedBase=True, physicsClientId=c)
+        info = [pb.getJointInfo(self._arm, j, physicsClientId=c) for j in XARM6_JOINTS]
+        limits = np.array([[i[8], i[9]] for i in info])
+        limits.setflags(write=False)
+        self._limits = limits
+        self._vmax = np.array([i[11] for i in info])
+        self._vmax.setflags(write=False)
+        self._set_q(np.array(XARM6_SEED_Q_RAD))
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client and delete the generated meshes (idempotent)."""
+        if getattr(self, "_client", -1) >= 0:
+            try:
+                pb.disconnect(physicsClientId=self._client)
+            except pb.error:
+                pass
+            self._client = -1
+        if getattr(self, "_mesh_dir", None) is not None:
+            shutil.rmtree(self._mesh_dir, ignore_errors=True)
+            self._mesh_dir = None
+
+    def __enter__(self) -> "Simulator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        self.close()
+
+    @property
+    def client_id(self) -> int:
+        """PyBullet client id (to add bodies, e.g. test markers)."""
+        self._check_open()
+        return self._client
+
+    def _check_open(self) -> None:
+        if self._client < 0:
+            raise SimulationError("this Simulator is closed")
+
+    # ------------------------------------------------------------------ camera
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) exact intrinsics of the rendered images (OpenCV pixel convention)."""
+        return self._K
+
+    def T_world_cam(self) -> np.ndarray:
+        """(4, 4) current camera pose, optical frame."""
+        self._check_open()
+        if self._arm is None:
+            return self._T_world_cam.copy()
+        return self.T_world_link6() @ T_LINK6_CAM
+
+    def T_world_link6(self) -> np.ndarray:
+        """(4, 4) flange pose (for the free camera: where a flange would be)."""
+        self._check_open()
+        if self._arm is None:
+            return self._T_world_cam @ invert_pose(T_LINK6_CAM)
+        state = pb.getLinkState(self._arm, XARM6_FLANGE_LINK, computeForwardKinematics=True,
+                                physicsClientId=self._client)
+        # Items 4/5 are the URDF link frame; 0/1 would be the centre of mass.
+        R = np.array(pb.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+        return make_pose(R, state[4])
+
+    def camera_link_pose(self) -> np.ndarray:
+        """(4, 4) ``T_world_cameralink``: REP-103 camera body frame (x fwd, y left, z up)."""
+        return self.T_world_cam() @ make_pose(R_CAM_CAMERALINK, np.zeros(3))
+
+    def render(self, with_segmentation: bool = False) -> Frame:
+        """Render the current view: a :class:`Frame` of (H, W) images."""
+        self._check_open()
+        T = self.T_world_cam()
+        R, t = T[:3, :3], T[:3, 3]
+        # Optical frame -> OpenGL eye frame (x right, y up, z backwards): flip y and z.
+        view = pb.computeViewMatrix(t.tolist(), (t + R[:, 2]).tolist(), (-R[:, 1]).tolist(),
+                                    physicsClientId=self._client)
+        light = self.scene.lighting
+        flags = 0 if with_segmentation else pb.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, depth_buffer, seg = pb.getCameraImage(
+            self.width, self.height, view, self._projection,
+            renderer=pb.ER_BULLET_HARDWARE_OPENGL if self.renderer_name == "egl"
+            else pb.ER_TINY_RENDERER,
+            lightDirection=light.direction_world.tolist(), lightColor=light.color.tolist(),
+            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular, shadow=int(light.shadows), flags=flags,
+            physicsClientId=self._client)
+        rgb = np.ascontiguousarray(
+            np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3])
+        d = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)
+        near, far = self.scene.near_m, self.scene.far_m
+        # OpenGL depth buffer -> metric z: z = far*near / (far - (far - near) * depth).
+        depth_m = (far * near / (far - (far - near) * d)).astype(np.float32)
+        depth_m[d >= 1.0 - 1e-7] = np.inf
+        segmentation = None
+        if with_segmentation:
+            segmentation = np.asarray(seg, dtype=np.int32).reshape(self.height, self.width)
+            # Low 24 bits hold the body id, the rest the link index (+1).
+            segmentation = np.where(segmentation >= 0, segmentation & ((1 << 24) - 1), -1)
+        return Frame(rgb, depth_m, T, segmentation)
+
+    def scene_points_world(self, n: int, seed: int = 0):
+        """Sample ``n`` textured points visible from the HOME view (the "ideal" features).
+
+        Returns ``(p_world, on_plane)``: (n, 3) world points [m] and an (n,) bool mask
+        (True on the reference plane, False on a block face). Uniform in the home image
+        (8 px margin); analytic ray casting, no rendering.
+        """
+        return sample_visible_points(self.scene, self.scene.T_world_home_cam, self.K,
+                                     self.width, self.height, n, seed)
+
+    # ------------------------------------------------------------------ joints
+
+    @property
+    def joint_limits(self) -> np.ndarray:
+        """(6, 2) [lower, upper] joint limits [rad]; (0, 2) for the free camera."""
+        return self._limits if self._arm is not None else np.zeros((0, 2))
+
+    @property
+    def joint_velocity_limits(self) -> np.ndarray:
+        """(6,) joint speed limits [rad/s]; (0,) for the free camera."""
+        return self._vmax if self._arm is not None else np.zeros(0)
+
+    def joint_positions(self) -> np.ndarray:
+        """(6,) joint angles [rad] (joints 1..6 of the URDF); (0,) for the free camera."""
+        self._check_open()
+        if self._arm is None:
+            return np.zeros(0)
+        states = pb.getJointStates(self._arm, XARM6_JOINTS, physicsClientId=self._client)
+        return np.array([s[0] for s in states])
+
+    def normalized_joints(self, q: np.ndarray | None = None) -> np.ndarray:
+        """(6,) joints mapped to [-1, 1]: -1 at the lower limit, 0 mid-range, 1 at the upper."""
+        q = self.joint_positions() if q is None else np.asarray(q, dtype=float)
+        if self._arm is None:
+            return np.zeros(0)
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        return 2 * (q - lo) / (hi - lo) - 1
+
+    def joint_margin(self, q: np.ndarray | None = None) -> float:
+        """min over joints of ``1 - |normalized|``: 0 at a limit, 1 mid-range (1 for free)."""
+        if self._arm is None:
+            return 1.0
+        return float(np.min(1 - np.abs(self.normalized_joints(q))))
+
+    def at_joint_limit(self, tol: float = 1e-3) -> bool:
+        """True if some joint is within ``tol`` [rad] of one of its limits."""
+        if self._arm is None:
+            return False
+        q = self.joint_positions()
+        return bool(np.any((q - self._limits[:, 0] < tol) | (self._limits[:, 1] - q < tol)))
+
+    def in_self_collision(self, distance_m: float = 0.001) -> bool:
+        """True if two non-adjacent arm links are closer than ``distance_m`` (or overlap)."""
+        self._check_open()
+        if self._arm is None:
+            return False
+        links = range(-1, XARM6_FLANGE_LINK + 1)   # -1 = base, 0 = link_base, ...
+        for a in links:
+            for b in links:
+                if b <= a + 1:
+                    continue
+                if pb.getClosestPoints(self._arm, self._arm, distance_m, linkIndexA=a,
+                                       linkIndexB=b, physicsClientId=self._client):
+                    return True
+        return False
+
+    def _set_q(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
+        qdot = np.zeros(6) if qdot is None else qdot
+        for j, qi, vi in zip(XARM6_JOINTS, q, qdot):
+            pb.resetJointState(self._arm, j, float(qi), float(vi), physicsClientId=self._client)
+
+    def _jacobian(self, q: np.ndarray) -> np.ndarray:
+        """(6, 6) world-frame Jacobian [Jv; Jw] of the camera origin at joints ``q``.
+
+        Expects the joints already set to ``q``. localPosition is measured from the
+        URDF link frame; every argument must be a Python list (numpy can crash here).
+        """
+        zeros = [0.0] * 6
+        Jv, Jw = pb.calculateJacobian(self._arm, XARM6_FLANGE_LINK,
+                                      [0.0, 0.0, CAMERA_OFFSET_LINK6_M],
+                                      [float(x) for x in q], zeros, zeros,
+                                      physicsClientId=self._client)
+        return np.vstack([np.asarray(Jv), np.asarray(Jw)])
+
+    # ------------------------------------------------------------------ motion
+
+    def set_camera_pose(self, T_world_cam: np.ndarray) -> None:
+        """Move the camera to ``T_world_cam`` (4, 4).
+
+        Free camera: exact. xarm6: PyBullet IK, then Jacobian (Gauss-Newton) refinement
+        from both the IK answer and the current joints; keeps the valid solution closest
+        to the current joints. Raises :class:`SimulationError` (the arm does not move) if
+        no solution within joint limits reaches 0.5 mm and 0.05 deg.
+        """
+        self._check_open()
+        T_target = _check_pose(T_world_cam, "T_world_cam")
+        if self._arm is None:
+            self._T_world_cam = T_target.copy()
+            return
+        q0 = self.joint_positions()
+        T_link6 = T_target @ invert_pose(T_LINK6_CAM)
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        ik = pb.calculateInverseKinematics(
+            self._arm, XARM6_FLANGE_LINK, T_link6[:3, 3].tolist(), _quat_xyzw(T_link6[:3, :3]),
+            maxNumIterations=200, residualThreshold=1e-6, physicsClientId=self._client)
+        best, failures = None, []
+        for start in (q0, np.array(ik[:6])):
+            q, (dp, da) = self._refine_ik(start, T_target)
+            # Revolute joints with +-2 pi ranges: take the turn nearest to the current q.
+            q = q0 + np.mod(q - q0 + np.pi, 2 * np.pi) - np.pi
+            q = np.where((q < lo) & (q + 2 * np.pi <= hi), q + 2 * np.pi, q)
+            q = np.where((q > hi) & (q - 2 * np.pi >= lo), q - 2 * np.pi, q)
+            within = bool(np.all((q >= lo - 1e-9) & (q <= hi + 1e-9)))
+            if dp < IK_MAX_POSITION_ERROR_M and da < IK_MAX_ANGLE_ERROR_DEG and within:
+                if best is None or np.linalg.norm(q - q0) < np.linalg.norm(best - q0):
+                    best = q
+            else:
+                failures.append(f"residual {dp * 1e3:.2f} mm / {da:.3f} deg"
+                                + ("" if within else ", outside joint limits"))
+        if best is None:
+            self._set_q(q0)
+            p = np.round(T_target[:3, 3], 4).tolist()
+            raise SimulationError(f"camera pose at {p} m (optical axis "
+                                  f"{np.round(T_target[:3, 2], 3).tolist()}) is unreachable by the "
+                                  f"xArm6: {'; '.join(failures)} (need < "
+                                  f"{IK_MAX_POSITION_ERROR_M * 1e3} mm, < {IK_MAX_ANGLE_ERROR_DEG} deg,"
+                                  f" within limits)")
+        self._set_q(np.clip(best, lo, hi))
+
+    def _refine_ik(self, q: np.ndarray, T_target: np.ndarray, iterations: int = 100):
+        """Damped Gauss-Newton on the camera pose; joints clipped to their limits.
+
+        Returns (q (6,), (position error [m], angle error [deg])) and leaves the arm at q.
+        """
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        q = np.clip(np.asarray(q, dtype=float), lo, hi)
+        for _ in range(iterations):
+            self._set_q(q)
+            T = self.T_world_cam()
+            e = np.concatenate([T_target[:3, 3] - T[:3, 3],
+                                _rotation_log(T_target[:3, :3] @ T[:3, :3].T)])
+            if np.linalg.norm(e[:3]) < 1e-8 and np.linalg.norm(e[3:]) < 1e-8:
+                break
+            J = self._jacobian(q)
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+            step = np.max(np.abs(dq))
+            if step > 0.3:      # keep each step in the linear regime
+                dq *= 0.3 / step
+            q = np.clip(q + dq, lo - 2 * np.pi, hi + 2 * np.pi)
+            q = np.where(q < lo, np.where(q + 2 * np.pi <= hi, q + 2 * np.pi, lo), q)
+            q = np.where(q > hi, np.where(q - 2 * np.pi >= lo, q - 2 * np.pi, hi), q)
+        self._set_q(q)
+        return q, pose_error(T_target, self.T_world_cam())
+
+    def apply_camera_twist(self, twist_cam: np.ndarray, dt_s: float) -> TwistResult:
+        """Move the camera for ``dt_s`` [s] at ``twist_cam = (v, w)`` (6,) [m/s, rad/s].
+
+        The twist is the camera's velocity expressed in the camera frame (v: velocity of
+        the optical centre). Free camera: exact, ``T <- T @ exp(twist dt)``. xarm6: the
+        twist is rotated into the world frame, ``qdot = J^+ twist_world`` with a damped
+        pseudo-inverse of the camera-origin Jacobian (damping only near singularities),
+        scaled as a whole to the joint speed limits, and integrated by one kinematic step
+        ``q += qdot dt``; a joint that would pass a limit stops at it.
+        """
+        self._check_open()
+        xi = np.asarray(twist_cam, dtype=float)
+        if xi.shape != (6,) or not np.all(np.isfinite(xi)):
+            raise InputError(f"twist_cam must be a finite (6,) vector (v, w), got {xi!r}")
+        if not dt_s > 0:
+            raise InputError(f"dt_s must be > 0, got {dt_s}")
+        if self._arm is None:
+            self._T_world_cam = self._T_world_cam @ se3_exp(xi * dt_s)
+            return TwistResult(self._T_world_cam.copy(), np.zeros(0), 1.0, False, False, np.nan)
+        q = self.joint_positions()
+        R = self.T_world_cam()[:3, :3]
+        twist_world = np.concatenate([R @ xi[:3], R @ xi[3:]])
+        J = self._jacobian(q)
+        U, S, Vt = np.linalg.svd(J)
+        # Damped least squares with damping switched on only below sigma_min = eps
+        # (Maciejewski & Klein): exact pseudo-inverse in the well-conditioned workspace.
+        eps, lam_max = 0.02, 0.02
+        lam2 = 0.0 if S[-1] >= eps else (1 - (S[-1] / eps) ** 2) * lam_max ** 2
+        qdot = Vt.T @ ((S / (S ** 2 + lam2)) * (U.T @ twist_world))
+        ratio = np.max(np.abs(qdot) / self._vmax)
+        scale = 1.0 if ratio <= 1.0 else 1.0 / ratio
+        qdot = qdot * scale
+        q_new = q + qdot * dt_s
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        saturated = bool(np.any((q_new < lo) | (q_new > hi)))
+        q_new = np.clip(q_new, lo, hi)
+        qdot_applied = (q_new - q) / dt_s
+        self._set_q(q_new, qdot_applied)
+        return TwistResult(self.T_world_cam(), qdot_applied, scale, scale < 1.0, saturated,
+                           float(S[-1]))
