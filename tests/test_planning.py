@@ -110,7 +110,8 @@ def test_forced_special_case_is_used():
 def test_velocities_match_finite_differences(seed, criterion, k_error):
     scene = draw_scene(seed, 120.0, 0.4, n_off=0 if k_error else 10)
     plan = plan_two_view(scene.x_start_px, scene.x_goal_px, perturb_intrinsics(scene.K, k_error, seed),
-                         criterion=criterion, plane_mask=scene.on_plane, normal_prior=scene.n_goal)
+                         criterion=criterion, plane_mask=scene.on_plane, normal_prior=scene.n_goal,
+                         on_behind="drop")
     t = np.linspace(0.05, 0.95, 7)
     h = 1e-6
     fd = (plan.points(t + h) - plan.points(t - h)) / (2 * h)

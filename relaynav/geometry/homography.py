@@ -83,7 +83,7 @@ def fit_homography_dlt(x_src_px: np.ndarray, x_dst_px: np.ndarray) -> np.ndarray
     A[0::2, 6:9] = -q[:, 0:1] * p
     A[1::2, 3:6] = p
     A[1::2, 6:9] = -q[:, 1:2] * p
-    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    _, s, Vt = np.linalg.svd(A, full_matrices=2 * n < 9)  # n = 4: the null vector needs the full Vt
     # With 2n >= 9 rows s has 9 values; with n = 4 it has 8 and the 9th is exactly 0.
     s_full = np.concatenate([s, np.zeros(9 - len(s))])
     condition = s_full[7] / s_full[0]
