@@ -16,7 +16,6 @@ def register(subparsers) -> None:
                     "configuration, final status, and the run metrics recomputed from the "
                     "log alone. A truncated log (killed run) is recovered up to its last "
                     "complete chunk.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("log", nargs="?", metavar="LOG.mcap", help="run log to review")
     parser.add_argument("--json", action="store_true",

@@ -76,7 +76,7 @@ def _draw_goal_points(ax, log: RunLog) -> None:
 def panel_planned(ax, log: RunLog) -> None:
     plan = _planned_image_trajectory(log)
     if plan is None:
-        _draw_image_frame(ax, log, f"(a) planned trajectories: none ({log.controller})")
+        _draw_image_frame(ax, log, f"(a) no planned trajectory ({log.controller}): goal only")
     else:
         _draw_trajectories(ax, plan[1], C_PLANNED, "planned")
         _draw_image_frame(ax, log, "(a) planned image trajectories")
@@ -173,8 +173,8 @@ def panel_velocity(ax, log: RunLog, ax_w=None) -> None:
     target_w = ax if ax_w is None else ax_w
     for i, axis in enumerate("xyz"):
         ax.plot(log.t_s, v_cm[:, i], color=styles[i], lw=1.2, label=f"v{axis} (cm/s)")
-        target_w.plot(log.t_s, w_deg[:, i], color=styles[i], lw=1.2, ls="--",
-                      label=f"w{axis} (deg/s)")
+        target_w.plot(log.t_s, w_deg[:, i], color=styles[i], lw=1.2,
+                      ls="--" if ax_w is None else "-", label=f"w{axis} (deg/s)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     if ax_w is None:

@@ -181,10 +181,12 @@ def _scan(path, *, keep_images: bool = False) -> _Scan:
     schemas, channels, messages, metadata, attachments = {}, {}, [], [], []
     library, complete, error = "", False, ""
     image_channels: set[int] = set()
+    good_offset = 0
     with open(path, "rb") as f:
         reader = StreamReader(f, validate_crcs=True, record_size_limit=size + 64)
         try:
             for record in reader.records:
+                good_offset = f.tell()
                 if isinstance(record, Message):
                     data = record.data
                     if record.channel_id in image_channels and not keep_images:
@@ -208,12 +210,29 @@ def _scan(path, *, keep_images: bool = False) -> _Scan:
                 elif isinstance(record, Footer):
                     complete = True
         except Exception as exc:  # truncated or damaged: keep what was read
-            error = f"{type(exc).__name__}: {exc}".strip().rstrip(":")
-        bytes_read = f.tell()
+            error = _describe_stop(exc, good_offset, size)
     if not complete and not error:
-        error = "the file ends without a footer"
+        error = f"the file ends after byte {good_offset} without a footer"
     return _Scan(library, schemas, channels, messages, metadata, attachments, complete,
-                 error, bytes_read, size)
+                 error, good_offset, size)
+
+
+def _describe_stop(exc: Exception, offset: int, size: int) -> str:
+    """Why a linear pass stopped, in words."""
+    import struct
+
+    from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+    from mcap.stream_reader import CRCValidationError
+
+    if offset >= size and isinstance(exc, (EndOfFile, struct.error)):
+        return (f"the file ends after its last complete record (byte {offset}) without a "
+                "footer: the writer stopped before closing it, its open chunk was never "
+                "written")
+    if isinstance(exc, (EndOfFile, RecordLengthLimitExceeded, struct.error)):
+        return f"the file is cut off inside a record starting at byte {offset}"
+    if isinstance(exc, CRCValidationError):
+        return f"the record at byte {offset} fails its CRC check (cut off or damaged)"
+    return f"unreadable record at byte {offset} ({type(exc).__name__}: {exc})"
 
 
 def _loads(text: str, default=None):
@@ -233,8 +252,8 @@ def _array(values, shape_tail=None) -> np.ndarray:
 
 
 def _describe_size(n: int) -> str:
-    for unit in ("bytes", "KB", "MB", "GB"):
-        if n < 1024 or unit == "GB":
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
             return f"{n} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
         n /= 1024
     return f"{n} bytes"
@@ -343,12 +362,18 @@ def read_run_log(path) -> RunLog:
         recovery_message = (
             f"recovered a truncated log: read {_describe_size(scan.bytes_read)} of "
             f"{_describe_size(scan.file_size)}, {len(scan.messages)} messages, {m} steps "
-            f"up to t = {t_s[-1] if m else 0.0:.3f} s; the open chunk and anything "
-            f"after it are lost (stopped at: {scan.error}); the run did not record its "
-            f"final status" + ("" if result is None else " (but did record its result)"))
+            f"up to t = {t_s[-1] if m else 0.0:.3f} s; {scan.error}"
+            + ("" if scan.bytes_read >= scan.file_size else
+               ": that record and anything after it are lost") + "; "
+            + ("the run did not record its final status" if result is None else
+               "the run's final status was recorded"))
     else:
         recovery_message = (f"complete log: {len(scan.messages)} messages, {m} steps, "
                             "footer and summary present")
+        repair = meta.get(S.META_RECOVERY)
+        if repair is not None:
+            recovery_message += (f"; repaired from a truncated {repair.get('source', '?')} "
+                                 f"({repair.get('stopped_at', '')})")
 
     width = int(run.get("width", 0))
     height = int(run.get("height", 0))
@@ -436,8 +461,8 @@ def repair_log(in_path, out_path) -> RepairResult:
                 "stopped_at": scan.error})
         writer.finish()
     state = "complete" if scan.complete else f"truncated ({scan.error})"
-    message = (f"wrote {out_path}: {kept} messages, {len(scan.metadata)} metadata records, "
-               f"{len(scan.attachments)} attachments recovered from {in_path} ({state})")
+    message = (f"wrote {out_path}: {kept} messages, {len(scan.metadata)} metadata records "
+               f"and {len(scan.attachments)} attachment(s) from {in_path} ({state})")
     return RepairResult(in_path, out_path, kept, len(scan.metadata), len(scan.attachments),
                         scan.complete, message)
 

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 
 from relaynav.errors import InputError
@@ -37,10 +38,21 @@ def review_log(path) -> RunReview:
         return RunReview(log, None, str(exc))
 
 
+def _json_safe(obj):
+    """Replace NaN and infinities (not JSON) by None, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 def review_to_dict(review: RunReview) -> dict:
     """JSON-ready summary; ``metrics`` equals ``RunMetrics.to_dict()`` (or None)."""
     log = review.log
-    return {
+    return _json_safe({
         "path": str(log.path),
         "status": log.status,
         "finished": log.finished,
@@ -61,7 +73,7 @@ def review_to_dict(review: RunReview) -> dict:
         "metrics": None if review.metrics is None else review.metrics.to_dict(),
         "metrics_error": review.metrics_error,
         "logged_metrics": log.logged_metrics,
-    }
+    })
 
 
 def _fmt(value) -> str:

@@ -411,8 +411,8 @@ class RunLogWriter:
             "timestamp": stamp, "iteration": k,
             "tracking_error_px": _mean_dist(s_px, s_star_px),
             "goal_error_px": _mean_dist(s_px, self.s_goal_px),
-            "goal_error_coords_px": nan_to_null(d_goal.ravel()),
-            "tracking_error_coords_px": nan_to_null(d_star.ravel())})
+            "goal_error_coords_px": nan_to_null(np.round(d_goal.ravel(), 3)),
+            "tracking_error_coords_px": nan_to_null(np.round(d_star.ravel(), 3))})
         self._publish("/servo/velocity", t_ns, {
             "timestamp": stamp, "frame_id": S.FRAME_CAMERA_OPTICAL,
             "v": dict(zip("xyz", nan_to_null(v_cam))), "w": dict(zip("xyz", nan_to_null(w_cam)))})
@@ -492,7 +492,8 @@ class RunLogWriter:
     def _annotations(self, stamp, s_px, s_star_px) -> dict:
         def points(x_px, color, size):
             ok = np.isfinite(x_px).all(axis=1)
-            pts = (x_px[ok] + 0.5).tolist()   # Foxglove: origin at the pixel's corner
+            # Foxglove counts from the top-left pixel's corner; 0.001 px is plenty here.
+            pts = np.round(x_px[ok] + 0.5, 3).tolist()
             return {"timestamp": stamp, "type": 1,
                     "points": [{"x": u, "y": v} for u, v in pts],
                     "outline_color": color, "outline_colors": [], "fill_color": color,

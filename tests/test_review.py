@@ -1,0 +1,160 @@
+"""``relaynav review``: summary, JSON, plots, repair, and clear errors on bad inputs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from mcap.writer import Writer
+
+from relaynav.cli.main import main
+from relaynav.logs import RunLogWriter
+from relaynav.logs.plots import PLOT_FILES
+from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log
+from relaynav.servo.metrics import compute_run_metrics
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run():
+    return make_synthetic_run(30, width=320, height=240, seed=5)
+
+
+@pytest.fixture(scope="module")
+def log_path(tmp_path_factory, run):
+    path = tmp_path_factory.mktemp("review") / "run.mcap"
+    write_synthetic_log(path, run, chunk_size=32 * 1024)
+    return path
+
+
+def _cli(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_summary_lists_topics_status_config_and_metrics(capsys, log_path):
+    code, out, err = _cli(capsys, "review", str(log_path))
+    assert code == 0, err
+    for text in ("/camera/image/compressed", "foxglove.CompressedImage", "/servo/step",
+                 "converged", "complete log", "gain: 0.5", "final_error_px",
+                 "max_tracking_error_px", "min_joint_margin"):
+        assert text in out
+
+
+def test_json_metrics_equal_those_of_the_run_arrays(capsys, log_path, run):
+    code, out, _ = _cli(capsys, "review", str(log_path), "--json")
+    assert code == 0
+    doc = json.loads(out)
+    expected = compute_run_metrics(
+        run.t_s, run.T_world_cam[:, :3, 3], run.T_world_cam[:, :3, :3], run.s_px,
+        run.s_star_px, run.s_goal_px, run.T_world_goal, run.width, run.height, run.q_norm,
+        status="converged", controller=run.controller, features=run.features).to_dict()
+    assert doc["metrics"].keys() == expected.keys()
+    for key, value in expected.items():
+        assert doc["metrics"][key] == (pytest.approx(value) if isinstance(value, float)
+                                       else value), key
+    assert doc["status"] == "converged" and doc["recovered"] is False
+    assert {t["topic"]: t["count"] for t in doc["topics"]}["/servo/step"] == run.steps
+    assert doc["config"]["gain"] == 0.5
+    assert doc["duration_s"] > 0
+
+
+def test_plots_are_written(capsys, log_path, tmp_path):
+    out_dir = tmp_path / "plots"
+    code, out, err = _cli(capsys, "review", str(log_path), "--plots", str(out_dir))
+    assert code == 0, err
+    for name in PLOT_FILES.values():
+        path = out_dir / name
+        assert path.exists(), name
+        data = path.read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
+        assert str(path) in out
+
+
+def test_plots_of_a_classical_ibvs_run_without_plan_or_joints(tmp_path, run):
+    path = tmp_path / "ibvs.mcap"
+    with RunLogWriter(path, config={}, K=run.K, width=run.width, height=run.height,
+                      T_world_goal=run.T_world_goal, s_goal_px=run.s_goal_px,
+                      controller="ibvs", features="points") as writer:
+        for k in range(8):
+            writer.log_step(run.t_s[k], T_world_cam=run.T_world_cam[k], s_px=run.s_px[k],
+                            s_star_px=run.s_goal_px, v_cam=run.v_cam[k], w_cam=run.w_cam[k])
+        writer.finish("max_iterations")
+    out_dir = tmp_path / "plots"
+    assert main(["review", str(path), "--plots", str(out_dir)]) == 0
+    written = {p.name for p in out_dir.iterdir()}
+    assert written == set(PLOT_FILES.values()) - {PLOT_FILES["joints"]}
+
+
+def test_truncated_log_is_reviewed_and_repaired(capsys, log_path, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = log_path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    code, out, err = _cli(capsys, "review", str(cut))
+    assert code == 0, err
+    assert "recovered a truncated log" in out and "did not finish" in out
+
+    code, out, _ = _cli(capsys, "review", str(cut), "--json")
+    doc = json.loads(out)
+    assert doc["recovered"] is True and doc["metrics"]["iterations"] == doc["steps"] > 0
+
+    fixed = tmp_path / "fixed.mcap"
+    code, out, err = _cli(capsys, "review", "--repair", str(cut), str(fixed))
+    assert code == 0, err
+    assert f"wrote {fixed}" in out and "complete log" in out
+
+
+def _other_program_mcap(path):
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="", library="some other recorder")
+        schema = writer.register_schema("demo.Reading", "jsonschema", b'{"type":"object"}')
+        channel = writer.register_channel("/sensor/reading", "json", schema)
+        for i in range(3):
+            writer.add_message(channel, i * 1000, json.dumps({"x": i}).encode(), i * 1000)
+        writer.finish()
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("missing", "no such file"),
+    ("empty", "empty"),
+    ("text", "not an MCAP file"),
+    ("other", "not a relaynav run log"),
+    ("directory", "is a directory"),
+])
+def test_bad_inputs_exit_nonzero_with_a_clear_message(capsys, tmp_path, kind, message):
+    path = tmp_path / f"{kind}.mcap"
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "text":
+        path.write_text("timestamp,x\n0,1\n")
+    elif kind == "other":
+        _other_program_mcap(path)
+    elif kind == "directory":
+        path.mkdir()
+    code, out, err = _cli(capsys, "review", str(path))
+    assert code != 0
+    assert message in err and str(path) in err
+    assert "Traceback" not in err and "Traceback" not in out
+
+
+def test_other_program_mcap_names_its_topics(capsys, tmp_path):
+    path = tmp_path / "other.mcap"
+    _other_program_mcap(path)
+    code, _, err = _cli(capsys, "review", str(path), "--json")
+    assert code == 2
+    assert "/sensor/reading" in err and "some other recorder" in err
+
+
+def test_review_needs_a_log_or_repair(capsys):
+    code, _, err = _cli(capsys, "review")
+    assert code == 2 and "give a log" in err
+
+
+def test_a_log_cut_inside_its_first_record_is_refused(capsys, tmp_path, log_path):
+    path = tmp_path / "tiny.mcap"
+    path.write_bytes(log_path.read_bytes()[:40])
+    code, _, err = _cli(capsys, "review", str(path))
+    assert code == 2 and "truncated" in err and "Traceback" not in err
