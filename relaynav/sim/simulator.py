@@ -21,6 +21,7 @@ from __future__ import annotations
 import pkgutil
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +51,9 @@ XARM6_JOINTS = (1, 2, 3, 4, 5, 6)   # movable joints; joint 0 is the fixed world
 XARM6_FLANGE_LINK = 6
 #: Configuration from which the home view is solved: link 6 points straight down.
 XARM6_SEED_Q_RAD = (0.0, -0.3, -1.2, 0.0, 1.5, 0.0)
+
+#: Client id of the one open Simulator that uses EGL (see ``_setup_renderer``).
+_EGL_OWNER: int | None = None
 
 IK_MAX_POSITION_ERROR_M = 5e-4
 IK_MAX_ANGLE_ERROR_DEG = 0.05
@@ -182,21 +186,30 @@ class Simulator:
         ``"free"``: camera posed exactly, no arm in the scene.
     renderer : {"auto", "egl", "tiny"}
         ``"auto"`` tries EGL and falls back to the TinyRenderer; ``"egl"`` raises
-        :class:`SimulationError` if the plugin cannot load.
+        :class:`SimulationError` if the plugin cannot load. Only ONE open Simulator per
+        process can use EGL (the plugin shares state between clients: closing one EGL
+        client crashes the others); while one does, ``"auto"`` gives the TinyRenderer
+        (with a RuntimeWarning) and ``"egl"`` raises. Check :attr:`renderer_name`.
     width, height : int, optional
         Image size [px]; defaults to the scene's camera. The vertical fov is kept.
+    control_period_s : float
+        Period of the inner joint-velocity loop of :meth:`apply_camera_twist` [s].
 
     The camera starts at the scene's home view (raises if the arm cannot reach it).
     """
 
     def __init__(self, scene: Scene | str = "poster-wall", robot: str = "xarm6",
-                 renderer: str = "auto", width: int | None = None, height: int | None = None):
+                 renderer: str = "auto", width: int | None = None, height: int | None = None,
+                 control_period_s: float = 0.01):
         if robot not in ("xarm6", "free"):
             raise InputError(f"robot must be 'xarm6' or 'free', got {robot!r}")
         if renderer not in ("auto", "egl", "tiny"):
             raise InputError(f"renderer must be 'auto', 'egl' or 'tiny', got {renderer!r}")
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene)
         self.robot = robot
+        if not control_period_s > 0:
+            raise InputError(f"control_period_s must be > 0, got {control_period_s}")
+        self.control_period_s = float(control_period_s)
         self.width = int(width or self.scene.width_px)
         self.height = int(height or self.scene.height_px)
         if self.width < 8 or self.height < 8:
@@ -227,14 +240,25 @@ class Simulator:
     # ------------------------------------------------------------------ set-up
 
     def _setup_renderer(self, renderer: str) -> str:
+        global _EGL_OWNER
         if renderer == "tiny":
+            return "tiny"
+        if _EGL_OWNER is not None:
+            why = ("PyBullet's EGL plugin shares its state between the clients of a process "
+                   "(closing or resetting one EGL client crashes or empties the others), so "
+                   "only one Simulator at a time may use it")
+            if renderer == "egl":
+                raise SimulationError(f"renderer='egl' is already in use by another open "
+                                      f"Simulator: {why}; close it or use renderer='tiny'")
+            warnings.warn(f"EGL busy ({why}); this Simulator uses the TinyRenderer",
+                          RuntimeWarning, stacklevel=3)
             return "tiny"
         path = egl_plugin_path()
         # The plugin must be loaded before any body exists, else EGL images come out empty.
         plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
                   if path else -1)
         if plugin >= 0:
-            self._egl_plugin = plugin
+            _EGL_OWNER = self._client
             return "egl"
         if renderer == "egl":
             raise SimulationError("renderer='egl' requested but PyBullet's EGL plugin "
@@ -284,7 +308,10 @@ class Simulator:
 
     def close(self) -> None:
         """Disconnect the PyBullet client and delete the generated meshes (idempotent)."""
+        global _EGL_OWNER
         if getattr(self, "_client", -1) >= 0:
+            if _EGL_OWNER == self._client:
+                _EGL_OWNER = None
             try:
                 pb.disconnect(physicsClientId=self._client)
             except pb.error:
@@ -440,6 +467,21 @@ class Simulator:
                     return True
         return False
 
+    def set_joint_positions(self, q_rad: np.ndarray) -> None:
+        """Set the six joints [rad] directly (xarm6 only); raises if outside the limits."""
+        self._check_open()
+        if self._arm is None:
+            raise SimulationError("the free camera has no joints")
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise InputError(f"q_rad must be a finite (6,) vector, got {q!r}")
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        bad = np.nonzero((q < lo) | (q > hi))[0]
+        if bad.size:
+            raise SimulationError(f"joint(s) {(bad + 1).tolist()} outside their limits: q = "
+                                  f"{np.round(q, 4).tolist()}, limits = {self._limits.tolist()}")
+        self._set_q(q)
+
     def _set_q(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
         qdot = np.zeros(6) if qdot is None else qdot
         for j, qi, vi in zip(XARM6_JOINTS, q, qdot):
@@ -463,10 +505,15 @@ class Simulator:
     def set_camera_pose(self, T_world_cam: np.ndarray) -> None:
         """Move the camera to ``T_world_cam`` (4, 4).
 
-        Free camera: exact. xarm6: PyBullet IK, then Jacobian (Gauss-Newton) refinement
-        from both the IK answer and the current joints; keeps the valid solution closest
-        to the current joints. Raises :class:`SimulationError` (the arm does not move) if
-        no solution within joint limits reaches 0.5 mm and 0.05 deg.
+        Free camera: exact. xarm6: damped Gauss-Newton refinement on the Jacobian from
+        three starts (the current joints, the down-looking seed configuration, PyBullet's
+        IK answer); of the solutions within the joint limits that reach the pose, keeps
+        the one with the largest :meth:`joint_margin` (joints 1, 4, 6 wrapped into
+        (-pi, pi]), so the result does not depend on where the arm was. Self-collision is
+        not checked here (see :meth:`in_self_collision`).
+
+        Raises :class:`SimulationError` (and leaves the arm where it was) if no solution
+        within the joint limits reaches 0.5 mm and 0.05 deg.
         """
         self._check_open()
         T_target = _check_pose(T_world_cam, "T_world_cam")
@@ -479,17 +526,22 @@ class Simulator:
         ik = pb.calculateInverseKinematics(
             self._arm, XARM6_FLANGE_LINK, T_link6[:3, 3].tolist(), _quat_xyzw(T_link6[:3, :3]),
             maxNumIterations=200, residualThreshold=1e-6, physicsClientId=self._client)
-        best, failures = None, []
-        for start in (q0, np.array(ik[:6])):
+        seed = np.array(XARM6_SEED_Q_RAD)
+        seed[5] = q0[5]
+        full_turn = (hi - lo) >= 2 * np.pi - 1e-6
+        best, best_margin, failures = None, -np.inf, []
+        for start in (q0, seed, np.array(ik[:6])):
             q, (dp, da) = self._refine_ik(start, T_target)
-            # Revolute joints with +-2 pi ranges: take the turn nearest to the current q.
-            q = q0 + np.mod(q - q0 + np.pi, 2 * np.pi) - np.pi
-            q = np.where((q < lo) & (q + 2 * np.pi <= hi), q + 2 * np.pi, q)
-            q = np.where((q > hi) & (q - 2 * np.pi >= lo), q - 2 * np.pi, q)
+            # Joints with a full turn of range (1, 4, 6): the same pose for q and q +- 2 pi;
+            # take the representative in (-pi, pi] so the answer does not depend on history.
+            q = np.where(full_turn, np.mod(q + np.pi, 2 * np.pi) - np.pi, q)
             within = bool(np.all((q >= lo - 1e-9) & (q <= hi + 1e-9)))
             if dp < IK_MAX_POSITION_ERROR_M and da < IK_MAX_ANGLE_ERROR_DEG and within:
-                if best is None or np.linalg.norm(q - q0) < np.linalg.norm(best - q0):
-                    best = q
+                # Several starts may land on different IK branches: keep the one farthest
+                # from the joint limits (the branch a servo can move in).
+                margin = self.joint_margin(q)
+                if margin > best_margin + 1e-9:
+                    best, best_margin = q, margin
             else:
                 failures.append(f"residual {dp * 1e3:.2f} mm / {da:.3f} deg"
                                 + ("" if within else ", outside joint limits"))
@@ -498,7 +550,7 @@ class Simulator:
             p = np.round(T_target[:3, 3], 4).tolist()
             raise SimulationError(f"camera pose at {p} m (optical axis "
                                   f"{np.round(T_target[:3, 2], 3).tolist()}) is unreachable by the "
-                                  f"xArm6: {'; '.join(failures)} (need < "
+                                  f"xArm6 from any of 3 IK starts: {'; '.join(failures)} (need < "
                                   f"{IK_MAX_POSITION_ERROR_M * 1e3} mm, < {IK_MAX_ANGLE_ERROR_DEG} deg,"
                                   f" within limits)")
         self._set_q(np.clip(best, lo, hi))
@@ -547,24 +599,42 @@ class Simulator:
         if self._arm is None:
             self._T_world_cam = self._T_world_cam @ se3_exp(xi * dt_s)
             return TwistResult(self._T_world_cam.copy(), np.zeros(0), 1.0, False, False, np.nan)
-        q = self.joint_positions()
+        n_sub = max(1, int(np.ceil(dt_s / self.control_period_s - 1e-9)))
+        h = dt_s / n_sub
+        lo, hi = self._limits[:, 0], self._limits[:, 1]
+        q_start = q = self.joint_positions()
+        scale, saturated, sigma_min = 1.0, False, np.inf
+        for _ in range(n_sub):
+            # Midpoint rule: solve qdot at q, take half a step, and use the qdot solved
+            # there for the whole step (the twist is constant in the moving camera frame).
+            qdot, s1, sigma1 = self._joint_velocity(q, xi)
+            self._set_q(np.clip(q + qdot * h / 2, lo, hi))
+            qdot, s2, sigma2 = self._joint_velocity(self.joint_positions(), xi)
+            s, sigma = min(s1, s2), min(sigma1, sigma2)
+            q_new = q + qdot * h
+            hit = (q_new < lo) | (q_new > hi)
+            saturated |= bool(np.any(hit))
+            q_new = np.clip(q_new, lo, hi)
+            self._set_q(q_new, (q_new - q) / h)
+            q, scale, sigma_min = q_new, min(scale, s), min(sigma_min, sigma)
+        qdot_applied = (q - q_start) / dt_s
+        self._set_q(q, qdot_applied)
+        return TwistResult(self.T_world_cam(), qdot_applied, scale, scale < 1.0, saturated,
+                           float(sigma_min))
+
+    def _joint_velocity(self, q: np.ndarray, twist_cam: np.ndarray):
+        """(qdot (6,) [rad/s], velocity scale <= 1, sigma_min of J) for a camera twist.
+
+        Expects the joints already set to ``q``.
+        """
         R = self.T_world_cam()[:3, :3]
-        twist_world = np.concatenate([R @ xi[:3], R @ xi[3:]])
-        J = self._jacobian(q)
-        U, S, Vt = np.linalg.svd(J)
+        twist_world = np.concatenate([R @ twist_cam[:3], R @ twist_cam[3:]])
+        U, S, Vt = np.linalg.svd(self._jacobian(q))
         # Damped least squares with damping switched on only below sigma_min = eps
         # (Maciejewski & Klein): exact pseudo-inverse in the well-conditioned workspace.
         eps, lam_max = 0.02, 0.02
         lam2 = 0.0 if S[-1] >= eps else (1 - (S[-1] / eps) ** 2) * lam_max ** 2
         qdot = Vt.T @ ((S / (S ** 2 + lam2)) * (U.T @ twist_world))
-        ratio = np.max(np.abs(qdot) / self._vmax)
+        ratio = float(np.max(np.abs(qdot) / self._vmax))
         scale = 1.0 if ratio <= 1.0 else 1.0 / ratio
-        qdot = qdot * scale
-        q_new = q + qdot * dt_s
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        saturated = bool(np.any((q_new < lo) | (q_new > hi)))
-        q_new = np.clip(q_new, lo, hi)
-        qdot_applied = (q_new - q) / dt_s
-        self._set_q(q_new, qdot_applied)
-        return TwistResult(self.T_world_cam(), qdot_applied, scale, scale < 1.0, saturated,
-                           float(S[-1]))
+        return qdot * scale, scale, float(S[-1])
