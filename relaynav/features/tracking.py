@@ -1,0 +1,192 @@
+"""Feature measurement in rendered or real images for the servo (issue 3, item 4).
+
+1. :func:`match_start_goal`: Harris points of the start image matched to Harris points of
+   the goal image. OpenCV SIFT matches (ratio test, USAC homography) give the collineation
+   of the dominant plane; each start corner is transferred with it and paired with the
+   goal corner within ``match_radius_px`` (so both ends of a pair are real corners).
+2. :class:`ImageFeatureTracker`: pyramidal KLT frame to frame, with a forward-backward
+   check, then each track is *snapped* to a fresh Harris corner (``cornerSubPix``) of the
+   current frame within ``snap_radius_px`` of the KLT position. Frame-to-frame KLT drifts
+   3-4 px over a 40 deg roll; fresh corners matched to the prediction are within 0.2-0.4 px
+   with EGL (measured, shared notes): snapping removes the drift, and near the goal the
+   fresh corners are those of the goal image, so the final error is the controller's.
+   Tracks whose KLT status fails, whose forward-backward error is large, or which leave
+   the dominant plane's homography by far are dropped for good.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from relaynav.errors import DegenerateGeometryError, InputError
+from relaynav.geometry.homography import fit_homography_dlt, transfer_error_px
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Detection, matching and tracking parameters (pixels unless named otherwise)."""
+
+    max_corners: int = 300
+    quality_level: float = 0.001
+    min_distance_px: float = 8.0
+    border_px: int = 12
+    match_radius_px: float = 2.0
+    klt_window_px: int = 21
+    klt_levels: int = 3
+    fb_max_px: float = 1.0
+    snap_radius_px: float = 1.5
+    outlier_px: float = 6.0
+    min_matches: int = 8
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 grayscale from a gray or RGB image."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
+    if img.ndim != 2 or img.size == 0:
+        raise InputError(f"expected a (H, W) or (H, W, 3) image, got shape {np.shape(image)}")
+    return img.astype(np.uint8) if img.dtype != np.uint8 else img
+
+
+def detect_corners(gray: np.ndarray, cfg: TrackerConfig, max_corners: int | None = None) -> np.ndarray:
+    """(k, 2) sub-pixel Harris corners, away from the border by ``cfg.border_px``."""
+    pts = cv2.goodFeaturesToTrack(gray, max_corners or cfg.max_corners, cfg.quality_level, cfg.min_distance_px,
+                                  useHarrisDetector=True, k=0.04, blockSize=5)
+    if pts is None:
+        return np.zeros((0, 2))
+    pts = cv2.cornerSubPix(gray, pts.astype(np.float32), (5, 5), (-1, -1),
+                           (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)).reshape(-1, 2)
+    h, w = gray.shape
+    b = cfg.border_px
+    keep = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
+    return pts[keep].astype(float)
+
+
+@dataclass(frozen=True)
+class StartGoalMatch:
+    """Matched corners: ``x_start_px`` (n, 2) with ``x_goal_px`` (n, 2); ``G_start_goal``
+    (3, 3) maps goal pixels to start pixels; ``n_sift_inliers`` supports it."""
+
+    x_start_px: np.ndarray
+    x_goal_px: np.ndarray
+    G_start_goal: np.ndarray
+    n_sift_inliers: int
+
+
+def match_start_goal(img_start, img_goal, cfg: TrackerConfig = TrackerConfig()) -> StartGoalMatch:
+    """Harris corners of the start image paired with those of the goal image (module doc)."""
+    g0, gf = to_gray(img_start), to_gray(img_goal)
+    sift = cv2.SIFT_create(nfeatures=2000)
+    k0, d0 = sift.detectAndCompute(g0, None)
+    kf, df = sift.detectAndCompute(gf, None)
+    if d0 is None or df is None or len(k0) < cfg.min_matches or len(kf) < cfg.min_matches:
+        raise DegenerateGeometryError("too few SIFT features to relate the start and goal images")
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(df, d0, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
+    if len(good) < cfg.min_matches:
+        raise DegenerateGeometryError(
+            f"only {len(good)} SIFT matches between the start and goal images: they share too little")
+    pf = np.array([kf[m.queryIdx].pt for m in good])
+    p0 = np.array([k0[m.trainIdx].pt for m in good])
+    G, mask = cv2.findHomography(pf, p0, cv2.USAC_MAGSAC, 2.0, maxIters=5000, confidence=0.9999)
+    if G is None or mask.sum() < cfg.min_matches:
+        raise DegenerateGeometryError("no consistent homography between the start and goal images")
+    n_sift = int(mask.sum())
+    c0, cf = detect_corners(g0, cfg), detect_corners(gf, cfg)
+    if len(c0) < cfg.min_matches or len(cf) < cfg.min_matches:
+        raise DegenerateGeometryError("too few Harris corners in the start or goal image")
+    tree = cKDTree(cf)
+    for radius in (3.0 * cfg.match_radius_px, cfg.match_radius_px):
+        y = np.column_stack([c0, np.ones(len(c0))]) @ np.linalg.inv(G).T
+        pred = y[:, :2] / y[:, 2:3]
+        dist, idx = tree.query(pred, distance_upper_bound=radius)
+        ok = np.isfinite(dist)
+        # one goal corner for one start corner: keep the closest claimant
+        order = np.argsort(dist[ok])
+        used, sel = set(), []
+        for j in np.flatnonzero(ok)[order]:
+            if idx[j] not in used:
+                used.add(idx[j])
+                sel.append(j)
+        sel = np.array(sorted(sel), dtype=int)
+        if len(sel) < cfg.min_matches:
+            raise DegenerateGeometryError(
+                f"only {len(sel)} Harris corners of the start image have a partner in the goal image")
+        xs, xg = c0[sel], cf[idx[sel]]
+        G = fit_homography_dlt(xg, xs)
+    return StartGoalMatch(x_start_px=xs, x_goal_px=xg, G_start_goal=G / G[2, 2], n_sift_inliers=n_sift)
+
+
+class ImageFeatureTracker:
+    """Tracks the matched start corners through the rendered frames (module doc).
+
+    ``measure(T_world_cam, frame)`` returns ``(s_px (n, 2), valid (n,))``; the pose is
+    ignored (it is there so that the ideal and image modes share one interface).
+    """
+
+    name = "image"
+
+    def __init__(self, img_start, x_start_px: np.ndarray, x_goal_px: np.ndarray,
+                 cfg: TrackerConfig = TrackerConfig()):
+        self.cfg = cfg
+        self.prev = to_gray(img_start)
+        self.x_goal_px = np.asarray(x_goal_px, dtype=float)
+        self.pts = np.asarray(x_start_px, dtype=float).copy()
+        self.valid = np.ones(len(self.pts), dtype=bool)
+        self.first = True
+        self.n_snapped = 0
+
+    def measure(self, T_world_cam=None, frame=None):
+        if self.first:
+            # The start image is the first frame: the matched corners are the measurement.
+            self.first = False
+            return self.pts.copy(), self.valid.copy()
+        if frame is None:
+            raise InputError("image features need a rendered frame at each step")
+        gray = to_gray(frame.rgb if hasattr(frame, "rgb") else frame)
+        cfg = self.cfg
+        idx = np.flatnonzero(self.valid)
+        if len(idx):
+            p0 = self.pts[idx].astype(np.float32).reshape(-1, 1, 2)
+            lk = dict(winSize=(cfg.klt_window_px, cfg.klt_window_px), maxLevel=cfg.klt_levels,
+                      criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(self.prev, gray, p0, None, **lk)
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev, p1, None, **lk)
+            fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_max_px)
+            new = p1.reshape(-1, 2).astype(float)
+            h, w = gray.shape
+            ok &= (new[:, 0] >= 2) & (new[:, 0] < w - 2) & (new[:, 1] >= 2) & (new[:, 1] < h - 2)
+            # Snap to fresh corners: removes the frame-to-frame drift.
+            corners = detect_corners(gray, cfg, max_corners=4 * cfg.max_corners)
+            if len(corners):
+                dist, j = cKDTree(corners).query(new, distance_upper_bound=cfg.snap_radius_px)
+                snap = np.isfinite(dist) & ok
+                new[snap] = corners[j[snap]]
+                self.n_snapped = int(snap.sum())
+            self.pts[idx] = new
+            self.valid[idx[~ok]] = False
+            self._reject_outliers()
+        self.prev = gray
+        s = np.where(self.valid[:, None], self.pts, np.nan)
+        return s, self.valid.copy()
+
+    def _reject_outliers(self) -> None:
+        """Drop tracks far off the dominant plane's homography (when the scene is mostly planar)."""
+        v = np.flatnonzero(self.valid)
+        if len(v) < 8:
+            return
+        try:
+            G, mask = cv2.findHomography(self.x_goal_px[v], self.pts[v], cv2.USAC_MAGSAC, 2.0)
+        except cv2.error:
+            return
+        if G is None:
+            return
+        err = transfer_error_px(G, self.x_goal_px[v], self.pts[v])
+        if np.mean(err < self.cfg.outlier_px) > 0.7:
+            self.valid[v[err >= self.cfg.outlier_px]] = False
