@@ -18,6 +18,10 @@ loads, else PyBullet's TinyRenderer. Their principal points differ (measured, se
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+
 import pkgutil
 import shutil
 import tempfile
@@ -94,6 +98,39 @@ class TwistResult:
     clipped: bool
     saturated: bool
     jacobian_min_singular_value: float
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence what PyBullet's C code prints on file descriptor 1 (EGL banner lines).
+
+    Without it ``relaynav run --json`` would not print clean JSON.
+    """
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            try:
+                yield
+            finally:
+                _flush_c_stdio()  # C's stdout buffer would otherwise land after the restore
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _flush_c_stdio() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -255,8 +292,9 @@ class Simulator:
             return "tiny"
         path = egl_plugin_path()
         # The plugin must be loaded before any body exists, else EGL images come out empty.
-        plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
-                  if path else -1)
+        with _quiet_stdout():
+            plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
+                      if path else -1)
         if plugin >= 0:
             _EGL_OWNER = self._client
             return "egl"
@@ -313,7 +351,8 @@ class Simulator:
             if _EGL_OWNER == self._client:
                 _EGL_OWNER = None
             try:
-                pb.disconnect(physicsClientId=self._client)
+                with _quiet_stdout():
+                    pb.disconnect(physicsClientId=self._client)
             except pb.error:
                 pass
             self._client = -1
@@ -379,14 +418,16 @@ class Simulator:
                                     physicsClientId=self._client)
         light = self.scene.lighting
         flags = 0 if with_segmentation else pb.ER_NO_SEGMENTATION_MASK
-        _, _, rgba, depth_buffer, seg = pb.getCameraImage(
-            self.width, self.height, view, self._projection,
-            renderer=pb.ER_BULLET_HARDWARE_OPENGL if self.renderer_name == "egl"
-            else pb.ER_TINY_RENDERER,
-            lightDirection=light.direction_world.tolist(), lightColor=light.color.tolist(),
-            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
-            lightSpecularCoeff=light.specular, shadow=int(light.shadows), flags=flags,
-            physicsClientId=self._client)
+        # EGL renders print a banner on stdout (the first ones): silence them (~10 us).
+        with _quiet_stdout():
+            _, _, rgba, depth_buffer, seg = pb.getCameraImage(
+                self.width, self.height, view, self._projection,
+                renderer=pb.ER_BULLET_HARDWARE_OPENGL if self.renderer_name == "egl"
+                else pb.ER_TINY_RENDERER,
+                lightDirection=light.direction_world.tolist(), lightColor=light.color.tolist(),
+                lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
+                lightSpecularCoeff=light.specular, shadow=int(light.shadows), flags=flags,
+                physicsClientId=self._client)
         rgb = np.ascontiguousarray(
             np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3])
         d = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)

@@ -1,0 +1,83 @@
+"""``relaynav run``: the two-image positioning task in simulation (issue 3).
+
+The start camera pose is given relative to the goal camera frame (--displacement: metres,
+and the rotation vector theta*u in degrees, as in the paper's tables); the goal pose
+defaults to the scene's home view. The run is logged to MCAP (--log, default a
+timestamped file under runs/) and ends with a status: converged, features_lost,
+joint_limit, diverged, timeout or no_plan (exit code 0 only for converged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from relaynav.errors import InputError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="servo a simulated eye-in-hand camera from a start view to a goal view",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scene", default="poster-wall", help="scene name (datasets/scenes) or TOML path")
+    p.add_argument("--displacement", type=float, nargs=6, metavar=("TX", "TY", "TZ", "RX", "RY", "RZ"),
+                   default=[0.1, 0.05, -0.1, 0.0, 0.0, 90.0],
+                   help="start pose in the goal camera frame: m and rotation vector in deg "
+                        "(default 0.1 0.05 -0.1 0 0 90)")
+    p.add_argument("--goal-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
+                   help="goal camera pose in the world (m, rotation vector deg); default: the scene's home view")
+    p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6")
+    p.add_argument("--controller", choices=["planned", "ibvs", "ibvs-current", "pbvs"], default="planned")
+    p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
+    p.add_argument("--features", choices=["image", "ideal"], default="image")
+    p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
+                   help="intrinsics given to the planner/controller: fx, fy, cx, cy times 1 +- FRACTION")
+    p.add_argument("--depth-error", type=float, default=1.0, metavar="FACTOR",
+                   help="factor on the plane distance given to the planner/controller")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-time", type=float, default=40.0, metavar="S", help="timeout in simulated seconds")
+    p.add_argument("--gain", type=float, default=5.0, help="control gain lambda (1/s)")
+    p.add_argument("--v-max", type=float, default=0.1, help="camera speed limit (m/s)")
+    p.add_argument("--w-max", type=float, default=0.6, help="camera angular speed limit (rad/s)")
+    p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise in ideal mode")
+    p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto")
+    p.add_argument("--log", metavar="PATH.mcap", help="MCAP log (default: runs/run-YYYYmmdd-HHMMSS.mcap)")
+    p.add_argument("--no-log", action="store_true", help="do not write a log")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from relaynav.servo.task import TaskConfig, run_task
+
+    if args.log and args.no_log:
+        raise InputError("--log and --no-log exclude each other")
+    cfg = TaskConfig(scene=args.scene, displacement=tuple(args.displacement),
+                     goal_pose=tuple(args.goal_pose) if args.goal_pose else None, robot=args.robot,
+                     controller=args.controller, criterion=args.criterion, features=args.features,
+                     k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,
+                     gain=args.gain, v_max=args.v_max, w_max=args.w_max, noise_px=args.noise_px,
+                     renderer=args.renderer)
+    log = None
+    if not args.no_log:
+        log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
+        if log.suffix != ".mcap":
+            raise InputError(f"--log must name a .mcap file, got {log}")
+        log.parent.mkdir(parents=True, exist_ok=True)
+    result = run_task(cfg, log_path=log, progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=1))
+    else:
+        m = result.metrics
+        print(f"status: {m.status} ({result.message})")
+        fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
+        print(f"iterations {m.iterations}, sim time {m.sim_time_s:.2f} s, {result.n_features} features ({m.features})")
+        print(f"final error {fmt(m.final_error_px, '.3f')} px, max tracking error {fmt(m.max_tracking_error_px, '.2f')} px")
+        print(f"final pose error {fmt(m.final_position_error_m, '.4f')} m, {fmt(m.final_rotation_error_deg, '.3f')} deg; "
+              f"path {m.path_length_m:.3f} m, straight-line deviation {fmt(m.straight_line_deviation, '.3f')}")
+        print(f"min border margin {fmt(m.min_border_margin_px, '.1f')} px, min joint margin {fmt(m.min_joint_margin, '.2f')}")
+        if log:
+            print(f"log: {log}  (relaynav review {log} --plots DIR)")
+    return 0 if result.metrics.status == "converged" else 1
