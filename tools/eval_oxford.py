@@ -11,6 +11,7 @@ mutual check, the same MAGSAC + guided refit). Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +57,8 @@ def sift_features(image: np.ndarray, sift: cv2.SIFT) -> Features:
 #: SIFT through the same pipeline: ratio 0.8, guided matching with a SIFT-scaled
 #: descriptor threshold, and a looser scale check (ratio 2) for SIFT's continuous scales.
 SIFT_MATCH = MatchConfig(ratio=0.8, guided_max_distance=0.5, distinct_radius=1.0, guided_scale_ratio=2.0)
+#: SIFT with ratio test + MAGSAC + least-squares refit only (no guided matching).
+SIFT_MATCH_PLAIN = dataclasses.replace(SIFT_MATCH, guided=False)
 
 
 @dataclass
@@ -68,6 +71,7 @@ class Row:
     sift_err: float
     sift_inl: int
     sift_kp: int
+    sift_plain_err: float = float("nan")
 
 
 def evaluate(data: Path, sequences: list[str], feature_config: FeatureConfig = FeatureConfig(),
@@ -96,16 +100,21 @@ def evaluate(data: Path, sequences: list[str], feature_config: FeatureConfig = F
                     se, si = corner_error_px(m.H_b_a, H_true, w, h), m.n_inliers
                 except RelaynavError:
                     pass
-            rows.append(Row(seq, n, oe, oi, len(f1), se, si, skp))
+                try:
+                    sp = corner_error_px(match_features(s1, sn, SIFT_MATCH_PLAIN).H_b_a, H_true, w, h)
+                except RelaynavError:
+                    sp = float("nan")
+            rows.append(Row(seq, n, oe, oi, len(f1), se, si, skp, sp if with_sift else float("nan")))
     return rows
 
 
 def format_table(rows: list[Row]) -> str:
-    lines = ["| pair | relaynav err px | inliers | kp img1 | SIFT err px | inliers | kp img1 |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| pair | relaynav err px | inliers | kp img1 | SIFT err px | inliers | kp img1 "
+             "| SIFT no-guided err px |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.seq} 1-{r.n} | {r.ours_err:.2f} | {r.ours_inl} | {r.ours_kp} | "
-                     f"{r.sift_err:.2f} | {r.sift_inl} | {r.sift_kp} |")
+                     f"{r.sift_err:.2f} | {r.sift_inl} | {r.sift_kp} | {r.sift_plain_err:.2f} |")
     return "\n".join(lines)
 
 

@@ -68,9 +68,17 @@ class FeatureConfig:
         Corners closer than this to a level's border are dropped, pixels.
     subpix_window : int
         Half-size of the ``cornerSubPix`` window, pixels (0 disables refinement).
+    grid_cells : int
+        Spread the corners of a level over a grid about this many cells wide, taking
+        them round-robin by strength (0: just the strongest).
+    level_budget_exponent : float
+        Level ``l`` gets a share of ``max_keypoints`` proportional to ``area_l ** exponent``
+        (1: by area, as ORB; 0: the same for every level).
+    grid_oversample : int
+        With a grid, ``goodFeaturesToTrack`` is asked for this many times the budget.
     """
 
-    max_keypoints: int = 2000
+    max_keypoints: int = 3000
     n_levels: int = 8
     scale_factor: float = 1.2
     base_sigma: float = 1.0
@@ -82,6 +90,9 @@ class FeatureConfig:
     min_distance: float = 3.0
     border: int = 4
     subpix_window: int = 2
+    grid_cells: int = 16
+    level_budget_exponent: float = 0.5
+    grid_oversample: int = 4
 
     def __post_init__(self) -> None:
         if self.max_keypoints < 1 or self.n_levels < 1:
@@ -169,14 +180,18 @@ def detect_harris_level(image: np.ndarray, max_corners: int, config: FeatureConf
         return np.zeros((0, 2))
     mask = np.zeros((h, w), np.uint8)
     mask[b:h - b, b:w - b] = 255
+    spread = config.grid_cells > 0
     corners = cv2.goodFeaturesToTrack(
-        image, maxCorners=int(max_corners), qualityLevel=config.harris_quality,
+        image, maxCorners=int(max_corners * (config.grid_oversample if spread else 1)),
+        qualityLevel=config.harris_quality,
         minDistance=config.min_distance, mask=mask, blockSize=config.harris_block_size,
         useHarrisDetector=True, k=config.harris_k)
     if corners is None or len(corners) == 0:
         return np.zeros((0, 2))
+    if spread and len(corners) > max_corners:
+        corners = corners[_spread_over_grid(corners.reshape(-1, 2), w, h, int(max_corners), config.grid_cells)]
     if config.subpix_window > 0:
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.02)
         win = (config.subpix_window, config.subpix_window)
         refined = cv2.cornerSubPix(image, corners.copy(), win, (-1, -1), crit).reshape(-1, 2)
         start = corners.reshape(-1, 2)
@@ -186,6 +201,26 @@ def detect_harris_level(image: np.ndarray, max_corners: int, config: FeatureConf
     pts = corners.reshape(-1, 2).astype(np.float64)
     keep = (pts[:, 0] >= b) & (pts[:, 0] <= w - 1 - b) & (pts[:, 1] >= b) & (pts[:, 1] <= h - 1 - b)
     return pts[keep]
+
+
+def _spread_over_grid(pts: np.ndarray, w: int, h: int, n_keep: int, cells: int) -> np.ndarray:
+    """Indices of ``n_keep`` of the (strongest-first) points, taken round-robin over a grid.
+
+    The image is cut into about ``cells`` columns of square cells; the k-th strongest
+    point of every cell comes before the (k+1)-th of any cell, so weakly textured regions
+    keep some points (a better spread gives better-conditioned homographies).
+    """
+    side = max(w, h) / cells
+    cell = (pts[:, 1] // side).astype(np.int64) * (cells + 1) + (pts[:, 0] // side).astype(np.int64)
+    order = np.arange(len(pts))
+    # rank of each point within its cell (points arrive sorted by response)
+    srt = np.lexsort((order, cell))
+    c_sorted = cell[srt]
+    start = np.r_[0, np.nonzero(c_sorted[1:] != c_sorted[:-1])[0] + 1]
+    rank_sorted = np.arange(len(pts)) - np.repeat(start, np.diff(np.r_[start, len(pts)]))
+    rank = np.empty(len(pts), np.int64)
+    rank[srt] = rank_sorted
+    return np.sort(np.lexsort((order, rank))[:n_keep])
 
 
 def compute_invariants(pyramid: _Pyramid, keypoints_px: np.ndarray, level: np.ndarray,
@@ -202,14 +237,15 @@ def compute_invariants(pyramid: _Pyramid, keypoints_px: np.ndarray, level: np.nd
             x_m = _input_to_level(keypoints_px[sel], pyramid.scale_xy[m])
             jet = local_jet(pyramid.images[m], x_m, config.jet_sigma)
             jets[sel, k] = scale_normalize_jet(jet, config.jet_sigma)
-    return photometric_invariants(jets).reshape(n, -1)
+    return photometric_invariants(jets).reshape(n, len(offsets) * 8)
 
 
 def detect_keypoints(pyramid: _Pyramid, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
     """Harris points of every detection level: (n, 2) input px and (n,) levels."""
     n_det = min(config.n_levels, len(pyramid.images))
     areas = np.array([im.size for im in pyramid.images[:n_det]], dtype=np.float64)
-    budget = np.maximum(1, np.round(config.max_keypoints * areas / areas.sum())).astype(int)
+    weights = areas ** config.level_budget_exponent
+    budget = np.maximum(1, np.round(config.max_keypoints * weights / weights.sum())).astype(int)
     pts_all, lev_all = [], []
     for lev in range(n_det):
         pts = detect_harris_level(pyramid.images[lev], budget[lev], config)

@@ -4,9 +4,11 @@ The local jet at scale ``sigma`` is the set of Gaussian derivatives
 ``L_{x^a y^b} = I * d^a/dx^a d^b/dy^b G_sigma`` up to third order, evaluated at sub-pixel
 points. It is computed by extracting a (2R+1)^2 patch around each point and contracting it
 with separable sampled Gaussian-derivative kernels centred on the exact (sub-pixel)
-position, vectorized over all points (no loop over pixels or points). At integer points it
-equals ``scipy.ndimage.gaussian_filter(image, sigma, order=(b, a))`` at that pixel
-(same sampled, sum-normalized kernels, radius ``int(4 sigma + 0.5)``).
+position, vectorized over all points (no loop over pixels or points). With
+``moment_corrected=False`` it equals ``scipy.ndimage.gaussian_filter(image, sigma,
+order=(b, a), mode="mirror")`` at integer points (same sampled, sum-normalized kernels,
+radius ``int(4 sigma + 0.5)``); the default corrects the kernels' discrete moments so that
+derivatives ignore a constant intensity offset exactly (about 1e-3 relative from scipy).
 
 Jet layout, shape (n, 10), column index -> derivative (x = column, y = row)::
 
@@ -18,9 +20,15 @@ Invariants (Schmid & Mohr, PAMI 1997), shape (n, 9), formulas in
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from relaynav.errors import InputError
+
+#: Sub-pixel steps per pixel of the kernel tables (kernels in between are interpolated
+#: linearly; integer points use exact table entries).
+KERNEL_TABLE_STEPS = 64
 
 #: (order in x, order in y) of each jet column.
 JET_ORDERS: tuple[tuple[int, int], ...] = (
@@ -35,7 +43,8 @@ def kernel_radius(sigma: float) -> int:
     return int(4.0 * sigma + 0.5)
 
 
-def gaussian_derivative_kernels(offsets: np.ndarray, sigma: float, radius: int) -> np.ndarray:
+def gaussian_derivative_kernels(offsets: np.ndarray, sigma: float, radius: int,
+                                moment_corrected: bool = True) -> np.ndarray:
     """Sampled 1-D Gaussian derivatives of orders 0..3 centred at sub-pixel offsets.
 
     Parameters
@@ -46,13 +55,20 @@ def gaussian_derivative_kernels(offsets: np.ndarray, sigma: float, radius: int) 
         Gaussian scale in pixels.
     radius : int
         Taps span ``t = -radius..radius`` pixels around the centre pixel.
+    moment_corrected : bool
+        If True (default), each kernel of order k is minimally corrected (in the
+        Gaussian-weighted norm) so that its discrete moments are exact:
+        ``sum_t w_t u_t^m = k! [m == k]`` for ``m = 0..k+1``, ``u_t = t - offset``. Then a
+        derivative of order >= 1 ignores any constant intensity offset exactly (truncated,
+        sampled Gaussians do not: their second derivative sums to about -1e-4/sigma^2),
+        and the smoothing kernel is centred exactly on the sub-pixel point. If False, the
+        kernels are scipy's (sum-normalized sampled Gaussian times the Hermite polynomial).
 
     Returns
     -------
     kernels : ndarray, shape (n, 4, 2 radius + 1)
-        ``kernels[i, k, t] = G^(k)(offsets[i] - t)``: the k-th derivative of the Gaussian,
-        with the order-0 samples normalized to sum 1, so that ``sum_t I[c + t] k[t]`` is the
-        k-th derivative of the smoothed signal at ``c + offset``.
+        ``kernels[i, k, t] ~ G^(k)(offsets[i] - t)``: ``sum_t I[c + t] kernels[i, k, t]`` is
+        the k-th derivative of the smoothed signal at ``c + offsets[i]``.
     """
     t = np.arange(-radius, radius + 1, dtype=np.float64)
     v = np.asarray(offsets, dtype=np.float64)[:, None] - t[None, :]  # (n, T): x0 - p
@@ -63,10 +79,46 @@ def gaussian_derivative_kernels(offsets: np.ndarray, sigma: float, radius: int) 
     k1 = -v / s2 * g
     k2 = (v * v - s2) / (s2 * s2) * g
     k3 = -(v ** 3 - 3.0 * s2 * v) / (s2 ** 3) * g
-    return np.stack([g, k1, k2, k3], axis=1)
+    kernels = np.stack([g, k1, k2, k3], axis=1)
+    if moment_corrected:
+        u = -v  # p - x0
+        for k in range(4):
+            m = np.arange(k + 2)
+            V = u[:, None, :] ** m[None, :, None]  # (n, k+2, T)
+            target = np.zeros(k + 2)
+            target[k] = float(np.prod(np.arange(1, k + 1)))
+            resid = target[None, :] - np.einsum("nmt,nt->nm", V, kernels[:, k])
+            A = np.einsum("nmt,nt,nlt->nml", V, g, V)
+            lam = np.linalg.solve(A, resid[:, :, None])[:, :, 0]
+            kernels[:, k] += g * np.einsum("nm,nmt->nt", lam, V)
+    return kernels
 
 
-def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float) -> np.ndarray:
+@lru_cache(maxsize=64)
+def _kernel_table(sigma: float, radius: int, moment_corrected: bool) -> np.ndarray:
+    """Kernels at offsets ``-0.5 .. 0.5`` in ``1 / KERNEL_TABLE_STEPS`` steps: (S + 1, 4, T)."""
+    offsets = np.linspace(-0.5, 0.5, KERNEL_TABLE_STEPS + 1)
+    table = gaussian_derivative_kernels(offsets, sigma, radius, moment_corrected)
+    table.setflags(write=False)
+    return table
+
+
+def interpolated_kernels(offsets: np.ndarray, sigma: float, radius: int,
+                         moment_corrected: bool = True) -> np.ndarray:
+    """:func:`gaussian_derivative_kernels` for offsets in [-0.5, 0.5], from a cached table.
+
+    Linear interpolation between table entries keeps the order-0 sums and the moment
+    conditions of orders 0 and 1 exact; the error elsewhere is ~1e-5 relative.
+    """
+    table = _kernel_table(float(sigma), int(radius), bool(moment_corrected))
+    f = (np.clip(offsets, -0.5, 0.5) + 0.5) * KERNEL_TABLE_STEPS
+    i0 = np.minimum(np.floor(f).astype(np.intp), KERNEL_TABLE_STEPS - 1)
+    w = (f - i0)[:, None, None]
+    return table[i0] * (1.0 - w) + table[i0 + 1] * w
+
+
+def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float,
+              moment_corrected: bool = True) -> np.ndarray:
     """Gaussian derivatives up to third order at sub-pixel points.
 
     Parameters
@@ -78,6 +130,9 @@ def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float) -> np.ndar
         is extended by reflection, OpenCV's ``BORDER_REFLECT_101``).
     sigma : float
         Scale in pixels (> 0).
+    moment_corrected : bool
+        See :func:`gaussian_derivative_kernels`; False reproduces
+        ``scipy.ndimage.gaussian_filter`` exactly at integer points.
 
     Returns
     -------
@@ -97,15 +152,17 @@ def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float) -> np.ndar
     h, w = img.shape
     cx = np.rint(pts[:, 0]).astype(np.intp)
     cy = np.rint(pts[:, 1]).astype(np.intp)
-    kx = gaussian_derivative_kernels(pts[:, 0] - cx, sigma, radius)
-    ky = gaussian_derivative_kernels(pts[:, 1] - cy, sigma, radius)
+    kx = interpolated_kernels(pts[:, 0] - cx, sigma, radius, moment_corrected)
+    ky = interpolated_kernels(pts[:, 1] - cy, sigma, radius, moment_corrected)
     t = np.arange(-radius, radius + 1)
     cols = _reflect101(cx[:, None] + t[None, :], w)
     rows = _reflect101(cy[:, None] + t[None, :], h)
-    patches = img[rows[:, :, None], cols[:, None, :]].astype(np.float64)  # (n, T, T)
+    # float32 images are contracted in float32 (relative error ~1e-7, twice as fast)
+    dtype = np.float32 if img.dtype == np.float32 else np.float64
+    patches = img[rows[:, :, None], cols[:, None, :]].astype(dtype, copy=False)  # (n, T, T)
     # tmp[n, b, s] = sum_t ky[n, b, t] patch[n, t, s]  (y-derivative of order b)
-    tmp = np.einsum("nbt,nts->nbs", ky, patches)
-    full = np.einsum("nbs,nas->nab", tmp, kx)  # full[n, a, b]: order a in x, b in y
+    tmp = np.matmul(ky.astype(dtype), patches)
+    full = np.matmul(kx.astype(dtype), tmp.transpose(0, 2, 1)).astype(np.float64)  # [n, a, b]: x order a, y order b
     a = np.array([o[0] for o in JET_ORDERS])
     b = np.array([o[1] for o in JET_ORDERS])
     return full[:, a, b]

@@ -85,7 +85,7 @@ class MatchConfig:
     guided_scale_ratio: float = 1.32
     inlier_threshold_px: float = 1.5
     refine_iterations: int = 3
-    min_inliers: int = 8
+    min_inliers: int = 20
     seed: int = 0
 
     def __post_init__(self) -> None:
