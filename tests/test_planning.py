@@ -37,8 +37,10 @@ def draw_scene(seed, rotation_deg, translation_m, **kw):
        translation_m=st.floats(0.02, 1.0), criterion=st.sampled_from(["energy", "acceleration"]))
 def test_plan_equals_projection_of_optimal_path(seed, rotation_deg, translation_m, criterion):
     scene = draw_scene(seed, rotation_deg, translation_m)
+    # the prior only acts when the off-plane parallax does not decide (tiny motions)
     plan = plan_two_view(scene.x_start_px, scene.x_goal_px, scene.K, d_goal=scene.d_goal_m,
-                         criterion=criterion, motion="general", plane_mask=scene.on_plane)
+                         criterion=criterion, motion="general", plane_mask=scene.on_plane,
+                         normal_prior=scene.n_goal)
     T, x_true, z_true = ideal_projection(scene, criterion)
     assert np.abs(plan.points(T_GRID) - x_true).max() < 1e-6
     assert np.abs(plan.camera_pose(T_GRID) - T).max() < 1e-8

@@ -35,6 +35,10 @@ from relaynav.geometry.rotations import nearest_rotation, rotvec_from_matrix, sk
 
 MOTIONS = ("auto", "general", "rotation", "translation")
 
+#: the rejected decomposition's median parallax residual must exceed the kept one's by
+#: this factor for the parallax rule to decide.
+PARALLAX_MARGIN = 5.0
+
 #: relative tolerance of the K-free motion tests on ``Ĝ0 - I`` (singular value ratios).
 MOTION_RANK_TOL = 2e-3
 
@@ -176,8 +180,9 @@ def _choose_solution(sols, K, x_start, x_goal, inliers, normal_prior):
         order = np.argsort(med)
         best, second = med[order[0]], med[order[1]]
         margin = second / max(best, 1e-12)
-        # The wrong solution is off by pixels, the right one by noise (spec §2).
-        if second > 0.5 and margin > 3.0:
+        # The wrong solution is off by pixels, the right one by noise (spec §2): decide on
+        # the ratio (noise puts a floor under the right one), above a numerical floor.
+        if second > 1e-6 and margin > PARALLAX_MARGIN:
             return sols[order[0]], DecompositionChoice(
                 "parallax", float(margin), len(sols),
                 f"off-plane parallax of {int(off.sum())} points: residual {best:.3g} px "
