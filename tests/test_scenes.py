@@ -85,7 +85,7 @@ def test_a_copy_of_a_scene_loads_from_a_path(tmp_path):
     ("u_axis_world = [0.0, -1.0, 0.0]", "u_axis_world = [0.0, 0.0, 1.0]", "must lie in the plane"),
     ("position_world_m = [0.36, 0.0, 0.451]", "position_world_m = [0.36, 0.0, -0.4]",
      "home camera must be on the normal's side"),
-    ("distance_m = [0.35, 0.55]", "distance_m = [0.55, 0.35]", r"must be \[min, max\]"),
+    ("distance_m = [0.3, 0.5]", "distance_m = [0.5, 0.3]", r"must be \[min, max\]"),
     ("size_m = [0.8, 0.7]", "size_m = [0.8]", "'size_m' must be a list of 2 numbers"),
 ])
 def test_bad_scene_files_raise_clear_errors(tmp_path, old, new, message):

@@ -39,7 +39,7 @@ class TrackerConfig:
     klt_levels: int = 3
     fb_max_px: float = 1.0
     snap_radius_px: float = 1.5
-    outlier_px: float = 6.0
+    outlier_px: float = 2.0
     min_matches: int = 8
 
 
