@@ -122,6 +122,26 @@ def match_start_goal(img_start, img_goal, cfg: TrackerConfig = TrackerConfig()) 
     return StartGoalMatch(x_start_px=xs, x_goal_px=xg, G_start_goal=G / G[2, 2], n_sift_inliers=n_sift)
 
 
+def transfer_points(img_src, img_dst, x_src_px: np.ndarray, cfg: TrackerConfig = TrackerConfig()):
+    """Find points of one image in another: SIFT homography of the dominant plane, then each
+    transferred point snapped to a Harris corner of ``img_dst`` within ``match_radius_px``.
+
+    Returns ``(x_dst_px (n, 2), found (n,) bool)``; used at a relay hand-over to find the
+    next segment's points (given in the relay image) in the current frame.
+    """
+    m = match_start_goal(img_dst, img_src, cfg)  # G maps src pixels to dst pixels
+    y = np.column_stack([x_src_px, np.ones(len(x_src_px))]) @ m.G_start_goal.T
+    pred = y[:, :2] / y[:, 2:3]
+    corners = detect_corners(to_gray(img_dst), cfg, max_corners=4 * cfg.max_corners)
+    if len(corners) == 0:
+        return pred, np.zeros(len(pred), dtype=bool)
+    dist, j = cKDTree(corners).query(pred, distance_upper_bound=cfg.match_radius_px)
+    found = np.isfinite(dist)
+    out = pred.copy()
+    out[found] = corners[j[found]]
+    return out, found
+
+
 class ImageFeatureTracker:
     """Tracks the matched start corners through the rendered frames (module doc).
 
@@ -132,16 +152,17 @@ class ImageFeatureTracker:
     name = "image"
 
     def __init__(self, img_start, x_start_px: np.ndarray, x_goal_px: np.ndarray,
-                 cfg: TrackerConfig = TrackerConfig()):
+                 cfg: TrackerConfig = TrackerConfig(), valid=None):
         self.cfg = cfg
         self.prev = to_gray(img_start)
         self.x_goal_px = np.asarray(x_goal_px, dtype=float)
         self.pts = np.asarray(x_start_px, dtype=float).copy()
-        self.valid = np.ones(len(self.pts), dtype=bool)
+        self.valid = np.ones(len(self.pts), dtype=bool) if valid is None else np.asarray(valid, bool).copy()
+        self.pts[~self.valid] = 0.0
         self.first = True
         self.n_snapped = 0
 
-    def measure(self, T_world_cam=None, frame=None):
+    def measure(self, T_world_cam=None, frame=None, t_s=None):
         if self.first:
             # The start image is the first frame: the matched corners are the measurement.
             self.first = False

@@ -62,7 +62,7 @@ class IdealFeatures:
         self.rng = np.random.default_rng(seed)
         self.name = "ideal"
 
-    def measure(self, T_world_cam: np.ndarray, frame=None):
+    def measure(self, T_world_cam: np.ndarray, frame=None, t_s=None):
         x, z = project_points(self.K, T_world_cam, self.p_world)
         if self.noise_px > 0:
             x = x + self.rng.normal(scale=self.noise_px, size=x.shape)

@@ -86,7 +86,7 @@ def run_servo(robot, features, controller, config: ServoConfig = ServoConfig(), 
         c0 = time.perf_counter()
         frame = render() if render is not None else None
         c1 = time.perf_counter()
-        s, valid = features.measure(T, frame)
+        s, valid = features.measure(T, frame, t_s=t)
         c2 = time.perf_counter()
         n_valid = int(valid.sum())
         if n_valid < config.min_features:

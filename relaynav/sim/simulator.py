@@ -112,25 +112,32 @@ def _quiet_stdout():
     except (OSError, ValueError):
         yield
         return
+    devnull = os.open(os.devnull, os.O_WRONLY)  # os.open: also works at interpreter exit
     try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 1)
-            try:
-                yield
-            finally:
-                _flush_c_stdio()  # C's stdout buffer would otherwise land after the restore
+        os.dup2(devnull, 1)
+        try:
+            yield
+        finally:
+            _flush_c_stdio()  # C's stdout buffer would otherwise land after the restore
     finally:
         os.dup2(saved, 1)
         os.close(saved)
+        os.close(devnull)
 
 
 def _flush_c_stdio() -> None:
     try:
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):
+        _LIBC.fflush(None)
+    except (OSError, AttributeError, TypeError):
         pass
+
+
+try:  # resolved once at import: at interpreter exit imports are no longer possible
+    import ctypes as _ctypes
+
+    _LIBC = _ctypes.CDLL(None)
+except OSError:  # pragma: no cover
+    _LIBC = None
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
