@@ -162,7 +162,10 @@ def test_relay_poses_normal_and_dets_exact(seed):
     assert np.allclose(D.det_H, ratio, atol=1e-8)          # det Ĥ_i = 1 - n^T c̄_i
     assert np.allclose(D.plane_distance_ratio, ratio, atol=1e-8)
     assert max(D.link_transfer_max_px) < 1e-6
-    assert D.n_links == 4 and D.n_relays == 3 and sum(D.link_n_plane_depth) == 0
+    assert D.n_links == 4 and D.n_relays == 3 and sum(D.link_n_plane_depth) == sum(D.link_n_plane_inliers)
+    # the spec's least-squares depths need no plane fallback on noiseless data
+    D_ls = plan_relay(ch.data(), ch.K, d_goal=ch.d, depth_source="least_squares").diagnostics
+    assert sum(D_ls.link_n_plane_depth) == 0
     print(f"seed {seed}: d_i/d^f = {np.round(ratio, 3)}, normal rule {D.normal_rule}")
 
 

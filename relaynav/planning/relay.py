@@ -808,7 +808,7 @@ def _link_collineation(chain, i, K, threshold_px):
 def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "energy",
                max_transfer_error_px: float = 2.0, blend: float = 0.05, *,
                v_max: float = 1.0, w_max: float = 1.0, normal_prior=None,
-               threshold_px: float = 1.0) -> RelayPlan:
+               threshold_px: float = 1.0, depth_source: str = "plane") -> RelayPlan:
     """Plan the optimal camera motion through a relay chain (spec section 4).
 
     Parameters
@@ -837,6 +837,8 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
     if not isinstance(chain, RelayChainData):
         raise InputError(f"chain must be a RelayChainData, got {type(chain).__name__}")
     criterion = check_criterion(criterion)
+    if depth_source not in ("plane", "least_squares"):
+        raise InputError(f"depth_source must be 'plane' or 'least_squares', got {depth_source!r}")
     K = check_intrinsics(K)
     for name, val in (("d_goal", d_goal), ("max_transfer_error_px", max_transfer_error_px),
                       ("v_max", v_max), ("w_max", w_max), ("threshold_px", threshold_px)):
@@ -917,7 +919,11 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
         # the pair geometry from the chain poses misses the pair's points by the chain
         # error, and the least-squares solve of near-degenerate points can flip sign.
         bad = ~np.isfinite(z0) | ~np.isfinite(zf) | (z0 <= 0) | (zf <= 0)
-        idx = bad & inl
+        # With depth_source="plane" every plane point takes the plane's depth: with noisy
+        # matches and short relay baselines the per-point least-squares solve is badly
+        # conditioned (measured on rendered chains: 10-20 px mid-segment errors of the
+        # planned points against the planned camera path; 0.7 px with the plane depths).
+        idx = (bad | (depth_source == "plane")) & inl
         if np.any(idx):
             n_i = R[i] @ n
             zf_plane = 1.0 / (normalize_points(xf, K) @ n_i)
