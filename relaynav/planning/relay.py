@@ -618,6 +618,7 @@ class RelayDiagnostics:
     link_transfer_max_px: tuple
     link_max_depth_residual_px: tuple
     link_n_plane_depth: tuple
+    link_n_dropped: tuple  # off-plane points dropped per link (no valid depth: wrong matches)
     det_H: tuple
     plane_distance_ratio: tuple
     segment_translation: tuple
@@ -908,6 +909,7 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
 
     # 5. per-segment pair geometry from the chain poses, depths, pieces.
     geo = []
+    n_dropped = [0] * N
     for i, lk in enumerate(links, start=1):
         A, gamma, Rp, dr = _pair_geometry(R, b, n, K, i)
         L = K @ skew(rotvec_from_matrix(Rp)) @ Kinv
@@ -934,10 +936,21 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
             resid = np.where(idx, np.linalg.norm(y[:, :2] / y[:, 2:3] - x0, axis=1), resid)
         n_plane_depth = int(idx.sum())
         bad = ~np.isfinite(z0) | ~np.isfinite(zf)
+        behind = bad | (z0 <= 0) | (zf <= 0)
+        # Off-plane points (not inliers of the link's collineation) with no valid depth are
+        # wrong matches that passed matching: drop them. Plane points cannot be: their
+        # depth comes from the plane.
+        drop = behind & ~inl
+        if np.any(drop) and (~drop).sum() >= 4:
+            keep = ~drop
+            lk["x_prev"], lk["x_next"], lk["inl"] = x0[keep], xf[keep], inl[keep]
+            x0, xf, inl = lk["x_prev"], lk["x_next"], lk["inl"]
+            z0, zf, resid, bad = z0[keep], zf[keep], resid[keep], bad[keep]
+            behind = behind[keep]
+            n_dropped[i - 1] = int(drop.sum())
         if np.any(bad):
             raise PlanningError(f"link {i} (I_{i - 1} -> I_{i}): the depth of points "
                                 f"{np.flatnonzero(bad)[:10].tolist()} is undetermined (no parallax)")
-        behind = (z0 <= 0) | (zf <= 0)
         if np.any(behind):
             rows = np.flatnonzero(behind)
             raise PointsBehindCameraError(
@@ -994,6 +1007,7 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
         link_transfer_rms_px=tuple(float(v) for v in tr_rms), link_transfer_max_px=tuple(float(v) for v in tr_max),
         link_max_depth_residual_px=tuple(float(np.max(g["resid"])) for g in geo),
         link_n_plane_depth=tuple(g["n_plane_depth"] for g in geo),
+        link_n_dropped=tuple(n_dropped),
         det_H=tuple(float(v) for v in det), plane_distance_ratio=tuple(float(v) for v in d_ratio),
         segment_translation=tuple(float(v) for v in trans), segment_rotation_deg=tuple(float(v) for v in np.degrees(rot)),
         segment_lengths_s=tuple(float(v) for v in lengths), v_max=float(v_max), w_max=float(w_max),

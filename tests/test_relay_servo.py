@@ -1,0 +1,78 @@
+"""Servo through a chain of rendered relay images (image mode), against simulator ground truth.
+
+The relay images are rendered at known poses between a start and a goal view whose
+footprints on the poster do not overlap; their pairwise matches come from the images
+(Harris + SIFT homography), the plan from relaynav.planning.relay, the control from
+relaynav.servo.relay. Independent of the image database (which has its own tests).
+"""
+
+import numpy as np
+import pytest
+
+from relaynav.errors import DegenerateGeometryError
+from relaynav.features.tracking import match_start_goal
+from relaynav.geometry.camera import invert_pose
+from relaynav.planning.relay import RelayChainData, plan_relay
+from relaynav.servo import ServoConfig, ServoGains, run_servo
+from relaynav.servo.relay import RelayController, RelayImageFeatures
+from relaynav.servo.task import _FreeCam
+from relaynav.servo.metrics import compute_run_metrics
+from relaynav.sim.footprint import view_overlap
+from relaynav.sim.scene import load_scene, sweep_pose
+from relaynav.sim.simulator import Simulator
+
+RELAYS = [(0.2, 0.0), (0.1, 30.0), (0.0, 30.0), (-0.1, 10.0), (-0.2, 0.0)]  # (offset v m, roll deg)
+
+
+@pytest.fixture(scope="module")
+def chain_run():
+    scene = load_scene("poster-wall")
+    poses = [sweep_pose(scene, 0.0, v, 0.3, 0.0, 0.0, r) for v, r in RELAYS]
+    with Simulator(scene, robot="free") as sim:
+        K = np.array(sim.K)
+        imgs = []
+        for T in poses:
+            sim.set_camera_pose(T)
+            imgs.append(sim.render().rgb)
+        overlap = view_overlap(scene, poses[0], poses[-1], K, sim.width, sim.height)
+        try:
+            direct = len(match_start_goal(imgs[0], imgs[-1]).x_start_px)
+        except DegenerateGeometryError:
+            direct = 0
+        links = [match_start_goal(a, b) for a, b in zip(imgs[:-1], imgs[1:])]
+        d_goal = float(scene.plane_normal_world @ (poses[-1][:3, 3] - scene.plane_point_world))
+        plan = plan_relay(RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links)),
+                          K, d_goal=d_goal, v_max=0.06, w_max=0.36)
+        dur = plan.duration(0.06, 0.36)
+        ctrl = RelayController(plan, K, ServoGains(gain=5.0, v_max=0.1, w_max=0.6), dur, period_s=0.04)
+        sim.set_camera_pose(poses[0])
+        feats = RelayImageFeatures(plan, dur, imgs, imgs[0])
+        res = run_servo(_FreeCam(sim), feats, ctrl, ServoConfig(dt_s=0.04, max_time_s=dur + 15), render=sim.render,
+                        T_world_goal=poses[-1], plan_end_s=dur)
+    return dict(scene=scene, poses=poses, K=K, plan=plan, res=res, ctrl=ctrl, feats=feats, overlap=overlap,
+                direct=direct, d_goal=d_goal)
+
+
+def test_start_and_goal_share_nothing(chain_run):
+    assert chain_run["overlap"] == 0.0
+    assert chain_run["direct"] < 8  # the direct match fails (or finds a handful of chance corners)
+
+
+def test_relay_poses_are_recovered(chain_run):
+    plan, poses, d = chain_run["plan"], chain_run["poses"], chain_run["d_goal"]
+    T_gw = invert_pose(poses[-1])
+    for i, T in enumerate(poses):
+        c_true = (T_gw @ T)[:3, 3]
+        assert np.linalg.norm(plan.c_scaled[i] * d - c_true) < 2e-3
+
+
+def test_servo_through_three_relays_converges_with_small_tracking_error(chain_run):
+    res, ctrl, feats = chain_run["res"], chain_run["ctrl"], chain_run["feats"]
+    assert res.status == "converged", res.message
+    assert chain_run["plan"].diagnostics.n_relays >= 3
+    assert ctrl.handovers == 3
+    assert np.nanmax(res.tracking_error_px) < 5.0
+    assert res.goal_error_px[-1] < 0.5
+    assert all(found >= 20 for _, found, _ in feats.handover_found)
+    T = res.T_world_cam
+    assert np.linalg.norm(T[-1, :3, 3] - chain_run["poses"][-1][:3, 3]) < 2e-3
