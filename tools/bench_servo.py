@@ -1,0 +1,175 @@
+"""Servo benchmark: seeded random large displacements, every controller, two calibrations.
+
+For each of ``--count`` random starts (rotation 90-160 deg, mostly about the optical axis,
+plus a translation of 0.15-0.2 m at 0.45 m from the poster; starts the xArm6 cannot reach
+are redrawn) every controller runs in ``ideal`` mode, and the first ``--image-count`` also
+in ``image`` mode, with correct calibration and with K off by 50 % and the plane distance
+off by 2. Prints success rate, median final error, median tracking error and median
+straight-line deviation per controller, the servo loop's cost per iteration split into
+render / feature tracking / control (planning included) / robot, and the cost of logging
+(wall time with ``--log`` over without, same runs).
+
+    python tools/bench_servo.py                       # the full suite (~30 min on 2 cores)
+    python tools/bench_servo.py --count 6 --image-count 2 --workers 2   # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def random_displacements(count: int, seed: int):
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < count * 3:  # extra: unreachable ones are skipped
+        ang = rng.uniform(90, 160) * rng.choice([-1, 1])
+        axis = np.array([rng.normal(0, 0.15), rng.normal(0, 0.15), 1.0])
+        axis /= np.linalg.norm(axis)
+        rv = ang * axis
+        d = rng.normal(size=3)
+        d[2] *= 0.5
+        t = rng.uniform(0.15, 0.2) * d / np.linalg.norm(d)
+        out.append(tuple(np.round(np.concatenate([t, rv]), 4)))
+    return out
+
+
+def run_one(job):
+    from relaynav.errors import RelaynavError
+    from relaynav.servo.task import TaskConfig, run_task
+
+    kw, log_dir = job
+    t0 = time.perf_counter()
+    try:
+        log = None
+        if log_dir:
+            log = Path(log_dir) / f"bench-{abs(hash(json.dumps(kw, sort_keys=True)))}.mcap"
+        r = run_task(TaskConfig(**kw), log_path=log)
+        out = dict(kw=kw, ok=True, metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0)
+        if log:
+            log.unlink(missing_ok=True)
+        return out
+    except RelaynavError as exc:
+        return dict(kw=kw, ok=False, error=str(exc), wall_s=time.perf_counter() - t0)
+
+
+def med(vals):
+    vals = [v for v in vals if v is not None and np.isfinite(v)]
+    return float(np.median(vals)) if vals else float("nan")
+
+
+def table(rows, title):
+    print(f"\n{title}")
+    print(f"{'controller':13s} {'calib':>6s} {'runs':>5s} {'success':>8s} {'final px':>9s} {'track px':>9s} "
+          f"{'line dev':>9s} {'statuses'}")
+    keys = sorted({(r["kw"]["controller"], r["kw"]["k_error"]) for r in rows}, key=lambda k: (k[1], k[0]))
+    summary = []
+    for ctrl, ke in keys:
+        rs = [r for r in rows if r["kw"]["controller"] == ctrl and r["kw"]["k_error"] == ke]
+        ms = [r["metrics"] for r in rs]
+        ok = [m for m in ms if m["status"] == "converged"]
+        statuses = {}
+        for m in ms:
+            statuses[m["status"]] = statuses.get(m["status"], 0) + 1
+        s = dict(controller=ctrl, k_error=ke, runs=len(ms), success=len(ok) / max(len(ms), 1),
+                 final_px=med([m["final_error_px"] for m in ok]),
+                 tracking_px=med([m["max_tracking_error_px"] for m in ok]),
+                 line_dev=med([m["straight_line_deviation"] for m in ok]), statuses=statuses)
+        summary.append(s)
+        calib = "true" if ke == 0 else f"{int(ke * 100)}%"
+        print(f"{ctrl:13s} {calib:>6s} {len(ms):5d} {100 * s['success']:7.0f}% {s['final_px']:9.3f} "
+              f"{s['tracking_px']:9.2f} {s['line_dev']:9.3f} {statuses}")
+    return summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--count", type=int, default=50)
+    ap.add_argument("--image-count", type=int, default=10)
+    ap.add_argument("--controllers", default="planned,ibvs,ibvs-current,pbvs")
+    ap.add_argument("--k-errors", default="0,0.5")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log-runs", type=int, default=3, help="image-mode runs timed with and without --log")
+    ap.add_argument("--out", help="write all results as JSON")
+    args = ap.parse_args()
+    from relaynav.errors import SimulationError
+    from relaynav.servo.task import run_task, TaskConfig
+
+    # reachable starts only (the arm's workspace): probe with a zero-length run
+    starts = []
+    for d in random_displacements(args.count, args.seed):
+        if len(starts) == args.count:
+            break
+        try:
+            run_task(TaskConfig(displacement=d, features="ideal", renderer="tiny", max_time_s=0.04))
+            starts.append(d)
+        except SimulationError:
+            continue
+        except Exception:
+            continue
+    print(f"{len(starts)} reachable random starts (seed {args.seed})")
+    ctrls = args.controllers.split(",")
+    kes = [float(k) for k in args.k_errors.split(",")]
+    jobs = []
+    for i, d in enumerate(starts):
+        for ke in kes:
+            for c in ctrls:
+                base = dict(displacement=d, controller=c, k_error=ke, depth_error=2.0 if ke else 1.0, seed=i,
+                            max_time_s=60.0, gain=10.0 if ke else 5.0)
+                jobs.append((dict(base, features="ideal", renderer="tiny"), None))
+                if i < args.image_count:
+                    jobs.append((dict(base, features="image"), None))
+    t0 = time.time()
+    with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+        results = []
+        for k, r in enumerate(pool.imap_unordered(run_one, jobs)):
+            results.append(r)
+            if (k + 1) % 20 == 0:
+                print(f"  {k + 1}/{len(jobs)} runs, {time.time() - t0:.0f} s", flush=True)
+    failed = [r for r in results if not r["ok"]]
+    rows = [r for r in results if r["ok"]]
+    out = {"starts": starts, "errors": failed}
+    out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"], "ideal features (xArm6, TinyRenderer only for start/goal)")
+    out["image"] = table([r for r in rows if r["kw"]["features"] == "image"], "image features (xArm6, rendered, Harris + KLT)")
+    img = [r for r in rows if r["kw"]["features"] == "image"]
+    if img:
+        cost = {k: float(np.mean([r["cost_ms"][k] for r in img])) for k in img[0]["cost_ms"]}
+        print("\nservo loop cost per iteration, image mode (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in cost.items()))
+        out["cost_ms"] = cost
+    if failed:
+        print(f"\n{len(failed)} runs raised: " + "; ".join(sorted({f['error'][:80] for f in failed})))
+    if args.log_runs:
+        # Same runs with and without --log, interleaved (a b a b) so that load from other
+        # processes hits both alike; the ratio of the best wall time per iteration.
+        with tempfile.TemporaryDirectory() as tmp:
+            ratios = []
+            for d in starts[: args.log_runs]:
+                kw = dict(displacement=d, controller="planned", k_error=0.0, features="image", max_time_s=20.0)
+                per_it = {None: [], tmp: []}
+                for _ in range(2):
+                    for where in (None, tmp):
+                        r = run_one((kw, where))
+                        if r["ok"]:
+                            per_it[where].append(r["wall_s"] / max(r["metrics"]["iterations"], 1))
+                if per_it[None] and per_it[tmp]:
+                    ratios.append(min(per_it[tmp]) / min(per_it[None]))
+                    print(f"  per iteration: without log {1e3 * min(per_it[None]):.1f} ms, "
+                          f"with log {1e3 * min(per_it[tmp]):.1f} ms", flush=True)
+            if ratios:
+                print(f"logging overhead at 640x480 (image mode, {len(ratios)} starts): wall time per iteration "
+                      f"with/without --log = {np.mean(ratios):.3f} (mean), {np.max(ratios):.3f} (max)")
+            out["log_ratio"] = ratios
+    print(f"\ntotal {time.time() - t0:.0f} s")
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
