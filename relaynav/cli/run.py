@@ -29,7 +29,19 @@ def register(sub) -> None:
     p.add_argument("--goal-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
                    help="goal camera pose in the world (m, rotation vector deg); default: the scene's home view")
     p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6")
-    p.add_argument("--controller", choices=["planned", "ibvs", "ibvs-current", "pbvs"], default="planned")
+    p.add_argument("--controller", choices=["planned", "potential", "ibvs", "ibvs-current", "pbvs"],
+                   default="planned",
+                   help="planned: optimal path (spec section 3); potential: potential-field plan keeping "
+                        "features in view and joints in their limits (spec section 6); classical baselines")
+    p.add_argument("--visibility-weight", type=float, default=1.0,
+                   help="potential controller: weight of the image-border repulsion (0 turns it off)")
+    p.add_argument("--joint-weight", type=float, default=1.0,
+                   help="potential controller: weight of the joint-limit repulsion (0 turns it off)")
+    p.add_argument("--db", metavar="DB_DIR", help="servo through relay images of this image database "
+                   "(start and goal may share nothing); without it: the two-image task")
+    p.add_argument("--k-source", choices=["user", "db"], default="user",
+                   help="with --db: intrinsics from the user (the simulator's, spoiled by --k-error) or "
+                        "self-calibrated from the database (relaynav db calibrate)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
     p.add_argument("--features", choices=["image", "ideal"], default="image")
     p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
@@ -59,21 +71,35 @@ def run(args) -> int:
                      controller=args.controller, criterion=args.criterion, features=args.features,
                      k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,
                      gain=args.gain, v_max=args.v_max, w_max=args.w_max, noise_px=args.noise_px,
-                     renderer=args.renderer)
+                     renderer=args.renderer, visibility_weight=args.visibility_weight,
+                     joint_weight=args.joint_weight)
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
         if log.suffix != ".mcap":
             raise InputError(f"--log must name a .mcap file, got {log}")
         log.parent.mkdir(parents=True, exist_ok=True)
-    result = run_task(cfg, log_path=log, progress=not args.json and sys.stderr.isatty())
+    show = not args.json and sys.stderr.isatty()
+    if args.db:
+        from relaynav.servo.relay_task import run_relay_task
+
+        result = run_relay_task(cfg, args.db, log_path=log, progress=show, k_source=args.k_source)
+    else:
+        if args.k_source == "db":
+            raise InputError("--k-source db needs --db DB_DIR")
+        result = run_task(cfg, log_path=log, progress=show)
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:
         m = result.metrics
         print(f"status: {m.status} ({result.message})")
         fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
-        print(f"iterations {m.iterations}, sim time {m.sim_time_s:.2f} s, {result.n_features} features ({m.features})")
+        if args.db:
+            print(f"relays {result.relays}, hand-overs {result.handovers}; iterations {m.iterations}, "
+                  f"sim time {m.sim_time_s:.2f} s ({m.features} features)")
+        else:
+            print(f"iterations {m.iterations}, sim time {m.sim_time_s:.2f} s, {result.n_features} features "
+                  f"({m.features})")
         print(f"final error {fmt(m.final_error_px, '.3f')} px, max tracking error {fmt(m.max_tracking_error_px, '.2f')} px")
         print(f"final pose error {fmt(m.final_position_error_m, '.4f')} m, {fmt(m.final_rotation_error_deg, '.3f')} deg; "
               f"path {m.path_length_m:.3f} m, straight-line deviation {fmt(m.straight_line_deviation, '.3f')}")

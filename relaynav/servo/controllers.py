@@ -17,7 +17,7 @@ from relaynav.errors import InputError, RelaynavError
 from relaynav.geometry.rotations import rotvec_from_matrix
 from relaynav.servo.interaction import interaction_matrix, limit_twist
 
-CONTROLLERS = ("planned", "ibvs", "ibvs-current", "pbvs")
+CONTROLLERS = ("planned", "potential", "ibvs", "ibvs-current", "pbvs")
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,8 @@ class TaskConfig:
     n_ideal_points: int = 60
     width_px: int | None = None
     height_px: int | None = None
+    visibility_weight: float = 1.0
+    joint_weight: float = 1.0
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
@@ -178,19 +180,33 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
 
         gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
         rows = np.arange(len(x_start))
+        stack_kin = contextlib.ExitStack()
         plan, diag, duration, message = None, None, None, ""
         try:
             from relaynav.geometry.two_view import estimate_two_view_geometry
             from relaynav.planning import plan_two_view
 
             plan = plan_two_view(x_start, x_goal, K_hat, d_goal=d_hat, criterion=cfg.criterion, on_behind="drop")
+            if cfg.controller == "potential":
+                from relaynav.planning.potential_field import plan_potential_field
+
+                kin = None
+                if cfg.robot == "xarm6" and cfg.joint_weight > 0:
+                    from relaynav.sim.kinematics import ArmKinematics
+
+                    kin = stack_kin.enter_context(contextlib.closing(ArmKinematics(joint_limits=sim.joint_limits)))
+                plan = plan_potential_field(x_start, x_goal, K_hat, d_hat, T_world_goal=T_world_goal, kinematics=kin,
+                                            q_start=sim.joint_positions() if cfg.robot == "xarm6" else None,
+                                            visibility_weight=cfg.visibility_weight, joint_weight=cfg.joint_weight,
+                                            image_size=(W, H), criterion=cfg.criterion, base_plan=plan)
             rows = plan.kept_rows
             diag = plan.diagnostics.to_dict()
             # plan at 60 % of the limits: room for the feedback term
             duration = plan.duration(0.6 * cfg.v_max, 0.6 * cfg.w_max)
         except PlanningError as exc:
             message = f"no plan: {exc}"
-        if plan is None and cfg.controller in ("planned", "pbvs", "ibvs", "ibvs-current"):
+        stack_kin.close()
+        if plan is None:
             metrics = RunMetrics(status="no_plan", iterations=0, sim_time_s=0.0, final_error_px=None,
                                  max_tracking_error_px=None, final_position_error_m=None,
                                  final_rotation_error_deg=None, path_length_m=0.0, straight_line_deviation=None,
@@ -199,14 +215,15 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
             return TaskResult(metrics, None, message, K, K_hat, d_true, d_hat, T_world_goal, T_world_start,
                               len(x_start), None, None)
         xs, xg = x_start[rows], x_goal[rows]
-        if cfg.controller == "planned":
+        if cfg.controller in ("planned", "potential"):
             ctrl = PlannedController(plan, K_hat, gains, duration_s=duration, period_s=cfg.dt_s)
+            ctrl.name = cfg.controller
         elif cfg.controller in ("ibvs", "ibvs-current"):
             ctrl = IBVSController(xg, plan.depths(1.0), K_hat, gains, at="goal" if cfg.controller == "ibvs" else "current")
         else:
             ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         features = make_features(rows)
-        plan_end = duration if cfg.controller == "planned" else 0.0
+        plan_end = duration if cfg.controller in ("planned", "potential") else 0.0
 
         writer = None
         stack = contextlib.ExitStack()

@@ -1,0 +1,657 @@
+"""Potential-field planner with visibility and joint-limit constraints (spec §6, paper §8).
+
+State ``Υ = (c̄, θu)``: the camera pose in the goal frame, ``c̄ = c / d̂^f`` its scaled
+centre and ``θu`` the rotation vector of its orientation ``R_gc`` (``R_gc = R^T`` with
+``R`` the spec's goal frame seen from the camera); the goal is ``Υ* = 0``. Steps
+(paper eqs. 40-41)::
+
+    Υ_{k+1} = Υ_k + ε_k F(Υ_k) / |F(Υ_k)|,     F = -Υ + γ F_s + χ F_q
+
+- ``F_s = -∇V_s``: repulsion from the image border. Each point's position in the image
+  of a camera at ``Υ`` is PREDICTED from the goal image, the scaled depths and ``K̂``
+  (spec §1-2): ``h_i = K̂ R_gc^T (ζ_i^f K̂^-1 x_i^f - c̄)``, ``x_i = (h_1, h_2) / h_3``
+  (the goal frame point ``ζ^f K̂^-1 x^f`` seen from the camera; with ``R = R_gc^T``,
+  ``b̄ = -R c̄`` it is the brief's ``K̂ (R ζ^f K̂^-1 x^f + b̄)``). For each point and each
+  of the four borders at distance ``δ`` (px), with influence ``ρ``:
+  ``V = ½ (ρ/δ - 1)^2`` for ``δ < ρ``, 0 beyond, unbounded as ``δ -> 0`` (FIRAS).
+- ``F_q = -∇V_q``: repulsion from the joint limits on the configuration reaching the
+  camera pose (IK continuation from the previous step's joints), with the same barrier
+  on each joint's normalized margin ``1 - |q_norm|`` (influence ``ρ_q``), mapped to
+  ``Υ`` through the camera Jacobian: ``∇_Υ V_q = (J^-1 M)^T ∇_q V_q`` with ``M`` the
+  derivative of the world twist with respect to ``Υ``.
+- ``ε_k``: fixed step, halved (up to 12 times) while the tentative pose violates an
+  active constraint (a point out of the image or behind the camera, a joint past its
+  limit or the pose unreachable): the barrier is then never crossed between samples.
+
+The start is ``Υ_0`` of the decomposition (spec §2). The measured start points differ
+from the predicted ones by the depth solve's residual ``r_i`` (0 on exact data); it is
+carried along as in the optimal plan, weighted by ``w = |Υ|/|Υ_0|`` (1 at the start, 0 at
+the goal), so that with both constraints off the plan IS the optimal plan of spec §3 (the
+straight descent of ``V_Υ`` is the geodesic with ``q`` = normalized arc length).
+
+The discrete poses are projected into image points and depths, and interpolated with
+cubic B-splines in the normalized arc length ``σ`` of the path in ``Υ``; ``σ = q(t)``
+with the timing law of the plan (spec §3). The plan has the interface of
+:class:`relaynav.planning.two_view.TwoViewPlan`, so
+:class:`relaynav.servo.controllers.PlannedController` tracks it unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import make_interp_spline
+
+from relaynav.errors import InputError, PlanningError
+from relaynav.geometry.camera import check_intrinsics, make_pose, to_homogeneous
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix, skew
+from relaynav.planning.timing import check_criterion, timing_dq, timing_peak, timing_q
+from relaynav.planning.two_view import TwoViewPlan, plan_two_view
+
+#: Default influence distance of the border barrier [px] (clipped below the goal margin).
+DEFAULT_BORDER_INFLUENCE_PX = 50.0
+#: Default influence of the joint barrier, in normalized margin ``1 - |q_norm|``.
+DEFAULT_JOINT_INFLUENCE = 0.2
+
+
+class LocalMinimumError(PlanningError):
+    """The potential field stalled before the goal (paper §8.1: local minima exist).
+
+    ``constraint``: "visibility", "joint limits", "visibility and joint limits" or
+    "reachability" (the one whose repulsion was active when the planner stalled);
+    ``iteration``, ``distance`` (``|Υ - Υ*|``) and ``best_distance`` where it stalled;
+    ``upsilon`` (k, 6) the poses planned so far; ``diagnostics`` as for a plan.
+    """
+
+    def __init__(self, message: str, *, constraint: str, iteration: int, distance: float, best_distance: float,
+                 upsilon: np.ndarray, diagnostics):
+        super().__init__(message)
+        self.constraint = constraint
+        self.iteration = iteration
+        self.distance = distance
+        self.best_distance = best_distance
+        self.upsilon = upsilon
+        self.diagnostics = diagnostics
+
+
+@dataclass(frozen=True)
+class PotentialFieldDiagnostics:
+    """How the potential-field plan was built.
+
+    iterations : accepted steps; converged : reached ``|Υ| < tol``.
+    start_distance, final_distance : ``|Υ_0|`` and ``|Υ_end|``; path_length : in ``Υ``.
+    n_visibility_active / n_joint_active : steps where that repulsion was non-zero.
+    n_step_halvings : tentative steps rejected for violating a constraint.
+    min_border_margin_px : min over the planned poses and points of the predicted
+        distance to the image border (negative: a point leaves the image; -inf: behind).
+    min_joint_margin : min over the planned poses of ``1 - |q_norm|`` on the IK
+        continuation (negative: a joint past its limit); None without kinematics.
+    worst_joint : 1-based joint reaching ``min_joint_margin``; n_unreachable : poses
+        the IK continuation did not reach.
+    local_minimum : None for a plan; the failure's message otherwise.
+    """
+
+    iterations: int
+    converged: bool
+    start_distance: float
+    final_distance: float
+    path_length: float
+    visibility_weight: float
+    joint_weight: float
+    border_influence_px: float
+    joint_influence: float
+    step: float
+    n_visibility_active: int
+    n_joint_active: int
+    n_step_halvings: int
+    min_border_margin_px: float
+    min_joint_margin: float | None
+    worst_joint: int | None
+    n_unreachable: int
+    local_minimum: str | None
+    decomposition_rule: str
+    n_points: int
+    n_dropped_behind: int
+    theta0_deg: float
+    translation_scaled: float
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+# ---------------------------------------------------------------------- SO(3) helpers
+
+
+def _so3_jacobians(phi: np.ndarray):
+    """Right and left Jacobians of SO(3) at the rotation vector ``phi`` (3,).
+
+    ``exp(φ + δ) ≈ exp(φ) exp(J_r δ) ≈ exp(J_l δ) exp(φ)``.
+    """
+    th = float(np.linalg.norm(phi))
+    S = skew(phi)
+    if th < 1e-6:
+        a, b = 0.5, 1.0 / 6.0
+    else:
+        a = (1.0 - np.cos(th)) / th ** 2
+        b = (th - np.sin(th)) / th ** 3
+    S2 = S @ S
+    return np.eye(3) - a * S + b * S2, np.eye(3) + a * S + b * S2
+
+
+def _barrier(delta: np.ndarray, rho: float):
+    """``V = ½ (ρ/δ - 1)^2`` for ``0 < δ < ρ``, 0 for ``δ >= ρ``; and ``dV/dδ``.
+
+    Non-positive ``δ`` gives ``inf`` (the caller treats it as a violation).
+    """
+    delta = np.asarray(delta, dtype=float)
+    V = np.zeros_like(delta)
+    dV = np.zeros_like(delta)
+    near = (delta > 0) & (delta < rho)
+    r = rho / delta[near]
+    V[near] = 0.5 * (r - 1.0) ** 2
+    dV[near] = -(r - 1.0) * r / delta[near]
+    V[delta <= 0] = np.inf
+    return V, dV
+
+
+# ---------------------------------------------------------------------- the field
+
+
+class _Field:
+    """The potentials of spec §6 for one task: prediction, barrier forces, kinematics."""
+
+    def __init__(self, K, x_goal, zeta_goal, R0, resid_h, width, height, rho_px, d_goal,
+                 kinematics, T_world_goal, rho_q, y0_norm):
+        self.K = K
+        self.Kinv = np.linalg.inv(K)
+        self.P = zeta_goal[:, None] * (to_homogeneous(x_goal) @ self.Kinv.T)  # ζ^f K̂^-1 x^f
+        self.Pres = resid_h @ self.Kinv.T @ R0  # rows: R0^T K̂^-1 r_i
+        self.W, self.H = float(width), float(height)
+        self.rho_px = rho_px
+        self.d_goal = d_goal
+        self.kin = kinematics
+        self.T_world_goal = T_world_goal
+        self.rho_q = rho_q
+        self.y0_norm = y0_norm
+        if kinematics is not None:
+            lim = kinematics.joint_limits
+            self.lo, self.hi = lim[:, 0], lim[:, 1]
+
+    # -- image prediction
+    def weight(self, Y):
+        return 0.0 if self.y0_norm <= 0 else min(1.0, float(np.linalg.norm(Y)) / self.y0_norm)
+
+    def camera_frame_points(self, Y):
+        """(n, 3) scaled points in the camera at ``Υ``: ``R_gc^T (P + w P_res - c̄)``; and R_gc."""
+        R_gc = matrix_from_rotvec(Y[3:])
+        P = self.P + self.weight(Y) * self.Pres
+        return (P - Y[:3]) @ R_gc, R_gc
+
+    def predict(self, Y):
+        """(n, 2) predicted pixels and (n,) scaled depths ``h_3`` at ``Υ``."""
+        p, _ = self.camera_frame_points(Y)
+        h = p @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = h[:, :2] / h[:, 2:3]
+        return x, h[:, 2]
+
+    def border_distances(self, x, z):
+        """(n, 4) distances to the borders [-0.5, W-0.5] x [-0.5, H-0.5]; -inf behind."""
+        u, v = x[:, 0], x[:, 1]
+        d = np.column_stack([u + 0.5, self.W - 0.5 - u, v + 0.5, self.H - 0.5 - v])
+        d[~(z > 1e-9)] = -np.inf
+        return d
+
+    def pixel_jacobian(self, Y, p=None):
+        """(n, 2, 6) ``dx_i / dΥ`` (px per unit of ``c̄`` and of ``θu``; ``w`` held fixed)."""
+        if p is None:
+            p, R_gc = self.camera_frame_points(Y)
+        else:
+            R_gc = matrix_from_rotvec(Y[3:])
+        h = p @ self.K.T
+        x = h[:, :2] / h[:, 2:3]
+        # dx/dp = (K[:2] - x e3^T) / h3
+        dxdp = (self.K[None, :2, :] - x[:, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]) / h[:, 2, None, None]
+        Jr, _ = _so3_jacobians(Y[3:])
+        dpdc = -R_gc.T
+        Px = np.zeros((len(p), 3, 3))  # [p]x
+        Px[:, 0, 1], Px[:, 0, 2] = -p[:, 2], p[:, 1]
+        Px[:, 1, 0], Px[:, 1, 2] = p[:, 2], -p[:, 0]
+        Px[:, 2, 0], Px[:, 2, 1] = -p[:, 1], p[:, 0]
+        dpdphi = Px @ Jr
+        return np.concatenate([dxdp @ dpdc, dxdp @ dpdphi], axis=2)
+
+    def visibility(self, Y):
+        """(V_s, ∇V_s (6,), min border margin px, n points inside the influence zone)."""
+        p, _ = self.camera_frame_points(Y)
+        h = p @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = h[:, :2] / h[:, 2:3]
+        d = self.border_distances(x, h[:, 2])
+        margin = float(np.min(d))
+        if margin <= 0:
+            return np.inf, np.zeros(6), margin, int(np.sum(np.min(d, axis=1) < self.rho_px))
+        V, dV = _barrier(d, self.rho_px)
+        near = np.any(dV != 0, axis=1)
+        if not np.any(near):
+            return 0.0, np.zeros(6), margin, 0
+        sides = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        dVdx = dV[near] @ sides  # (k, 2)
+        Jx = self.pixel_jacobian(Y, p[near])
+        grad = np.einsum("ka,kab->b", dVdx, Jx)
+        return float(V.sum()), grad, margin, int(near.sum())
+
+    # -- kinematics
+    def T_world_cam(self, Y):
+        return self.T_world_goal @ make_pose(matrix_from_rotvec(Y[3:]), self.d_goal * Y[:3])
+
+    def ik(self, Y, q_seed):
+        return self.kin.ik(self.T_world_cam(Y), q_seed, iterations=30)
+
+    def joints(self, Y, q):
+        """(V_q, ∇_Υ V_q (6,), margin, worst joint index) at the joints ``q`` reaching ``Υ``."""
+        qn = 2 * (q - self.lo) / (self.hi - self.lo) - 1
+        delta = 1.0 - np.abs(qn)
+        margin = float(np.min(delta))
+        worst = int(np.argmin(delta))
+        if margin <= 0:
+            return np.inf, np.zeros(6), margin, worst
+        V, dV = _barrier(delta / self.rho_q, 1.0)
+        if not np.any(dV != 0):
+            return 0.0, np.zeros(6), margin, worst
+        # dδ/dq_j = -sign(qn_j) 2 / (hi - lo); the chain rule through δ/ρ_q
+        grad_q = dV / self.rho_q * (-np.sign(qn)) * 2.0 / (self.hi - self.lo)
+        J = self.kin.jacobian(q)
+        _, Jl = _so3_jacobians(Y[3:])
+        R_wg = self.T_world_goal[:3, :3]
+        M = np.zeros((6, 6))
+        M[:3, :3] = self.d_goal * R_wg
+        M[3:, 3:] = R_wg @ Jl
+        dq_dY = np.linalg.lstsq(J, M, rcond=1e-8)[0]
+        return float(V.sum()), dq_dY.T @ grad_q, margin, worst
+
+
+# ---------------------------------------------------------------------- the plan
+
+
+@dataclass(frozen=True, eq=False)
+class PotentialFieldPlan:
+    """Planned image trajectories of the potential-field path (same interface as TwoViewPlan).
+
+    Normalized time ``t in [0, 1]``; ``σ = q(t)`` is the normalized arc length of the
+    discrete path ``upsilon`` (N, 6) at the knots ``sigma`` (N,). ``predicted_px``
+    (N, n, 2) are the image points at the knots, ``joint_path`` (N, 6) the IK
+    continuation along them (None without kinematics).
+    """
+
+    geometry: object
+    K: np.ndarray
+    d_goal: float
+    criterion: str
+    x_start_px: np.ndarray
+    x_goal_px: np.ndarray
+    diagnostics: PotentialFieldDiagnostics
+    kept_rows: np.ndarray
+    sigma: np.ndarray
+    upsilon: np.ndarray
+    predicted_px: np.ndarray
+    predicted_depth: np.ndarray
+    joint_path: np.ndarray | None
+    _x_spline: object
+    _dx_spline: object
+    _z_spline: object
+    _y_spline: object
+    _dy_spline: object
+    _field: object
+
+    @property
+    def n_points(self) -> int:
+        return len(self.x_goal_px)
+
+    def predict(self, T_goal_cam):
+        """Image points predicted for a camera at ``T_goal_cam`` (4, 4; units of d_goal).
+
+        ``h = K̂ R_gc^T (ζ^f K̂^-1 x^f - c / d̂^f)`` from the goal image, the scaled depths
+        and K̂ (spec §1-2; plus the start residual weighted by ``|Υ|/|Υ_0|``, 0 on exact
+        data). Returns ``(x_px (n, 2), depth (n,))``, depth in the units of d_goal.
+        """
+        T = np.asarray(T_goal_cam, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InputError(f"T_goal_cam must be a finite 4x4 pose, got shape {T.shape}")
+        Y = np.concatenate([T[:3, 3] / self.d_goal, rotvec_from_matrix(T[:3, :3])])
+        x, z = self._field.predict(Y)
+        return x, self.d_goal * z
+
+    def _check_t(self, t):
+        t_arr = np.asarray(t, dtype=float)
+        if t_arr.ndim > 1:
+            raise InputError(f"t must be a scalar or a 1-D array, got shape {t_arr.shape}")
+        if not np.all(np.isfinite(t_arr)) or np.any(t_arr < -1e-12) or np.any(t_arr > 1 + 1e-12):
+            raise InputError("t is normalized time and must lie in [0, 1]")
+        return np.atleast_1d(np.clip(t_arr, 0.0, 1.0)), t_arr.ndim == 0
+
+    def points(self, t):
+        """Planned pixel positions: t scalar -> (n, 2); t (m,) -> (m, n, 2)."""
+        t1, scalar = self._check_t(t)
+        x = self._x_spline(timing_q(t1, self.criterion)).reshape(len(t1), -1, 2)
+        return x[0] if scalar else x
+
+    def velocities(self, t):
+        """d points / dt per unit NORMALIZED time, px (spline derivative times ``q'(t)``)."""
+        t1, scalar = self._check_t(t)
+        v = self._dx_spline(timing_q(t1, self.criterion)).reshape(len(t1), -1, 2)
+        v = v * timing_dq(t1, self.criterion)[:, None, None]
+        return v[0] if scalar else v
+
+    def depths(self, t):
+        """Planned depths ``d̂^f h_3`` (units of d_goal): (n,) or (m, n)."""
+        t1, scalar = self._check_t(t)
+        z = self._z_spline(timing_q(t1, self.criterion)).reshape(len(t1), -1)
+        return z[0] if scalar else z
+
+    def camera_pose(self, t):
+        """4x4 ``T_goal_cam`` (units of d_goal) on the interpolated path; (m, 4, 4) for t (m,)."""
+        t1, scalar = self._check_t(t)
+        Y = np.atleast_2d(self._y_spline(timing_q(t1, self.criterion)))
+        T = np.tile(np.eye(4), (len(t1), 1, 1))
+        T[:, :3, :3] = np.reshape(matrix_from_rotvec(Y[:, 3:]), (-1, 3, 3))
+        T[:, :3, 3] = self.d_goal * Y[:, :3]
+        return T[0] if scalar else T
+
+    def duration(self, v_max: float, w_max: float) -> float:
+        """Seconds so that the camera's |v| <= v_max (m/s) and |ω| <= w_max (rad/s).
+
+        ``T = peak(q') max_σ max(d̂ |dc̄/dσ| / v_max, |dθu/dσ| / ω_max)`` on a dense grid
+        (``|ω| <= |dθu/dt|``: the SO(3) Jacobian has singular values <= 1).
+        """
+        for name, val in (("v_max", v_max), ("w_max", w_max)):
+            if not np.isfinite(val) or val <= 0:
+                raise InputError(f"{name} must be a positive finite speed, got {val!r}")
+        s = np.linspace(0.0, 1.0, 2001)
+        dY = np.atleast_2d(self._dy_spline(s))
+        v = self.d_goal * np.linalg.norm(dY[:, :3], axis=1).max()
+        w = np.linalg.norm(dY[:, 3:], axis=1).max()
+        return timing_peak(self.criterion) * max(v / v_max, w / w_max, 1e-9)
+
+    def reference(self, t_s: float, duration_s: float):
+        """``(s* (n, 2) px, ds*/dt (n, 2) px/s, depth (n,))`` at real time ``t_s`` (spec §5)."""
+        if duration_s <= 0:
+            raise InputError(f"duration_s must be positive, got {duration_s}")
+        tau = min(max(t_s / duration_s, 0.0), 1.0)
+        s = self.points(tau)
+        v = self.velocities(tau) / duration_s if t_s < duration_s else np.zeros_like(s)
+        return s, v, self.depths(tau)
+
+
+def _spline(x, y):
+    k = min(3, len(x) - 1)
+    sp = make_interp_spline(x, y, k=k)
+    return sp, sp.derivative()
+
+
+def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goal=None, kinematics=None,
+                         q_start=None, visibility_weight: float = 1.0, joint_weight: float = 1.0,
+                         image_size=(640, 480), border_influence_px: float | None = None,
+                         joint_influence: float | None = None, step: float = 0.01,
+                         tol: float = 1e-3, max_iterations: int = 20000, patience: int = 300,
+                         criterion: str = "energy", normal_prior=None, plane_mask=None,
+                         threshold_px: float = 1.0, on_behind: str = "drop",
+                         base_plan: TwoViewPlan | None = None) -> PotentialFieldPlan:
+    """Plan with the potential field of spec §6 (paper §8) between two images.
+
+    Parameters
+    ----------
+    x_start, x_goal, K, d_goal, criterion, normal_prior, plane_mask, threshold_px,
+    on_behind : as for :func:`relaynav.planning.plan_two_view` (its geometry, spec §2,
+        is the planner's; ``base_plan`` may pass one already built from the same data).
+    T_world_goal : (4, 4) goal camera pose in the robot's base frame (metres); needed
+        with ``kinematics``. The planned poses are placed with ``d_goal``.
+    kinematics : an :class:`relaynav.sim.kinematics.ArmKinematics` (or anything with
+        ``joint_limits``, ``ik``, ``jacobian``, ``solve``); None turns the joint term off.
+    q_start : (6,) joints at the start pose (the robot's); default: ``kinematics.solve``.
+    visibility_weight, joint_weight : ``γ`` and ``χ`` of eq. 41; 0 turns a term off.
+    image_size : (W, H) of the images, px.
+    border_influence_px : distance from the border where the visibility barrier starts;
+        default min(50 px, 0.8 x the goal points' smallest border distance) so that the
+        goal is not inside the barrier (it would be a spurious local minimum there).
+    joint_influence : normalized joint margin (``1 - |q_norm|``) where the joint barrier
+        starts; default min(0.2, 0.8 x the margin of the goal configuration reached by IK
+        from the start one) for the same reason.
+    step : ``ε`` in units of ``Υ`` (scaled metres and radians); tol : ``|Υ|`` at the goal.
+    max_iterations, patience : give up after that many steps, or when the best
+        ``|Υ|`` has not improved for ``patience`` steps (a local minimum).
+
+    Raises
+    ------
+    LocalMinimumError (a PlanningError) naming the active constraint; InputError and
+    the errors of :func:`plan_two_view` for bad data.
+    """
+    criterion = check_criterion(criterion)
+    for name, v in (("visibility_weight", visibility_weight), ("joint_weight", joint_weight)):
+        if not np.isfinite(v) or v < 0:
+            raise InputError(f"{name} must be a finite weight >= 0, got {v!r}")
+    if not (np.isfinite(step) and step > 0 and np.isfinite(tol) and tol > 0):
+        raise InputError(f"step and tol must be positive, got {step!r}, {tol!r}")
+    if len(image_size) != 2 or min(image_size) < 8:
+        raise InputError(f"image_size must be (W, H) in px, got {image_size!r}")
+    joint_auto = joint_influence is None
+    joint_influence = DEFAULT_JOINT_INFLUENCE if joint_auto else float(joint_influence)
+    if not 0 < joint_influence <= 1:
+        raise InputError(f"joint_influence must be in (0, 1], got {joint_influence!r}")
+    W, H = int(image_size[0]), int(image_size[1])
+    K = check_intrinsics(K)
+    if kinematics is not None:
+        if T_world_goal is None:
+            raise InputError("T_world_goal is needed with kinematics (the planned poses are placed in the "
+                             "robot's base frame)")
+        T_world_goal = np.asarray(T_world_goal, dtype=float)
+        if T_world_goal.shape != (4, 4):
+            raise InputError(f"T_world_goal must be 4x4, got {T_world_goal.shape}")
+    base = base_plan if base_plan is not None else plan_two_view(
+        x_start, x_goal, K, d_goal=d_goal, criterion=criterion, normal_prior=normal_prior,
+        plane_mask=plane_mask, threshold_px=threshold_px, on_behind=on_behind)
+    g = base.geometry
+    xs, xg = base.x_start_px, base.x_goal_px
+    d_goal = base.d_goal
+    # residual of the depth solve, in h-space of the start camera
+    resid_h = g.zeta_start[:, None] * to_homogeneous(xs) - (base._a + g.gamma0[None, :])
+    Y0 = np.concatenate([g.c0_scaled, rotvec_from_matrix(g.R0.T)])
+    y0n = float(np.linalg.norm(Y0))
+
+    goal_margin = float(np.min(np.column_stack([xg[:, 0] + 0.5, W - 0.5 - xg[:, 0], xg[:, 1] + 0.5,
+                                                H - 0.5 - xg[:, 1]])))
+    if border_influence_px is None:
+        rho_px = max(min(DEFAULT_BORDER_INFLUENCE_PX, 0.8 * goal_margin), 1e-3)
+    else:
+        rho_px = float(border_influence_px)
+        if not rho_px > 0:
+            raise InputError(f"border_influence_px must be positive, got {rho_px!r}")
+    use_vis = visibility_weight > 0
+    use_joint = joint_weight > 0 and kinematics is not None
+    field = _Field(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
+                   joint_influence, y0n)
+
+    q = None
+    if kinematics is not None:
+        if q_start is not None:
+            q = np.asarray(q_start, dtype=float)
+            r = field.ik(Y0, q)
+            if not r.reached:
+                raise PlanningError(f"q_start does not reach the start pose (residual {r.position_error_m * 1e3:.2f} mm,"
+                                    f" {r.angle_error_deg:.3f} deg)")
+            q = r.q
+        else:
+            q = kinematics.solve(field.T_world_cam(Y0))
+        if joint_auto:
+            # As for the border: a goal configuration inside the joint barrier would be a
+            # spurious local minimum next to the goal. The goal joints are estimated by IK
+            # from the start configuration (the branch the arm is on).
+            rg = kinematics.ik(T_world_goal, q, iterations=100)
+            if rg.reached and rg.within_limits:
+                field.rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
+
+    Y = Y0.copy()
+    path, qs, reached = [Y.copy()], [None if q is None else q.copy()], [True]
+    n_vis = n_joint = n_halve = 0
+    best, since_best, it = y0n, 0, 0
+    recent = []  # (visibility active, joint active) of the last steps
+    converged = y0n < tol
+    worst_state = {"vis_margin": np.inf, "joint": None}
+
+    def diag(local_min=None, final=None):
+        U = np.array(path)
+        xk = np.stack([field.predict(u)[0] for u in U])
+        zk = np.stack([field.predict(u)[1] for u in U])
+        bm = field.border_distances(xk.reshape(-1, 2), zk.ravel())
+        Qk = None if q is None else np.array(qs)
+        jm = wj = None
+        if Qk is not None:
+            m = 1 - np.abs(kinematics.normalized(Qk))
+            jm, wj = float(m.min()), int(np.unravel_index(np.argmin(m), m.shape)[1]) + 1
+        return PotentialFieldDiagnostics(
+            iterations=it, converged=bool(converged), start_distance=y0n,
+            final_distance=float(np.linalg.norm(U[-1])) if final is None else final,
+            path_length=float(np.linalg.norm(np.diff(U, axis=0), axis=1).sum()),
+            visibility_weight=float(visibility_weight), joint_weight=float(joint_weight),
+            border_influence_px=rho_px, joint_influence=float(field.rho_q), step=float(step),
+            n_visibility_active=n_vis, n_joint_active=n_joint, n_step_halvings=n_halve,
+            min_border_margin_px=float(np.min(bm)), min_joint_margin=jm, worst_joint=wj,
+            n_unreachable=int(np.sum(~np.array(reached))), local_minimum=local_min,
+            decomposition_rule=base.diagnostics.decomposition_rule, n_points=len(xg),
+            n_dropped_behind=base.diagnostics.n_dropped_behind, theta0_deg=base.diagnostics.theta0_deg,
+            translation_scaled=base.diagnostics.translation_scaled), U, xk, zk, Qk
+
+    def fail(reason, constraint):
+        d, U, *_ = diag(local_min=reason)
+        raise LocalMinimumError(reason, constraint=constraint, iteration=it, distance=float(np.linalg.norm(Y)),
+                                best_distance=best, upsilon=U, diagnostics=d)
+
+    def name_active(window):
+        v = any(a for a, _ in window)
+        j = any(b for _, b in window)
+        return ("visibility and joint limits" if v and j else "visibility" if v else "joint limits" if j
+                else "none (attraction only)")
+
+    while not converged:
+        dist = float(np.linalg.norm(Y))
+        if dist < tol:
+            converged = True
+            break
+        if it >= max_iterations:
+            fail(f"no convergence after {it} steps (|Υ - Υ*| = {dist:.4g}, start {y0n:.4g}); active "
+                 f"constraint: {name_active(recent[-patience:])}", name_active(recent[-patience:]))
+        F = -Y
+        vis_active = joint_active = False
+        vis_info = joint_info = ""
+        if use_vis:
+            _, gs, margin, n_near = field.visibility(Y)
+            if n_near:
+                vis_active = True
+                F = F - visibility_weight * gs
+                vis_info = f"{n_near} points within {rho_px:.0f} px of the border (min {margin:.1f} px)"
+        if use_joint:
+            _, gq, jmargin, wj = field.joints(Y, q)
+            if np.any(gq != 0):
+                joint_active = True
+                F = F - joint_weight * gq
+                joint_info = f"joint {wj + 1} at margin {jmargin:.3f}"
+        n_vis += vis_active
+        n_joint += joint_active
+        recent.append((vis_active, joint_active))
+        recent = recent[-max(patience, 1):]
+        nF = float(np.linalg.norm(F))
+        if nF < 1e-12:
+            fail(f"local minimum at step {it}: the forces cancel (|Υ - Υ*| = {dist:.4g}); active constraint: "
+                 f"{name_active([(vis_active, joint_active)])} ({vis_info or joint_info})",
+                 name_active([(vis_active, joint_active)]))
+        eps = min(step, dist) if not (vis_active or joint_active) else step
+        accepted = False
+        why = ""
+        for _ in range(13):
+            Yn = Y + eps * F / nF
+            ok = True
+            if use_vis:
+                x, z = field.predict(Yn)
+                dmin = float(np.min(field.border_distances(x, z)))
+                if not dmin > 0:
+                    ok, why = False, f"visibility (a point would leave the image, margin {dmin:.1f} px)"
+            qn_ = None
+            if ok and kinematics is not None:
+                r = field.ik(Yn, q)
+                qn_ = r
+                if use_joint and not r.reached:
+                    ok, why = False, (f"reachability (the arm cannot reach the pose: residual "
+                                      f"{r.position_error_m * 1e3:.1f} mm)")
+                elif use_joint and kinematics.margin(r.q) <= 0:
+                    ok, why = False, "joint limits (a joint would pass its limit)"
+            if ok:
+                accepted = True
+                break
+            eps *= 0.5
+            n_halve += 1
+        if not accepted:
+            constraint = why.split(" (")[0]
+            fail(f"blocked at step {it} (|Υ - Υ*| = {dist:.4g}, start {y0n:.4g}): every step along the force "
+                 f"violates {why}; active: {vis_info or '-'}; {joint_info or '-'}", constraint)
+        Y = Yn
+        if qn_ is not None:
+            q = qn_.q
+        path.append(Y.copy())
+        qs.append(None if q is None else q.copy())
+        reached.append(True if qn_ is None else bool(qn_.reached))
+        it += 1
+        dist = float(np.linalg.norm(Y))
+        if dist < best - 0.05 * step:
+            best, since_best = dist, 0
+        else:
+            since_best += 1
+            if since_best >= patience:
+                c = name_active(recent)
+                fail(f"local minimum: no progress for {patience} steps at step {it} (|Υ - Υ*| = {dist:.4g}, best "
+                     f"{best:.4g}, start {y0n:.4g}); active constraint: {c} "
+                     f"({'; '.join(s for s in (vis_info, joint_info) if s) or 'no repulsion at the last step'})", c)
+
+    # snap to the goal exactly
+    if np.linalg.norm(path[-1]) > 0:
+        if np.linalg.norm(path[-1]) < 1e-9 and len(path) > 1:
+            path[-1] = np.zeros(6)
+        else:
+            path.append(np.zeros(6))
+            if q is not None:
+                r = field.ik(np.zeros(6), q)
+                q = r.q
+                qs.append(q.copy())
+                reached.append(bool(r.reached))
+            else:
+                qs.append(None)
+                reached.append(True)
+    Y = path[-1]
+    d, U, xk, zk, Qk = diag(final=0.0)
+    # knots: normalized arc length in Υ
+    seg = np.linalg.norm(np.diff(U, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-12])
+    U, xk, zk = U[keep], xk[keep], zk[keep]
+    Qk = None if Qk is None else Qk[keep]
+    if len(U) < 2:  # start = goal
+        U, xk, zk = np.stack([U[0], U[0]]), np.stack([xk[0], xk[0]]), np.stack([zk[0], zk[0]])
+        Qk = None if Qk is None else np.stack([Qk[0], Qk[0]])
+        sigma = np.array([0.0, 1.0])
+    else:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(U, axis=0), axis=1))])
+        sigma = s / s[-1]
+    xk = xk.copy()
+    xk[0], xk[-1] = xs, xg  # the measured end points, exactly
+    n = len(xg)
+    xsp, dxsp = _spline(sigma, xk.reshape(len(sigma), -1))
+    zsp, _ = _spline(sigma, d_goal * zk)
+    ysp, dysp = _spline(sigma, U)
+    return PotentialFieldPlan(
+        geometry=g, K=K, d_goal=d_goal, criterion=criterion, x_start_px=xs, x_goal_px=xg, diagnostics=d,
+        kept_rows=base.kept_rows, sigma=sigma, upsilon=U, predicted_px=xk.reshape(len(sigma), n, 2),
+        predicted_depth=d_goal * zk, joint_path=Qk, _x_spline=xsp, _dx_spline=dxsp, _z_spline=zsp,
+        _y_spline=ysp, _dy_spline=dysp, _field=field)
+
+
+__all__ = ["DEFAULT_BORDER_INFLUENCE_PX", "DEFAULT_JOINT_INFLUENCE", "LocalMinimumError", "PotentialFieldDiagnostics",
+           "PotentialFieldPlan", "plan_potential_field"]
