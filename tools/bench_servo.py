@@ -51,7 +51,8 @@ def run_one(job):
         if log_dir:
             log = Path(log_dir) / f"bench-{abs(hash(json.dumps(kw, sort_keys=True)))}.mcap"
         r = run_task(TaskConfig(**kw), log_path=log)
-        out = dict(kw=kw, ok=True, metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0)
+        out = dict(kw=kw, ok=True, metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0,
+                   plan=r.plan_diagnostics)
         if log:
             log.unlink(missing_ok=True)
         return out
@@ -81,10 +82,18 @@ def table(rows, title):
                  final_px=med([m["final_error_px"] for m in ok]),
                  tracking_px=med([m["max_tracking_error_px"] for m in ok]),
                  line_dev=med([m["straight_line_deviation"] for m in ok]), statuses=statuses)
+        if ctrl == "potential":
+            pl = [r.get("plan") or {} for r in rs]
+            s["visibility_active_share"] = float(np.mean([(p.get("n_visibility_active") or 0) > 0 for p in pl]))
+            s["joint_active_share"] = float(np.mean([(p.get("n_joint_active") or 0) > 0 for p in pl]))
         summary.append(s)
         calib = "true" if ke == 0 else f"{int(ke * 100)}%"
+        extra = ""
+        if ctrl == "potential":
+            extra = (f"  constraint active in plan: visibility {100 * s['visibility_active_share']:.0f}% of runs, "
+                     f"joints {100 * s['joint_active_share']:.0f}%")
         print(f"{ctrl:13s} {calib:>6s} {len(ms):5d} {100 * s['success']:7.0f}% {s['final_px']:9.3f} "
-              f"{s['tracking_px']:9.2f} {s['line_dev']:9.3f} {statuses}")
+              f"{s['tracking_px']:9.2f} {s['line_dev']:9.3f} {statuses}{extra}")
     return summary
 
 
@@ -92,7 +101,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--count", type=int, default=50)
     ap.add_argument("--image-count", type=int, default=10)
-    ap.add_argument("--controllers", default="planned,ibvs,ibvs-current,pbvs")
+    ap.add_argument("--controllers", default="planned,potential,ibvs,ibvs-current,pbvs")
     ap.add_argument("--k-errors", default="0,0.5")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
