@@ -1,0 +1,71 @@
+"""``relaynav build-db``: build (or resume) an image database.
+
+Two image sources:
+
+- ``--scene NAME``: render a sweep of the scene's sweep region with the free camera
+  (``--count`` views of a scrambled Halton sequence seeded by ``--seed`` over aim offsets,
+  distance, tilt, tilt azimuth and roll; see :mod:`relaynav.database.sweep`), at
+  ``--width`` x ``--height`` (default 320x240);
+- ``--images DIR``: the PNG/JPEG images of a folder (any size; ``--K fx,fy,cx,cy`` for
+  their intrinsics, else a 60 degree vertical fov guess).
+
+Then: features, retrieval index, verification of each image with its ``--top-k``
+retrieved images, graph. ``--resume`` continues an interrupted build in ``--out``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relaynav.errors import InputError
+
+
+def _parse_K(spec: str) -> np.ndarray:
+    try:
+        fx, fy, cx, cy = (float(v) for v in spec.split(","))
+    except ValueError:
+        raise InputError(f"--K must be fx,fy,cx,cy; got {spec!r}") from None
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("build-db", help="build an image database (sweep of a scene or a folder of images)",
+                              description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scene", help="render a sweep of this scene (e.g. poster-wall)")
+    src.add_argument("--images", metavar="DIR", help="index the PNG/JPEG images of DIR instead")
+    p.add_argument("--out", required=True, metavar="DB_DIR", help="database directory to create")
+    p.add_argument("--count", type=int, default=300, help="sweep views to render (default 300)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sweep (default 0)")
+    p.add_argument("--width", type=int, default=320, help="sweep render width, px (default 320)")
+    p.add_argument("--height", type=int, default=240, help="sweep render height, px (default 240)")
+    p.add_argument("--top-k", type=int, default=8, help="retrieved images verified per image (default 8)")
+    p.add_argument("--min-inliers", type=int, default=30, help="inliers for a graph edge (default 30)")
+    p.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
+    p.add_argument("--semi-local", action="store_true", help="semi-local constraints in retrieval votes")
+    p.add_argument("--K", help="fx,fy,cx,cy of the --images camera")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from relaynav.database import BuildConfig, FolderSource, IndexConfig, SweepSource, build_database
+    from relaynav.features import FeatureConfig, MatchConfig
+
+    if args.count < 1 or args.top_k < 1:
+        raise InputError(f"--count and --top-k must be >= 1, got {args.count}, {args.top_k}")
+    config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints),
+                         match=MatchConfig(min_inliers=args.min_inliers),
+                         index=IndexConfig(semi_local=args.semi_local), top_k=args.top_k)
+    if args.scene:
+        source = SweepSource(args.scene, count=args.count, seed=args.seed, width=args.width, height=args.height)
+    else:
+        source = FolderSource(args.images, K=None if args.K is None else _parse_K(args.K))
+    rep = build_database(source, args.out, config, resume=args.resume, progress=not args.quiet)
+    print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
+          f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
+          f"{rep.n_edges} graph edges")
+    print(f"time: images {rep.time_images_s:.1f} s, index {rep.time_index_s:.1f} s, "
+          f"pairs {rep.time_pairs_s:.1f} s, total {rep.time_total_s:.1f} s")
+    return 0

@@ -1,0 +1,38 @@
+"""``relaynav query --db DB_DIR --start IMG --goal IMG [--json]``: the relay chain between two images."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("query", help="find a chain of relay images from a start image to a goal image")
+    p.add_argument("--db", required=True, metavar="DB_DIR")
+    p.add_argument("--start", required=True, metavar="IMG", help="start (current) image, PNG/JPEG")
+    p.add_argument("--goal", required=True, metavar="IMG", help="goal (desired) image, PNG/JPEG")
+    p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image")
+    p.add_argument("--json", action="store_true", help="print the chain as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from relaynav.database import ImageDatabase, read_image
+
+    start, goal = read_image(args.start, "start image"), read_image(args.goal, "goal image")
+    with ImageDatabase.open(args.db) as db:
+        chain = db.query(start, goal, n_candidates=args.candidates)
+    if args.json:
+        print(json.dumps(chain.to_dict(), indent=1))
+        return 0
+    print(f"chain of {chain.n_links} link(s), {chain.n_links - 1} relay image(s), cost {chain.path_cost:.4f}")
+    for i, (iid, path) in enumerate(zip(chain.image_ids, chain.image_paths)):
+        label = "start" if i == 0 else "goal" if i == chain.n_links else f"id {iid}"
+        shown = args.start if i == 0 else args.goal if i == chain.n_links else path
+        line = f"  I_{i:<2} {label:<8} {shown}"
+        if i > 0:
+            line += (f"   link {i}: {chain.n_inliers[i - 1]} inliers, DLT rms {chain.link_rms_px[i - 1]:.2f} px,"
+                     f" chain-rebuilt rms {chain.chain_rms_px[i - 1]:.2f} px")
+        print(line)
+    print(f"worst link {chain.worst_link_inliers} inliers; composed chain error "
+          f"{chain.chain_error_px:.2f} px; det H_i {[round(float(d), 3) for d in chain.det_composed]}")
+    return 0

@@ -1,0 +1,385 @@
+"""Building an image database: acquire images, extract features, index, match, graph.
+
+:func:`build_database` runs four stages, each resumable:
+
+1. **images** (one transaction per image: row, keypoints, descriptors; the PNG is written
+   first, atomically, so a row never points at a missing or partial file);
+2. **index**: PCA projection + cKDTree over every descriptor
+   (:class:`~relaynav.database.index.RetrievalIndex`), stored projection;
+3. **pairs**: each image is matched only with its ``top_k`` retrieved images (at most
+   ``top_k * n_images`` pairs, not ``n^2/2``), each verified by
+   :func:`relaynav.features.match_features` (homography of the dominant plane), one
+   transaction per pair (tried pairs are recorded, verified or not, so a resumed build
+   does not redo them);
+4. **graph**: an edge for every verified pair with at least ``min_inliers`` inliers,
+   weight ``1 / n_inliers``, written together with ``build_state = complete``.
+
+Determinism: the sweep poses come from the seed, rendering and feature extraction are
+deterministic, the projection is fitted on all descriptors in id order, the pairs are
+verified in pair-id order with a fixed RNG seed, and nothing time-dependent is stored:
+a resumed build gives the same tables as an uninterrupted one.
+
+Edge weight ``w = 1 / n_inliers`` (the paper: "inversely proportional to the number of
+matched image features"): a path's cost is the sum of its links' ``1/n``, so Dijkstra
+prefers few links (each costs at least ``1/n_max``) and avoids weak ones (one link of 30
+inliers costs as much as ten of 300); a chain's worst link, which limits the servo, is
+what this penalizes most.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from relaynav.database.index import IndexConfig, RetrievalIndex
+from relaynav.database.schema import CONFIG_PLANAR, IMAGES_DIRNAME, SCHEMA_VERSION, pair_id_from_image_ids
+from relaynav.database.store import DatabaseStore, ImageRecord, TwoViewGeometry, db_file
+from relaynav.database.sweep import sweep_parameters
+from relaynav.errors import DatabaseError, DegenerateGeometryError, InputError
+from relaynav.features import FeatureConfig, MatchConfig, default_whitening, extract_features, match_features
+from relaynav.geometry.camera import intrinsics_from_fov
+
+#: Image file suffixes accepted by ``--images``.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Parameters of a build (all stored in the ``settings`` table).
+
+    Attributes
+    ----------
+    feature : FeatureConfig
+        Features of the database images and of the queries (800 keypoints by default:
+        ~200 inliers between overlapping 320x240 views, 30 ms per pair verified).
+    match : MatchConfig
+        Pair verification; ``match.min_inliers`` is also the graph's edge threshold.
+    index : IndexConfig
+        Retrieval.
+    top_k : int
+        Retrieved images matched per database image.
+    """
+
+    feature: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=800))
+    match: MatchConfig = field(default_factory=lambda: MatchConfig(min_inliers=30))
+    index: IndexConfig = field(default_factory=IndexConfig)
+    top_k: int = 8
+
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise InputError(f"top_k must be >= 1, got {self.top_k}")
+
+    @property
+    def min_inliers(self) -> int:
+        return self.match.min_inliers
+
+    def to_settings(self) -> dict:
+        """JSON-able dict of every field."""
+        return {"feature": asdict(self.feature), "match": asdict(self.match),
+                "index": asdict(self.index), "top_k": self.top_k}
+
+    @classmethod
+    def from_settings(cls, s: dict) -> "BuildConfig":
+        try:
+            feat = dict(s["feature"])
+            feat["descriptor_level_offsets"] = tuple(feat["descriptor_level_offsets"])
+            return cls(feature=FeatureConfig(**feat), match=MatchConfig(**s["match"]),
+                       index=IndexConfig(**s["index"]), top_k=int(s["top_k"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatabaseError(f"build settings are incomplete or invalid: {exc!r}") from None
+
+
+# ------------------------------------------------------------------------- image sources
+
+@dataclass(frozen=True, eq=False)
+class SourceImage:
+    """One image to add: BGR uint8 (H, W, 3), its K, where it came from, ground truth."""
+
+    bgr: np.ndarray
+    K: np.ndarray
+    K_source: str
+    source: str
+    T_world_cam: np.ndarray | None
+
+
+class SweepSource:
+    """Renders the sweep of a scene's sweep region with the free camera (:mod:`.sweep`).
+
+    ``simulator``: an open free-camera :class:`~relaynav.sim.simulator.Simulator` to reuse
+    (one EGL simulator per process); by default one is opened on first use and closed by
+    :meth:`close`.
+    """
+
+    def __init__(self, scene: str = "poster-wall", count: int = 300, seed: int = 0,
+                 width: int = 320, height: int = 240, simulator=None):
+        from relaynav.sim.scene import load_scene
+
+        self.scene = load_scene(scene) if isinstance(scene, (str, Path)) else scene
+        self.count, self.seed, self.width, self.height = int(count), int(seed), int(width), int(height)
+        self._params = sweep_parameters(self.scene, self.count, self.seed)
+        self._sim, self._own_sim = simulator, simulator is None
+        if simulator is not None and (simulator.width, simulator.height) != (self.width, self.height):
+            raise InputError(f"simulator renders {simulator.width}x{simulator.height}, sweep asks "
+                             f"{self.width}x{self.height}")
+
+    def settings(self) -> dict:
+        return {"kind": "sweep", "scene": self.scene.name, "count": self.count, "seed": self.seed,
+                "width": self.width, "height": self.height}
+
+    def __len__(self) -> int:
+        return self.count
+
+    def get(self, index: int) -> SourceImage:
+        """Render sweep view ``index`` (0-based)."""
+        from relaynav.sim.scene import sweep_pose
+        from relaynav.sim.simulator import Simulator
+
+        if self._sim is None:
+            self._sim = Simulator(self.scene, robot="free", width=self.width, height=self.height)
+        T = sweep_pose(self.scene, *self._params[index])
+        self._sim.set_camera_pose(T)
+        frame = self._sim.render()
+        return SourceImage(bgr=np.ascontiguousarray(frame.rgb[..., ::-1]), K=np.array(self._sim.K),
+                           K_source=f"simulator:{self._sim.renderer_name}", source=f"sweep:{index}",
+                           T_world_cam=np.array(frame.T_world_cam))
+
+    def close(self) -> None:
+        if self._own_sim and self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+
+class FolderSource:
+    """The PNG/JPEG images of a folder (recursively, sorted by relative path).
+
+    ``K`` (3, 3) applies to every image; without it each image size gets the guess of a
+    60 degree vertical field of view centred at ``((W-1)/2, (H-1)/2)`` (stored with
+    ``K_source = "guess:vfov60"``).
+    """
+
+    def __init__(self, folder: str | Path, K: np.ndarray | None = None):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError(f"image folder {self.folder} does not exist")
+        self.files = sorted(p for p in self.folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        if not self.files:
+            raise InputError(f"no PNG or JPEG images in {self.folder}")
+        self.K = None if K is None else np.asarray(K, float).reshape(3, 3)
+
+    def settings(self) -> dict:
+        return {"kind": "folder", "folder": str(self.folder.resolve()), "count": len(self.files),
+                "K": None if self.K is None else self.K.tolist()}
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def get(self, index: int) -> SourceImage:
+        path = self.files[index]
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"cannot read image {path}")
+        h, w = bgr.shape[:2]
+        if self.K is not None:
+            K, src = self.K, "user"
+        else:
+            K, src = intrinsics_from_fov(w, h, 60.0), "guess:vfov60"
+        return SourceImage(bgr=bgr, K=K, K_source=src, source=str(path.relative_to(self.folder)), T_world_cam=None)
+
+    def close(self) -> None:
+        pass
+
+
+# ------------------------------------------------------------------------- the build
+
+@dataclass(frozen=True)
+class BuildReport:
+    """What a (possibly resumed) build did. Times in seconds."""
+
+    db_dir: Path
+    n_images: int
+    n_images_added: int
+    n_pairs_tried: int
+    n_pairs_added: int
+    n_pairs_verified: int
+    n_edges: int
+    time_images_s: float
+    time_index_s: float
+    time_pairs_s: float
+    time_total_s: float
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_png_atomic(path: Path, bgr: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", bgr)
+    if not ok:
+        raise DatabaseError(f"cannot encode {path.name} as PNG")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.tobytes())
+    os.replace(tmp, path)
+
+
+def _progress(iterable, enabled: bool, **kw):
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, **kw)
+
+
+def image_name(image_id: int) -> str:
+    """Relative path of image ``image_id``'s PNG: ``images/000001.png``."""
+    return f"{IMAGES_DIRNAME}/{image_id:06d}.png"
+
+
+def candidate_pairs(index: RetrievalIndex, image_ids, features, top_k: int,
+                    progress: bool = False) -> dict[tuple[int, int], float]:
+    """``{(id1, id2): votes}`` (id1 < id2): each image with its ``top_k`` retrieved images.
+
+    A pair found from both sides keeps the larger vote count. At most ``top_k * n``
+    pairs.
+    """
+    pairs: dict[tuple[int, int], float] = {}
+    for iid, f in _progress(list(zip(image_ids, features)), progress, desc="retrieval", unit="img"):
+        for jid, votes in index.retrieve(f, top_k, exclude_image_id=iid):
+            key = (min(iid, jid), max(iid, jid))
+            pairs[key] = max(pairs.get(key, 0.0), votes)
+    return pairs
+
+
+def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
+                   progress: bool = True, callback: Callable[[str, int], None] | None = None) -> BuildReport:
+    """Build (or resume building) an image database in ``out_dir`` (see module doc).
+
+    Parameters
+    ----------
+    source : SweepSource or FolderSource
+        Where the images come from.
+    out_dir : path
+        Database directory (created); holds ``database.sqlite`` and ``images/``.
+    config : BuildConfig
+    resume : bool
+        Continue an interrupted build in ``out_dir`` (its settings must equal these).
+    progress : bool
+        tqdm progress bars on stderr.
+    callback : callable, optional
+        ``callback(stage, k)`` after each committed unit (stage ``"image"`` or ``"pair"``,
+        ``k`` = units committed in this run); for progress reporting and tests.
+
+    Raises
+    ------
+    DatabaseError
+        ``out_dir`` already holds a database and ``resume`` is False; settings differ
+        from the interrupted build's; the database cannot be written.
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    exists = db_file(out_dir).is_file()
+    if exists and not resume:
+        raise DatabaseError(f"{out_dir} already holds a database: pass --resume to continue it, "
+                            "or choose another --out")
+    settings = json.loads(json.dumps(
+        {"build": config.to_settings(), "source": source.settings(), "schema_version": SCHEMA_VERSION}))
+    whitening = default_whitening()
+    (out_dir / IMAGES_DIRNAME).mkdir(parents=True, exist_ok=True)
+    store = DatabaseStore(out_dir, create=True)
+    try:
+        old = store.settings()
+        if old and old != settings:
+            fo, fn = _flatten(old), _flatten(settings)
+            diff = [f"{k}: stored {fo.get(k)!r}, asked {fn.get(k)!r}" for k in sorted(set(fo) | set(fn))
+                    if fo.get(k) != fn.get(k)]
+            raise DatabaseError(f"cannot resume {out_dir}: its build settings differ ({'; '.join(diff)})")
+        if not old:  # settings last: their presence means the set-up committed
+            store.write_whitening(whitening)
+            store.set_meta("build_state", "building")
+            store.write_settings(settings)
+        stored_wh = store.read_whitening()
+        if not (np.array_equal(stored_wh.W, whitening.W) and np.array_equal(stored_wh.mean, whitening.mean)):
+            raise DatabaseError(f"cannot resume {out_dir}: it was built with another whitening")
+
+        # 1. images
+        t_img = time.perf_counter()
+        have = set(store.image_ids())
+        todo = [i for i in range(len(source)) if i + 1 not in have]
+        added = 0
+        try:
+            for i in _progress(todo, progress, desc="images", unit="img"):
+                iid = i + 1
+                img = source.get(i)
+                name = image_name(iid)
+                path = out_dir / name
+                _write_png_atomic(path, img.bgr)
+                bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)  # features of exactly what is stored
+                feats = extract_features(bgr, config.feature, whitening)
+                cid = store.add_camera(bgr.shape[1], bgr.shape[0], img.K, img.K_source)
+                store.add_image(ImageRecord(iid, name, bgr.shape[1], bgr.shape[0], cid, img.source,
+                                            _sha256(path), img.T_world_cam), feats)
+                added += 1
+                if callback is not None:
+                    callback("image", added)
+        finally:
+            source.close()
+        t_img = time.perf_counter() - t_img
+
+        # 2. index
+        t_idx = time.perf_counter()
+        ids = store.image_ids()
+        if len(ids) < 2:
+            raise DatabaseError(f"a database needs at least 2 images, {out_dir} has {len(ids)}")
+        feats_all = [store.read_features(i) for i in ids]
+        index = RetrievalIndex(ids, feats_all, config.index)
+        store.write_array("index_mean", index.mean)
+        store.write_array("index_projection", index.projection)
+        pairs = candidate_pairs(index, ids, feats_all, config.top_k, progress)
+        t_idx = time.perf_counter() - t_idx
+
+        # 3. pairs
+        t_pairs = time.perf_counter()
+        tried = store.tried_pairs()
+        by_id = dict(zip(ids, feats_all))
+        todo_pairs = sorted((pair_id_from_image_ids(a, b), a, b) for a, b in pairs
+                            if pair_id_from_image_ids(a, b) not in tried)
+        n_added = 0
+        for _, a, b in _progress(todo_pairs, progress, desc="pairs", unit="pair"):
+            votes = pairs[(a, b)]
+            try:
+                m = match_features(by_id[a], by_id[b], config.match)
+            except DegenerateGeometryError as exc:
+                store.add_pair_result(a, b, votes, 0, None, str(exc))
+            else:
+                geo = TwoViewGeometry(a, b, m.inlier_pairs, m.H_b_a, CONFIG_PLANAR, m.rms_error_px)
+                store.add_pair_result(a, b, votes, m.n_candidates, geo, "")
+            n_added += 1
+            if callback is not None:
+                callback("pair", n_added)
+        t_pairs = time.perf_counter() - t_pairs
+
+        # 4. graph
+        edges = [(a, b, n, 1.0 / n) for a, b, n in store.verified_pairs() if n >= config.min_inliers]
+        store.write_graph_edges(edges)
+        return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
+                           store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
+                           time.perf_counter() - t0)
+    finally:
+        store.close()

@@ -1,0 +1,217 @@
+"""A relay chain and its composed collineation (spec sections 1 and 4).
+
+Images ``I_0`` (start, a query image) ... ``I_N`` (goal, a query image); ``I_1 .. I_{N-1}``
+are database images. Link ``i`` (1..N) is the pair ``(I_{i-1}, I_i)``; the 0-based tuples
+hold link ``i`` at index ``i - 1``.
+
+What :func:`compose_relay_chain` computes, for the calibration ``K``:
+
+1. per link, ``G_{i-1,i}`` with ``x_prev ~ G x_next`` by normalized DLT on the link's
+   inliers (spec section 2, step 1: the exact refit, since composition multiplies
+   errors), and its transfer RMS on those points (``link_rms_px``);
+2. per link, ``Ĥ_{i-1,i} = K^-1 G K`` scaled to middle singular value 1 and signed so
+   that ``m_prev^T Ĥ m_next > 0`` (:func:`relaynav.geometry.homography.euclidean_homography`);
+3. ``Ĥ_i = Ĥ_{i,i+1} ... Ĥ_{N-1,N}`` renormalized by positive factors only;
+   ``G_start_goal = K Ĥ_0 K^-1`` (``x_start ~ G_start_goal x_goal`` for points of the
+   plane); ``det Ĥ_i = 1 - n^T c̄_i`` must be positive (``det_composed``);
+4. one plane, one normal: every composed ``Ĥ_i`` (i < N) is decomposed; the goal-frame
+   normal is the candidate of ``Ĥ_0`` closest to a candidate of every other ``Ĥ_i``
+   (summed angle); ``(R_i, b̄_i)`` are solved with that normal fixed;
+5. chain error: each link's collineation rebuilt from the chain poses,
+   ``K (R_{i-1} + b̄_{i-1} n^T)(R_i + b̄_i n^T)^-1 K^-1``, measured on the link's own points
+   (``chain_rms_px`` per link, ``chain_error_px`` their maximum). This is the test that
+   means something: the composed product shares no points with the goal image.
+
+The full planner (:mod:`relaynav.planning.relay`) redoes steps 2-5 with more care (normal
+by parallax, prior); :meth:`RelayChain.to_chain_data` hands the points and collineations
+over to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from relaynav.errors import DegenerateGeometryError
+from relaynav.geometry.camera import normalize_points
+from relaynav.geometry.homography import (
+    decompose_homography, decompose_with_normal, euclidean_homography, fit_homography_dlt, transfer_error_px,
+)
+
+
+@dataclass(frozen=True, eq=False)
+class RelayChain:
+    """An ordered chain of relay images from a start image to a goal image.
+
+    Attributes (N = number of links, N + 1 images)
+    ----------
+    image_ids : tuple of (int or None), length N + 1
+        ``None`` for the start (index 0) and the goal (index N), database ids between.
+    image_paths : tuple of (str or None), length N + 1
+        Absolute PNG paths of the database images (``None`` for start and goal).
+    x_prev_px, x_next_px : tuple of ndarray (n_i, 2), length N
+        Inlier matches of link i: in ``I_{i-1}`` and in ``I_i``.
+    G_prev_next : tuple of ndarray (3, 3), length N
+        ``x_prev ~ G x_next`` (maps the goal-side image to the start-side one, spec §1),
+        normalized DLT on the link's inliers, Frobenius norm 1.
+    n_inliers : tuple of int, length N
+    link_rms_px : tuple of float, length N
+        Transfer RMS of ``G_prev_next[i]`` on its own points, px of ``I_{i-1}``.
+    H_prev_next : tuple of ndarray (3, 3), length N
+        Signed, scaled Euclidean homographies ``K^-1 G K``.
+    H_composed : ndarray (N + 1, 3, 3)
+        ``Ĥ_i = Ĥ_{i,i+1} ... Ĥ_{N-1,N}`` (``Ĥ_N = I``).
+    det_composed : ndarray (N + 1,)
+        ``det Ĥ_i`` (all > 0 for a consistent chain).
+    G_start_goal : ndarray (3, 3)
+        ``K Ĥ_0 K^-1``: ``x_start ~ G x_goal`` for points of the plane.
+    normal_goal : ndarray (3,) or None
+        The plane normal in the goal frame chosen in step 4 (None if undecidable).
+    chain_rms_px : tuple of float, length N
+        Transfer RMS of each link's collineation rebuilt from the chain poses (step 5).
+    chain_error_px : float
+        ``max(chain_rms_px)`` (inf if the normal could not be decided).
+    K : ndarray (3, 3)
+        Intrinsics used for steps 2-5.
+    path_cost : float
+        Sum of the link weights ``1 / n_inliers`` (what Dijkstra minimized).
+    start_neighbors, goal_neighbors : tuple of (int, int)
+        Verified database neighbours ``(image_id, n_inliers)`` of the start and the goal.
+    """
+
+    image_ids: tuple
+    image_paths: tuple
+    x_prev_px: tuple
+    x_next_px: tuple
+    G_prev_next: tuple
+    n_inliers: tuple
+    link_rms_px: tuple
+    H_prev_next: tuple
+    H_composed: np.ndarray
+    det_composed: np.ndarray
+    G_start_goal: np.ndarray
+    normal_goal: np.ndarray | None
+    chain_rms_px: tuple
+    chain_error_px: float
+    K: np.ndarray
+    path_cost: float = 0.0
+    start_neighbors: tuple = ()
+    goal_neighbors: tuple = ()
+
+    @property
+    def n_links(self) -> int:
+        """N."""
+        return len(self.x_prev_px)
+
+    @property
+    def relay_ids(self) -> tuple:
+        """Database ids of ``I_1 .. I_{N-1}``."""
+        return tuple(self.image_ids[1:-1])
+
+    @property
+    def worst_link_inliers(self) -> int:
+        return int(min(self.n_inliers))
+
+    def to_chain_data(self):
+        """The chain as :class:`relaynav.planning.relay.RelayChainData` (for ``plan_relay``)."""
+        from relaynav.planning.relay import RelayChainData
+
+        return RelayChainData(x_prev=self.x_prev_px, x_next=self.x_next_px, G=self.G_prev_next)
+
+    def to_dict(self) -> dict:
+        """JSON-able summary (no point arrays)."""
+        return {
+            "n_links": self.n_links,
+            "image_ids": list(self.image_ids),
+            "image_paths": list(self.image_paths),
+            "inliers_per_link": [int(n) for n in self.n_inliers],
+            "link_rms_px": [float(x) for x in self.link_rms_px],
+            "chain_rms_px": [float(x) for x in self.chain_rms_px],
+            "chain_error_px": float(self.chain_error_px),
+            "det_composed": [float(x) for x in self.det_composed],
+            "G_start_goal": np.asarray(self.G_start_goal).tolist(),
+            "normal_goal": None if self.normal_goal is None else np.asarray(self.normal_goal).tolist(),
+            "path_cost": float(self.path_cost),
+            "start_neighbors": [list(x) for x in self.start_neighbors],
+            "goal_neighbors": [list(x) for x in self.goal_neighbors],
+        }
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(e)))) if len(e) else float("nan")
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0)))
+
+
+def _choose_normal(H: np.ndarray, x_prev, x_next, K: np.ndarray) -> np.ndarray | None:
+    """Goal-frame normal common to the decompositions of every composed ``Ĥ_i`` (i < N)."""
+    N = len(x_prev)
+    m_goal = normalize_points(x_next[N - 1], K)
+    cands = []
+    for i in range(N):
+        m_i = normalize_points(x_prev[i], K)  # plane points seen in I_i (i < N)
+        try:
+            sols = decompose_homography(H[i])
+        except Exception:  # noqa: BLE001 - OpenCV raises cv2.error on a bad matrix
+            return None
+        # In front of the goal camera (n^T m_goal > 0) and of camera i ((R n)^T m_i over
+        # the plane distance ratio 1 + n^T R^T b > 0): the points need not correspond.
+        fr = [float(np.mean(m_goal @ s.n > 0)) * float(np.mean((m_i @ (s.R @ s.n)) * np.sign(1.0 + s.n @ s.R.T @ s.b_scaled) > 0))
+              for s in sols]
+        top = max(fr)
+        cands.append([s.n for s, f in zip(sols, fr) if f >= top - 0.05])
+    best, best_score = None, np.inf
+    for n0 in cands[0]:
+        score = sum(min(_angle(n0, n) for n in c) for c in cands[1:])
+        if score < best_score - 1e-12:
+            best, best_score = n0, score
+    return best
+
+
+def compose_relay_chain(x_prev, x_next, K: np.ndarray) -> dict:
+    """Steps 1-5 of the module doc for the links' points (tuples of (n_i, 2) arrays).
+
+    Returns a dict with the :class:`RelayChain` fields ``G_prev_next``, ``link_rms_px``,
+    ``H_prev_next``, ``H_composed``, ``det_composed``, ``G_start_goal``, ``normal_goal``,
+    ``chain_rms_px``, ``chain_error_px``.
+
+    Raises :class:`DegenerateGeometryError` if a link's points do not fix a homography.
+    """
+    K = np.asarray(K, dtype=float)
+    N = len(x_prev)
+    G, link_rms, Hp = [], [], []
+    for i in range(N):
+        g = fit_homography_dlt(x_next[i], x_prev[i])
+        G.append(g)
+        link_rms.append(_rms(transfer_error_px(g, x_next[i], x_prev[i])))
+        Hp.append(euclidean_homography(g, K, normalize_points(x_next[i], K), normalize_points(x_prev[i], K)))
+    H = np.zeros((N + 1, 3, 3))
+    H[N] = np.eye(3)
+    for k in range(N - 1, -1, -1):
+        P = Hp[k] @ H[k + 1]
+        H[k] = P / np.linalg.svd(P, compute_uv=False)[1]
+    det = np.linalg.det(H)
+    G_sg = K @ H[0] @ np.linalg.inv(K)
+    G_sg = G_sg / np.linalg.norm(G_sg)
+    n = _choose_normal(H, x_prev, x_next, K)
+    chain_rms = [float("inf")] * N
+    if n is not None:
+        poses = [decompose_with_normal(H[k], n) for k in range(N)] + [(np.eye(3), np.zeros(3))]
+        Kinv = np.linalg.inv(K)
+        for i in range(1, N + 1):
+            (Ra, ba), (Rb, bb) = poses[i - 1], poses[i]
+            Ha = Ra + np.outer(ba, n)
+            Hb = Rb + np.outer(bb, n)
+            try:
+                Gr = K @ Ha @ np.linalg.inv(Hb) @ Kinv
+            except np.linalg.LinAlgError:
+                continue
+            chain_rms[i - 1] = _rms(transfer_error_px(Gr, x_next[i - 1], x_prev[i - 1]))
+    if any(len(x) < 4 for x in x_prev):
+        raise DegenerateGeometryError("a link has fewer than 4 matches")
+    return {"G_prev_next": tuple(G), "link_rms_px": tuple(link_rms), "H_prev_next": tuple(Hp),
+            "H_composed": H, "det_composed": det, "G_start_goal": G_sg, "normal_goal": n,
+            "chain_rms_px": tuple(chain_rms), "chain_error_px": float(max(chain_rms))}

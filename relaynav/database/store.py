@@ -1,0 +1,292 @@
+"""Low-level reads and writes of the database tables (see :mod:`relaynav.database.schema`).
+
+:class:`DatabaseStore` wraps one ``sqlite3`` connection. Writers take the values of one
+row (or one logical unit: an image with its keypoints and descriptors) and write them in
+ONE transaction, so that a build killed at any point leaves only whole units behind.
+Readers decode blobs with their fixed dtype and checksum and raise
+:class:`~relaynav.errors.DatabaseError` on anything malformed.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relaynav.database.schema import (
+    BLOB_DTYPES, DB_FILENAME, array_to_blob, blob_to_array, check_schema_version, create_schema,
+    image_ids_from_pair_id, pair_id_from_image_ids,
+)
+from relaynav.errors import DatabaseError
+from relaynav.features import Features, Whitening
+
+
+@dataclass(frozen=True, eq=False)
+class ImageRecord:
+    """One row of ``images``.
+
+    ``name`` is the PNG path relative to the database directory; ``source`` where the
+    image came from (``sweep:<index>`` or the user's relative path); ``T_world_cam``
+    (4, 4) the ground-truth pose of a rendered image, EVALUATION ONLY (None otherwise).
+    """
+
+    image_id: int
+    name: str
+    width: int
+    height: int
+    camera_id: int
+    source: str
+    file_sha256: str
+    T_world_cam: np.ndarray | None
+
+
+@dataclass(frozen=True, eq=False)
+class TwoViewGeometry:
+    """One verified pair: ``x_2 ~ H_2_1 x_1`` with ``image_id1 < image_id2``.
+
+    ``inlier_pairs`` (m, 2) int64: keypoint indices in image 1 and image 2.
+    """
+
+    image_id1: int
+    image_id2: int
+    inlier_pairs: np.ndarray
+    H_2_1: np.ndarray
+    config: int
+    rms_px: float
+
+    @property
+    def n_inliers(self) -> int:
+        return int(len(self.inlier_pairs))
+
+
+def db_file(db_dir: str | Path) -> Path:
+    """Path of the SQLite file inside a database directory."""
+    return Path(db_dir) / DB_FILENAME
+
+
+class DatabaseStore:
+    """One connection to ``DB_DIR/database.sqlite`` with typed row readers and writers."""
+
+    def __init__(self, db_dir: str | Path, create: bool = False):
+        self.db_dir = Path(db_dir)
+        path = db_file(self.db_dir)
+        if not create and not path.is_file():
+            raise DatabaseError(f"no image database at {self.db_dir} ({DB_FILENAME} not found)")
+        if create:
+            self.db_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.conn = sqlite3.connect(str(path))
+            self.conn.execute("PRAGMA foreign_keys = ON")
+            if create:
+                create_schema(self.conn)
+            check_schema_version(self.conn, str(path))
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{path} is not a readable SQLite database: {exc}") from None
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> "DatabaseStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _q(self, sql: str, args: tuple = ()) -> list:
+        try:
+            return self.conn.execute(sql, args).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{db_file(self.db_dir)}: {exc}") from None
+
+    # -------------------------------------------------------------- meta / settings
+
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        rows = self._q("SELECT value FROM meta WHERE key = ?", (key,))
+        return rows[0][0] if rows else default
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self.conn:
+            self.conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+    def settings(self) -> dict:
+        """All build settings, JSON-decoded."""
+        try:
+            return {k: json.loads(v) for k, v in self._q("SELECT key, value FROM settings ORDER BY key")}
+        except json.JSONDecodeError as exc:
+            raise DatabaseError(f"settings table holds invalid JSON: {exc}") from None
+
+    def write_settings(self, settings: dict) -> None:
+        with self.conn:
+            for k, v in sorted(settings.items()):
+                self.conn.execute("INSERT OR REPLACE INTO settings (key, value) VALUES (?, ?)",
+                                  (k, json.dumps(v, sort_keys=True)))
+
+    # -------------------------------------------------------------- arrays (whitening...)
+
+    def write_array(self, name: str, array: np.ndarray) -> None:
+        rows, cols, dt, data, crc = array_to_blob(array, BLOB_DTYPES["arrays.data"])
+        with self.conn:
+            self.conn.execute("INSERT OR REPLACE INTO arrays VALUES (?, ?, ?, ?, ?, ?)",
+                              (name, rows, cols, dt, data, crc))
+
+    def read_array(self, name: str) -> np.ndarray:
+        rows = self._q("SELECT rows, cols, dtype, data, crc32 FROM arrays WHERE name = ?", (name,))
+        if not rows:
+            raise DatabaseError(f"array {name!r} missing from the database")
+        r, c, dt, data, crc = rows[0]
+        return blob_to_array(data, dt, r, c, crc, f"arrays[{name}]", BLOB_DTYPES["arrays.data"])
+
+    def write_whitening(self, whitening: Whitening) -> None:
+        arrs = whitening.to_arrays()
+        self.write_array("whitening_mean", arrs["mean"])
+        self.write_array("whitening_W", arrs["W"])
+
+    def read_whitening(self) -> Whitening:
+        return Whitening.from_arrays({"mean": self.read_array("whitening_mean").reshape(-1),
+                                      "W": self.read_array("whitening_W")})
+
+    # -------------------------------------------------------------- cameras
+
+    def add_camera(self, width: int, height: int, K: np.ndarray, K_source: str) -> int:
+        """Id of the camera with this size and K (inserted if new)."""
+        r, c, dt, data, crc = array_to_blob(np.asarray(K, float).reshape(3, 3), BLOB_DTYPES["cameras.data"])
+        for cid, w, h, blob in self._q("SELECT camera_id, width, height, data FROM cameras ORDER BY camera_id"):
+            if (w, h) == (width, height) and bytes(blob) == data:
+                return int(cid)
+        with self.conn:
+            cur = self.conn.execute(
+                "INSERT INTO cameras (width, height, K_source, rows, cols, dtype, data, crc32) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (int(width), int(height), K_source, r, c, dt, data, crc))
+        return int(cur.lastrowid)
+
+    def read_cameras(self) -> dict[int, np.ndarray]:
+        """``{camera_id: K (3, 3)}``."""
+        out = {}
+        for cid, r, c, dt, data, crc in self._q("SELECT camera_id, rows, cols, dtype, data, crc32 FROM cameras"):
+            out[int(cid)] = blob_to_array(data, dt, r, c, crc, f"cameras[{cid}].K", BLOB_DTYPES["cameras.data"])
+        return out
+
+    # -------------------------------------------------------------- images + features
+
+    def add_image(self, record: ImageRecord, features: Features) -> None:
+        """Insert an image row, its keypoints and descriptors in ONE transaction."""
+        kp = np.column_stack([features.keypoints_px, features.scale, features.level.astype(np.float64)])
+        kr, kc, kdt, kdata, kcrc = array_to_blob(kp.reshape(-1, 4), BLOB_DTYPES["keypoints.data"])
+        desc = features.descriptors.reshape(len(features), -1)
+        dr, dc, ddt, ddata, dcrc = array_to_blob(desc, BLOB_DTYPES["descriptors.data"])
+        pose = (None,) * 5
+        if record.T_world_cam is not None:
+            pose = array_to_blob(np.asarray(record.T_world_cam, float).reshape(4, 4), BLOB_DTYPES["images.pose_data"])
+        with self.conn:
+            self.conn.execute(
+                "INSERT INTO images (image_id, name, width, height, camera_id, source, file_sha256, "
+                "pose_rows, pose_cols, pose_dtype, pose_data, pose_crc32) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                (record.image_id, record.name, record.width, record.height, record.camera_id,
+                 record.source, record.file_sha256, *pose))
+            self.conn.execute("INSERT INTO keypoints VALUES (?, ?, ?, ?, ?, ?)",
+                              (record.image_id, kr, kc, kdt, kdata, kcrc))
+            self.conn.execute("INSERT INTO descriptors VALUES (?, ?, ?, ?, ?, ?)",
+                              (record.image_id, dr, max(dc, 1), ddt, ddata, dcrc))
+
+    def image_ids(self) -> list[int]:
+        return [int(r[0]) for r in self._q("SELECT image_id FROM images ORDER BY image_id")]
+
+    def read_images(self) -> list[ImageRecord]:
+        out = []
+        for row in self._q("SELECT image_id, name, width, height, camera_id, source, file_sha256, "
+                           "pose_rows, pose_cols, pose_dtype, pose_data, pose_crc32 FROM images ORDER BY image_id"):
+            iid, name, w, h, cid, src, sha, pr, pc, pdt, pdata, pcrc = row
+            pose = None
+            if pdata is not None:
+                pose = blob_to_array(pdata, pdt, pr, pc, pcrc, f"images[{iid}].pose", BLOB_DTYPES["images.pose_data"])
+                if pose.shape != (4, 4):
+                    raise DatabaseError(f"images[{iid}].pose has shape {pose.shape}, expected (4, 4)")
+            out.append(ImageRecord(int(iid), name, int(w), int(h), int(cid), src, sha, pose))
+        return out
+
+    def read_features(self, image_id: int) -> Features:
+        """Features of one stored image (keypoints, scales, levels, descriptors)."""
+        k = self._q("SELECT rows, cols, dtype, data, crc32 FROM keypoints WHERE image_id = ?", (image_id,))
+        d = self._q("SELECT rows, cols, dtype, data, crc32 FROM descriptors WHERE image_id = ?", (image_id,))
+        s = self._q("SELECT width, height FROM images WHERE image_id = ?", (image_id,))
+        if not k or not d or not s:
+            raise DatabaseError(f"image {image_id}: keypoints, descriptors or image row missing")
+        kp = blob_to_array(k[0][3], k[0][2], k[0][0], k[0][1], k[0][4], f"keypoints[{image_id}]",
+                           BLOB_DTYPES["keypoints.data"])
+        desc = blob_to_array(d[0][3], d[0][2], d[0][0], d[0][1], d[0][4], f"descriptors[{image_id}]",
+                             BLOB_DTYPES["descriptors.data"])
+        if len(kp) != len(desc) or kp.shape[1] != 4:
+            raise DatabaseError(f"image {image_id}: {len(kp)} keypoints (cols {kp.shape[1]}) but "
+                                f"{len(desc)} descriptors")
+        return Features(keypoints_px=kp[:, :2].copy(), descriptors=desc, level=kp[:, 3].astype(np.int64),
+                        scale=kp[:, 2].copy(), image_size=(int(s[0][0]), int(s[0][1])))
+
+    # -------------------------------------------------------------- matches / geometry
+
+    def tried_pairs(self) -> set[int]:
+        return {int(r[0]) for r in self._q("SELECT pair_id FROM matches")}
+
+    def add_pair_result(self, image_id1: int, image_id2: int, votes: float, n_candidates: int,
+                        geometry: TwoViewGeometry | None, message: str) -> None:
+        """A tried pair (``matches``) and, if verified, its geometry, in ONE transaction."""
+        if image_id1 >= image_id2:
+            raise DatabaseError(f"pairs are stored smaller id first, got ({image_id1}, {image_id2})")
+        pid = pair_id_from_image_ids(image_id1, image_id2)
+        with self.conn:
+            self.conn.execute("INSERT INTO matches VALUES (?, ?, ?, ?, ?, ?, ?)",
+                              (pid, image_id1, image_id2, float(votes), int(n_candidates),
+                               "verified" if geometry is not None else "rejected", message))
+            if geometry is not None:
+                r, c, dt, data, crc = array_to_blob(geometry.inlier_pairs.reshape(-1, 2),
+                                                    BLOB_DTYPES["two_view_geometries.data"])
+                _, _, hdt, hdata, hcrc = array_to_blob(geometry.H_2_1, BLOB_DTYPES["two_view_geometries.H"])
+                self.conn.execute("INSERT INTO two_view_geometries VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                                  (pid, r, c, dt, data, crc, int(geometry.config), hdt, hdata, hcrc,
+                                   float(geometry.rms_px)))
+
+    def read_two_view_geometry(self, image_id1: int, image_id2: int) -> TwoViewGeometry:
+        """The stored geometry of a pair, oriented as asked (swapped and inverted if needed)."""
+        a, b = sorted((int(image_id1), int(image_id2)))
+        pid = pair_id_from_image_ids(a, b)
+        rows = self._q("SELECT rows, cols, dtype, data, crc32, config, H_dtype, H, H_crc32, rms_px "
+                       "FROM two_view_geometries WHERE pair_id = ?", (pid,))
+        if not rows:
+            raise DatabaseError(f"no verified geometry for images ({a}, {b})")
+        r, c, dt, data, crc, config, hdt, hdata, hcrc, rms = rows[0]
+        pairs = blob_to_array(data, dt, r, c, crc, f"two_view_geometries[{a},{b}]",
+                              BLOB_DTYPES["two_view_geometries.data"]).astype(np.int64)
+        H = blob_to_array(hdata, hdt, 3, 3, hcrc, f"two_view_geometries[{a},{b}].H",
+                          BLOB_DTYPES["two_view_geometries.H"])
+        if image_id1 > image_id2:
+            return TwoViewGeometry(image_id1, image_id2, pairs[:, ::-1].copy(), np.linalg.inv(H), int(config), rms)
+        return TwoViewGeometry(a, b, pairs, H, int(config), rms)
+
+    def verified_pairs(self) -> list[tuple[int, int, int]]:
+        """``(image_id1, image_id2, n_inliers)`` of every verified pair, by pair id."""
+        out = []
+        for pid, r in self._q("SELECT pair_id, rows FROM two_view_geometries ORDER BY pair_id"):
+            a, b = image_ids_from_pair_id(pid)
+            out.append((a, b, int(r)))
+        return out
+
+    # -------------------------------------------------------------- graph
+
+    def write_graph_edges(self, edges: list[tuple[int, int, int, float]]) -> None:
+        """Replace the graph edges ``(image_id1, image_id2, n_inliers, weight)`` and mark the
+        build complete, in ONE transaction."""
+        with self.conn:
+            self.conn.execute("DELETE FROM graph_edges")
+            for a, b, n, w in edges:
+                self.conn.execute("INSERT INTO graph_edges VALUES (?, ?, ?, ?, ?)",
+                                  (pair_id_from_image_ids(a, b), a, b, int(n), float(w)))
+            self.conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('build_state', 'complete')")
+
+    def read_graph_edges(self) -> list[tuple[int, int, int, float]]:
+        return [(int(a), int(b), int(n), float(w)) for a, b, n, w in
+                self._q("SELECT image_id1, image_id2, n_inliers, weight FROM graph_edges ORDER BY pair_id")]
+
+    def count(self, table: str) -> int:
+        return int(self._q(f"SELECT COUNT(*) FROM {table}")[0][0])

@@ -1,0 +1,162 @@
+"""Image database storage: schema round trips, build, interrupted + resumed build."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from relaynav.database import (
+    BuildConfig, DatabaseStore, ImageDatabase, ImageRecord, SweepSource, array_to_blob,
+    blob_to_array, build_database, image_ids_from_pair_id, pair_id_from_image_ids, sweep_parameters,
+)
+from relaynav.database.schema import TABLES
+from relaynav.errors import DatabaseError
+from relaynav.features import Features
+from relaynav.sim.scene import load_scene
+
+COUNT, TOP_K = 24, 4
+CONFIG = BuildConfig(top_k=TOP_K)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    from relaynav.sim.simulator import Simulator
+
+    s = Simulator(load_scene("poster-wall"), robot="free", width=320, height=240)
+    yield s
+    s.close()
+
+
+def _source(sim):
+    return SweepSource("poster-wall", count=COUNT, seed=3, width=320, height=240, simulator=sim)
+
+
+@pytest.fixture(scope="module")
+def full_db(tmp_path_factory, sim):
+    out = tmp_path_factory.mktemp("full") / "db"
+    rep = build_database(_source(sim), out, CONFIG, progress=False)
+    return out, rep
+
+
+def _dump(db_dir):
+    conn = sqlite3.connect(str(db_dir / "database.sqlite"))
+    try:
+        return {t: conn.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in TABLES} | {
+            "user_version": conn.execute("PRAGMA user_version").fetchall()}
+    finally:
+        conn.close()
+
+
+# --------------------------------------------------------------------- schema
+
+@pytest.mark.parametrize("dtype", ["<f8", "<f4", "<u4", "<i8"])
+def test_blob_round_trip(dtype):
+    a = (np.arange(12).reshape(4, 3) * 1.5).astype(np.dtype(dtype))
+    rows, cols, dt, data, crc = array_to_blob(a, dtype)
+    assert (rows, cols, dt) == (4, 3, dtype) and len(data) == 12 * np.dtype(dtype).itemsize
+    b = blob_to_array(data, dt, rows, cols, crc, expected_dtype=dtype)
+    assert b.dtype == np.dtype(dtype).newbyteorder("=") and np.array_equal(a, b)
+    assert data == a.astype(np.dtype(dtype).newbyteorder("<")).tobytes()  # little-endian, row-major
+
+
+def test_blob_errors_name_the_problem():
+    rows, cols, dt, data, crc = array_to_blob(np.ones((2, 2)), "<f8")
+    with pytest.raises(DatabaseError, match="bytes for shape"):
+        blob_to_array(data[:-1], dt, rows, cols, None, "x")
+    with pytest.raises(DatabaseError, match="checksum"):
+        blob_to_array(b"\x01" + data[1:], dt, rows, cols, crc, "x")
+    with pytest.raises(DatabaseError, match="expected '<f4'"):
+        blob_to_array(data, dt, rows, cols, crc, "x", expected_dtype="<f4")
+
+
+def test_pair_ids_follow_colmap():
+    assert pair_id_from_image_ids(3, 7) == pair_id_from_image_ids(7, 3) == 2147483647 * 3 + 7
+    assert image_ids_from_pair_id(pair_id_from_image_ids(9, 2)) == (2, 9)
+    big = 2147483000
+    assert image_ids_from_pair_id(pair_id_from_image_ids(big, big + 5)) == (big, big + 5)
+    with pytest.raises(DatabaseError):
+        pair_id_from_image_ids(4, 4)
+
+
+def test_store_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 37
+    f = Features(keypoints_px=rng.uniform(0, 300, (n, 2)), descriptors=rng.normal(size=(n, 24)).astype(np.float32),
+                 level=rng.integers(0, 8, n), scale=rng.uniform(1, 3, n), image_size=(320, 240))
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    with DatabaseStore(tmp_path, create=True) as st:
+        cid = st.add_camera(320, 240, np.diag([200.0, 200.0, 1.0]), "test")
+        st.add_image(ImageRecord(1, "images/000001.png", 320, 240, cid, "x", "0" * 64, T), f)
+        st.add_image(ImageRecord(2, "images/000002.png", 320, 240, cid, "y", "0" * 64, None), f)
+        g = st.read_features(1)
+        recs = st.read_images()
+    assert np.array_equal(g.keypoints_px, f.keypoints_px) and np.array_equal(g.descriptors, f.descriptors)
+    assert np.array_equal(g.level, f.level) and np.array_equal(g.scale, f.scale) and g.image_size == (320, 240)
+    assert g.descriptors.dtype == np.float32
+    assert np.array_equal(recs[0].T_world_cam, T) and recs[1].T_world_cam is None
+
+
+def test_newer_schema_is_refused(tmp_path):
+    DatabaseStore(tmp_path, create=True).close()
+    conn = sqlite3.connect(str(tmp_path / "database.sqlite"))
+    conn.execute("PRAGMA user_version = 99")
+    conn.close()
+    with pytest.raises(DatabaseError, match="schema version 99, newer"):
+        ImageDatabase.open(tmp_path)
+
+
+# --------------------------------------------------------------------- build
+
+def test_sweep_is_reproducible_and_in_region():
+    scene = load_scene("poster-wall")
+    p = sweep_parameters(scene, 50, seed=1)
+    assert np.array_equal(p, sweep_parameters(scene, 50, seed=1))
+    assert not np.array_equal(p, sweep_parameters(scene, 50, seed=2))
+    sw = scene.sweep
+    assert np.all((p[:, 0] >= sw.offset_u_m[0]) & (p[:, 0] <= sw.offset_u_m[1]))
+    assert np.all((p[:, 2] >= sw.distance_m[0]) & (p[:, 2] <= sw.distance_m[1]))
+    assert np.all(p[:, 3] <= sw.tilt_max_deg) and np.all((p[:, 5] >= sw.roll_deg[0]) & (p[:, 5] <= sw.roll_deg[1]))
+
+
+def test_build_is_subquadratic_and_graph_weighted(full_db):
+    out, rep = full_db
+    assert rep.n_images == COUNT and rep.n_pairs_tried <= COUNT * TOP_K
+    assert rep.n_pairs_tried < COUNT * (COUNT - 1) / 2
+    with ImageDatabase.open(out) as db:
+        assert db.n_images == COUNT and db.graph.number_of_edges() == rep.n_edges > COUNT
+        for _, _, d in db.graph.edges(data=True):
+            assert d["n_inliers"] >= CONFIG.min_inliers and d["weight"] == pytest.approx(1 / d["n_inliers"])
+        assert all(r.T_world_cam is not None for r in db.images.values())
+        assert db.image_path(1).is_file()
+
+
+def test_killed_build_resumes_to_the_same_database(tmp_path, full_db, sim):
+    out = tmp_path / "db"
+
+    def kill_at(stage, k_at):
+        def cb(s, k):
+            if s == stage and k == k_at:
+                raise KeyboardInterrupt
+        return cb
+
+    with pytest.raises(KeyboardInterrupt):
+        build_database(_source(sim), out, CONFIG, progress=False, callback=kill_at("image", COUNT // 2))
+    with pytest.raises(DatabaseError, match="incomplete"):
+        ImageDatabase.open(out)
+    with pytest.raises(DatabaseError, match="already holds a database"):
+        build_database(_source(sim), out, CONFIG, progress=False)
+    with pytest.raises(DatabaseError, match="settings differ"):
+        build_database(_source(sim), out, BuildConfig(top_k=TOP_K + 1), resume=True, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        build_database(_source(sim), out, CONFIG, resume=True, progress=False, callback=kill_at("pair", 7))
+    rep = build_database(_source(sim), out, CONFIG, resume=True, progress=False)
+    assert rep.n_images_added == 0 and rep.n_pairs_added == rep.n_pairs_tried - 7
+    a, b = _dump(full_db[0]), _dump(out)
+    for table in a:
+        assert a[table] == b[table], f"table {table} differs after resume"
+    for name in sorted(p.name for p in (full_db[0] / "images").iterdir()):
+        assert (full_db[0] / "images" / name).read_bytes() == (out / "images" / name).read_bytes()
+
