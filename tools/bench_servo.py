@@ -58,6 +58,11 @@ def run_one(job):
         return out
     except RelaynavError as exc:
         return dict(kw=kw, ok=False, error=str(exc), wall_s=time.perf_counter() - t0)
+    except Exception as exc:  # a bug: keep the suite going, report it
+        import traceback
+
+        return dict(kw=kw, ok=False, error=f"BUG {type(exc).__name__}: {exc} | {traceback.format_exc()[-400:]}",
+                    wall_s=time.perf_counter() - t0)
 
 
 def med(vals):
@@ -140,7 +145,7 @@ def main() -> None:
         results = []
         for k, r in enumerate(pool.imap_unordered(run_one, jobs)):
             results.append(r)
-            if (k + 1) % 20 == 0:
+            if (k + 1) % 10 == 0:
                 print(f"  {k + 1}/{len(jobs)} runs, {time.time() - t0:.0f} s", flush=True)
     failed = [r for r in results if not r["ok"]]
     rows = [r for r in results if r["ok"]]

@@ -11,6 +11,12 @@ Two image sources:
 
 Then: features, retrieval index, verification of each image with its ``--top-k``
 retrieved images, graph. ``--resume`` continues an interrupted build in ``--out``.
+
+``--workers N`` computes the stages (features, retrieval, pair verification) on a local
+Dask cluster of N single-threaded processes, ``--scheduler ADDRESS`` on an existing one
+(:mod:`relaynav.database.distributed`; needs ``pip install "relaynav[dask]"``); this
+process still renders the sweep and alone writes the database, which is the same as
+without them. ``--resume`` works with either.
 """
 
 from __future__ import annotations
@@ -46,6 +52,14 @@ def register(subparsers) -> None:
     p.add_argument("--K", help="fx,fy,cx,cy of the --images camera")
     p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    dist = p.add_mutually_exclusive_group()
+    dist.add_argument("--workers", type=int, metavar="N",
+                      help="compute the stages on a local Dask cluster of N processes (needs relaynav[dask])")
+    dist.add_argument("--scheduler", metavar="ADDRESS",
+                      help="compute the stages on the Dask cluster at ADDRESS, e.g. tcp://host:8786")
+    p.add_argument("--image-transport", choices=("auto", "bytes", "path"), default="auto",
+                   help="how images reach the workers: PNG bytes, or paths on shared storage (folder "
+                        "sources only); auto: paths for --images with --workers, bytes otherwise")
     p.set_defaults(func=run)
 
 
@@ -55,6 +69,15 @@ def run(args) -> int:
 
     if args.count < 1 or args.top_k < 1:
         raise InputError(f"--count and --top-k must be >= 1, got {args.count}, {args.top_k}")
+    distributed = args.workers is not None or args.scheduler is not None
+    if distributed:
+        from relaynav.database.distributed import build_database_distributed, import_distributed
+
+        if args.workers is not None and args.workers < 1:
+            raise InputError(f"--workers must be >= 1, got {args.workers}")
+        import_distributed()  # fail before rendering anything if Dask is missing
+    elif args.image_transport != "auto":
+        raise InputError("--image-transport needs --workers or --scheduler")
     config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints),
                          match=MatchConfig(min_inliers=args.min_inliers),
                          index=IndexConfig(semi_local=args.semi_local), top_k=args.top_k)
@@ -62,7 +85,14 @@ def run(args) -> int:
         source = SweepSource(args.scene, count=args.count, seed=args.seed, width=args.width, height=args.height)
     else:
         source = FolderSource(args.images, K=None if args.K is None else _parse_K(args.K))
-    rep = build_database(source, args.out, config, resume=args.resume, progress=not args.quiet)
+    if distributed:
+        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=not args.quiet,
+                                         workers=args.workers, scheduler=args.scheduler,
+                                         image_transport=args.image_transport)
+        print(f"dask: {rep.n_workers} workers; worker compute: images {rep.image_task_s:.1f} s, "
+              f"retrieval {rep.retrieval_task_s:.1f} s, pairs {rep.pair_task_s:.1f} s")
+    else:
+        rep = build_database(source, args.out, config, resume=args.resume, progress=not args.quiet)
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")

@@ -19,6 +19,11 @@ deterministic, the projection is fitted on all descriptors in id order, the pair
 verified in pair-id order with a fixed RNG seed, and nothing time-dependent is stored:
 a resumed build gives the same tables as an uninterrupted one.
 
+The stages' computations are pure functions (:func:`image_unit`, :func:`verify_pair`,
+:func:`candidate_pairs`) run by an engine (:class:`SerialEngine` here, one unit after the
+other; :class:`relaynav.database.distributed.DaskEngine` on a Dask cluster); whatever the
+engine, :func:`run_build` alone writes the database, in the same transactions and order.
+
 Edge weight ``w = 1 / n_inliers`` (the paper: "inversely proportional to the number of
 matched image features"): a path's cost is the sum of its links' ``1/n``, so Dijkstra
 prefers few links (each costs at least ``1/n_max``) and avoids weak ones (one link of 30
@@ -39,12 +44,14 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from relaynav.database.index import IndexConfig, RetrievalIndex
+from relaynav.database.index import IndexConfig, RetrievalIndex, fit_projection
 from relaynav.database.schema import CONFIG_PLANAR, IMAGES_DIRNAME, SCHEMA_VERSION, pair_id_from_image_ids
 from relaynav.database.store import DatabaseStore, ImageRecord, TwoViewGeometry, db_file
 from relaynav.database.sweep import sweep_parameters
 from relaynav.errors import DatabaseError, DegenerateGeometryError, InputError
-from relaynav.features import FeatureConfig, MatchConfig, default_whitening, extract_features, match_features
+from relaynav.features import (
+    FeatureConfig, Features, MatchConfig, Whitening, default_whitening, extract_features, match_features,
+)
 from relaynav.geometry.camera import intrinsics_from_fov
 
 #: Image file suffixes accepted by ``--images``.
@@ -181,17 +188,24 @@ class FolderSource:
     def __len__(self) -> int:
         return len(self.files)
 
+    def camera(self, width: int, height: int) -> tuple[np.ndarray, str]:
+        """``(K (3, 3), K_source)`` of an image of this size (the user's K or the guess)."""
+        if self.K is not None:
+            return self.K, "user"
+        return intrinsics_from_fov(width, height, 60.0), "guess:vfov60"
+
+    def name(self, index: int) -> str:
+        """The ``images.source`` of image ``index``: its path relative to the folder."""
+        return str(self.files[index].relative_to(self.folder))
+
     def get(self, index: int) -> SourceImage:
         path = self.files[index]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(f"cannot read image {path}")
         h, w = bgr.shape[:2]
-        if self.K is not None:
-            K, src = self.K, "user"
-        else:
-            K, src = intrinsics_from_fov(w, h, 60.0), "guess:vfov60"
-        return SourceImage(bgr=bgr, K=K, K_source=src, source=str(path.relative_to(self.folder)), T_world_cam=None)
+        K, src = self.camera(w, h)
+        return SourceImage(bgr=bgr, K=K, K_source=src, source=self.name(index), T_world_cam=None)
 
     def close(self) -> None:
         pass
@@ -226,16 +240,25 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _write_png_atomic(path: Path, bgr: np.ndarray) -> None:
+def encode_png(bgr: np.ndarray, what: str = "image") -> bytes:
+    """PNG bytes of a BGR uint8 (H, W, 3) image (OpenCV's encoder, default settings)."""
     ok, buf = cv2.imencode(".png", bgr)
     if not ok:
-        raise DatabaseError(f"cannot encode {path.name} as PNG")
+        raise DatabaseError(f"cannot encode {what} as PNG")
+    return buf.tobytes()
+
+
+def decode_png(data: bytes, what: str = "image") -> np.ndarray:
+    """BGR uint8 (H, W, 3) pixels of PNG bytes (what ``cv2.imread`` gives for the file)."""
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DatabaseError(f"cannot decode {what} as PNG")
+    return bgr
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
+    tmp.write_bytes(data)
     os.replace(tmp, path)
 
 
@@ -267,6 +290,99 @@ def candidate_pairs(index: RetrievalIndex, image_ids, features, top_k: int,
     return pairs
 
 
+@dataclass(frozen=True, eq=False)
+class ImageUnit:
+    """One image ready to be stored (stage 1's unit of work, whatever computed it).
+
+    ``png`` is the exact file content written to ``images/``; ``features`` were extracted
+    from its decoded pixels.
+    """
+
+    image_id: int
+    png: bytes
+    width: int
+    height: int
+    K: np.ndarray
+    K_source: str
+    source: str
+    T_world_cam: np.ndarray | None
+    features: Features
+
+
+@dataclass(frozen=True, eq=False)
+class PairResult:
+    """One tried pair (stage 3's unit of work): verified (``geometry``) or rejected."""
+
+    image_id1: int
+    image_id2: int
+    votes: float
+    n_candidates: int
+    geometry: TwoViewGeometry | None
+    message: str
+
+
+def image_unit(image_id: int, png: bytes, features_config: FeatureConfig, whitening: Whitening,
+               K: np.ndarray, K_source: str, source: str, T_world_cam: np.ndarray | None) -> ImageUnit:
+    """Decode ``png`` and extract its features: the pure part of stage 1."""
+    bgr = decode_png(png, image_name(image_id))  # features of exactly what is stored
+    feats = extract_features(bgr, features_config, whitening)
+    return ImageUnit(image_id, png, bgr.shape[1], bgr.shape[0], K, K_source, source, T_world_cam, feats)
+
+
+def verify_pair(image_id1: int, image_id2: int, votes: float, fa: Features, fb: Features,
+                config: MatchConfig) -> PairResult:
+    """Match and verify one pair (``image_id1 < image_id2``): the pure part of stage 3.
+
+    RANSAC is seeded with ``config.seed`` before each estimation, so the result depends
+    on the two feature sets and the config only (not on which pairs ran before).
+    """
+    try:
+        m = match_features(fa, fb, config)
+    except DegenerateGeometryError as exc:
+        return PairResult(image_id1, image_id2, votes, 0, None, str(exc))
+    geo = TwoViewGeometry(image_id1, image_id2, m.inlier_pairs, m.H_b_a, CONFIG_PLANAR, m.rms_error_px)
+    return PairResult(image_id1, image_id2, votes, m.n_candidates, geo, "")
+
+
+class SerialEngine:
+    """Computes the three stages in this process, one unit after the other (the default).
+
+    The engine protocol of :func:`run_build`: ``image_units`` yields an
+    :class:`ImageUnit` per index of ``todo``, IN THAT ORDER; ``candidate_pairs`` returns
+    ``{(id1, id2): votes}``; ``verify_pairs`` yields a :class:`PairResult` per pair, in
+    any order; ``close`` releases what the engine holds (called once, also on errors).
+    """
+
+    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening):
+        for i in todo:
+            img = source.get(i)
+            png = encode_png(img.bgr, image_name(i + 1))
+            yield image_unit(i + 1, png, config.feature, whitening, img.K, img.K_source, img.source,
+                             img.T_world_cam)
+
+    def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
+                        projection: np.ndarray, config: BuildConfig, progress: bool) -> dict:
+        index = RetrievalIndex(ids, features, config.index, mean=mean, projection=projection)
+        return candidate_pairs(index, ids, features, config.top_k, progress)
+
+    def verify_pairs(self, todo: list[tuple[int, int, int, float]], by_id: dict[int, Features],
+                     config: BuildConfig):
+        for _, a, b, votes in todo:
+            yield verify_pair(a, b, votes, by_id[a], by_id[b], config.match)
+
+    def close(self) -> None:
+        pass
+
+
+def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
+    """PNG (atomically) then its row, keypoints and descriptors (one transaction)."""
+    name = image_name(u.image_id)
+    _write_bytes_atomic(out_dir / name, u.png)
+    cid = store.add_camera(u.width, u.height, u.K, u.K_source)
+    store.add_image(ImageRecord(u.image_id, name, u.width, u.height, cid, u.source,
+                                hashlib.sha256(u.png).hexdigest(), u.T_world_cam), u.features)
+
+
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
                    progress: bool = True, callback: Callable[[str, int], None] | None = None) -> BuildReport:
     """Build (or resume building) an image database in ``out_dir`` (see module doc).
@@ -291,18 +407,37 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
     DatabaseError
         ``out_dir`` already holds a database and ``resume`` is False; settings differ
         from the interrupted build's; the database cannot be written.
+
+    See Also
+    --------
+    relaynav.database.distributed.build_database_distributed : the same build, its
+        stages computed on a Dask cluster (same database).
     """
+    return run_build(source, out_dir, config, resume, progress, callback, SerialEngine())
+
+
+def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, progress: bool,
+              callback: Callable[[str, int], None] | None, engine) -> BuildReport:
+    """:func:`build_database` with the stages computed by ``engine`` (see
+    :class:`SerialEngine`); this process alone writes the database, one transaction per
+    unit, in the same order whatever the engine: images by id, pairs as they come (their
+    rows do not depend on the order), then the graph."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    exists = db_file(out_dir).is_file()
-    if exists and not resume:
-        raise DatabaseError(f"{out_dir} already holds a database: pass --resume to continue it, "
-                            "or choose another --out")
-    settings = json.loads(json.dumps(
-        {"build": config.to_settings(), "source": source.settings(), "schema_version": SCHEMA_VERSION}))
-    whitening = default_whitening()
-    (out_dir / IMAGES_DIRNAME).mkdir(parents=True, exist_ok=True)
-    store = DatabaseStore(out_dir, create=True)
+    try:
+        exists = db_file(out_dir).is_file()
+        if exists and not resume:
+            raise DatabaseError(f"{out_dir} already holds a database: pass --resume to continue it, "
+                                "or choose another --out")
+        settings = json.loads(json.dumps(
+            {"build": config.to_settings(), "source": source.settings(), "schema_version": SCHEMA_VERSION}))
+        whitening = default_whitening()
+        (out_dir / IMAGES_DIRNAME).mkdir(parents=True, exist_ok=True)
+        store = DatabaseStore(out_dir, create=True)
+    except BaseException:
+        engine.close()
+        source.close()
+        raise
     try:
         old = store.settings()
         if old and old != settings:
@@ -324,17 +459,9 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
         todo = [i for i in range(len(source)) if i + 1 not in have]
         added = 0
         try:
-            for i in _progress(todo, progress, desc="images", unit="img"):
-                iid = i + 1
-                img = source.get(i)
-                name = image_name(iid)
-                path = out_dir / name
-                _write_png_atomic(path, img.bgr)
-                bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)  # features of exactly what is stored
-                feats = extract_features(bgr, config.feature, whitening)
-                cid = store.add_camera(bgr.shape[1], bgr.shape[0], img.K, img.K_source)
-                store.add_image(ImageRecord(iid, name, bgr.shape[1], bgr.shape[0], cid, img.source,
-                                            _sha256(path), img.T_world_cam), feats)
+            units = engine.image_units(source, todo, config, whitening)
+            for u in _progress(units, progress, desc="images", unit="img", total=len(todo)):
+                _store_image(store, out_dir, u)
                 added += 1
                 if callback is not None:
                     callback("image", added)
@@ -348,28 +475,23 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
         if len(ids) < 2:
             raise DatabaseError(f"a database needs at least 2 images, {out_dir} has {len(ids)}")
         feats_all = [store.read_features(i) for i in ids]
-        index = RetrievalIndex(ids, feats_all, config.index)
-        store.write_array("index_mean", index.mean)
-        store.write_array("index_projection", index.projection)
-        pairs = candidate_pairs(index, ids, feats_all, config.top_k, progress)
+        mean, projection = fit_projection(np.concatenate([f.descriptors for f in feats_all]),
+                                          config.index.n_components)
+        store.write_array("index_mean", mean)
+        store.write_array("index_projection", projection)
+        pairs = engine.candidate_pairs(ids, feats_all, mean, projection, config, progress)
         t_idx = time.perf_counter() - t_idx
 
         # 3. pairs
         t_pairs = time.perf_counter()
         tried = store.tried_pairs()
         by_id = dict(zip(ids, feats_all))
-        todo_pairs = sorted((pair_id_from_image_ids(a, b), a, b) for a, b in pairs
+        todo_pairs = sorted((pair_id_from_image_ids(a, b), a, b, votes) for (a, b), votes in pairs.items()
                             if pair_id_from_image_ids(a, b) not in tried)
         n_added = 0
-        for _, a, b in _progress(todo_pairs, progress, desc="pairs", unit="pair"):
-            votes = pairs[(a, b)]
-            try:
-                m = match_features(by_id[a], by_id[b], config.match)
-            except DegenerateGeometryError as exc:
-                store.add_pair_result(a, b, votes, 0, None, str(exc))
-            else:
-                geo = TwoViewGeometry(a, b, m.inlier_pairs, m.H_b_a, CONFIG_PLANAR, m.rms_error_px)
-                store.add_pair_result(a, b, votes, m.n_candidates, geo, "")
+        results = engine.verify_pairs(todo_pairs, by_id, config)
+        for r in _progress(results, progress, desc="pairs", unit="pair", total=len(todo_pairs)):
+            store.add_pair_result(r.image_id1, r.image_id2, r.votes, r.n_candidates, r.geometry, r.message)
             n_added += 1
             if callback is not None:
                 callback("pair", n_added)
@@ -382,4 +504,7 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
                            time.perf_counter() - t0)
     finally:
-        store.close()
+        try:
+            engine.close()
+        finally:
+            store.close()

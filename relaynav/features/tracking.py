@@ -41,6 +41,8 @@ class TrackerConfig:
     snap_radius_px: float = 1.5
     outlier_px: float = 2.0
     min_matches: int = 8
+    lock_radius_px: float = 10.0
+    lock_window_px: int = 15
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -123,8 +125,10 @@ def match_start_goal(img_start, img_goal, cfg: TrackerConfig = TrackerConfig()) 
 
 
 def transfer_points(img_src, img_dst, x_src_px: np.ndarray, cfg: TrackerConfig = TrackerConfig()):
-    """Find points of one image in another: SIFT homography of the dominant plane, then each
-    transferred point snapped to a Harris corner of ``img_dst`` within ``match_radius_px``.
+    """Find points of one image in another: the SIFT homography of the dominant plane
+    predicts each point, and pyramidal KLT from ``img_src`` at the point to ``img_dst``
+    (started at the prediction) refines it. The points may come from any detector: KLT
+    finds the same physical point, where snapping to this module's corners would not.
 
     Returns ``(x_dst_px (n, 2), found (n,) bool)``; used at a relay hand-over to find the
     next segment's points (given in the relay image) in the current frame.
@@ -132,14 +136,19 @@ def transfer_points(img_src, img_dst, x_src_px: np.ndarray, cfg: TrackerConfig =
     m = match_start_goal(img_dst, img_src, cfg)  # G maps src pixels to dst pixels
     y = np.column_stack([x_src_px, np.ones(len(x_src_px))]) @ m.G_start_goal.T
     pred = y[:, :2] / y[:, 2:3]
-    corners = detect_corners(to_gray(img_dst), cfg, max_corners=4 * cfg.max_corners)
-    if len(corners) == 0:
-        return pred, np.zeros(len(pred), dtype=bool)
-    dist, j = cKDTree(corners).query(pred, distance_upper_bound=cfg.match_radius_px)
-    found = np.isfinite(dist)
-    out = pred.copy()
-    out[found] = corners[j[found]]
-    return out, found
+    g_src, g_dst = to_gray(img_src), to_gray(img_dst)
+    w = cfg.klt_window_px
+    p0 = np.asarray(x_src_px, np.float32).reshape(-1, 1, 2)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(g_src, g_dst, p0, pred.astype(np.float32).reshape(-1, 1, 2).copy(),
+                                         winSize=(w, w), maxLevel=cfg.klt_levels,
+                                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003),
+                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p1 = p1.reshape(-1, 2).astype(float)
+    h, wd = g_dst.shape
+    found = (st.ravel() == 1) & (np.linalg.norm(p1 - pred, axis=1) < 3.0)
+    found &= (p1[:, 0] >= cfg.border_px) & (p1[:, 0] < wd - cfg.border_px)
+    found &= (p1[:, 1] >= cfg.border_px) & (p1[:, 1] < h - cfg.border_px)
+    return np.where(found[:, None], p1, pred), found
 
 
 class ImageFeatureTracker:
@@ -152,8 +161,15 @@ class ImageFeatureTracker:
     name = "image"
 
     def __init__(self, img_start, x_start_px: np.ndarray, x_goal_px: np.ndarray,
-                 cfg: TrackerConfig = TrackerConfig(), valid=None):
+                 cfg: TrackerConfig = TrackerConfig(), valid=None, goal_image=None):
         self.cfg = cfg
+        # Near the goal each point is measured by KLT from the goal image at its goal
+        # position ("re-match to the goal image's points"): the measurement is then the
+        # same physical point as the goal position, whatever detector produced it, so
+        # the servo's final error is the controller's, not the detectors' disagreement.
+        self.goal_gray = None if goal_image is None else to_gray(goal_image)
+        self.n_locked = 0
+        self.lost = {"klt": 0, "forward_backward": 0, "border": 0, "outlier": 0}
         self.prev = to_gray(img_start)
         self.x_goal_px = np.asarray(x_goal_px, dtype=float)
         self.pts = np.asarray(x_start_px, dtype=float).copy()
@@ -179,12 +195,18 @@ class ImageFeatureTracker:
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(self.prev, gray, p0, None, **lk)
             p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev, p1, None, **lk)
             fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
-            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_max_px)
+            ok_klt = (st1.ravel() == 1) & (st2.ravel() == 1)
+            ok_fb = fb < cfg.fb_max_px
             new = p1.reshape(-1, 2).astype(float)
             h, w = gray.shape
-            ok &= (new[:, 0] >= 2) & (new[:, 0] < w - 2) & (new[:, 1] >= 2) & (new[:, 1] < h - 2)
-            # Snap to fresh corners: removes the frame-to-frame drift.
-            corners = detect_corners(gray, cfg, max_corners=4 * cfg.max_corners)
+            ok_border = (new[:, 0] >= 2) & (new[:, 0] < w - 2) & (new[:, 1] >= 2) & (new[:, 1] < h - 2)
+            ok = ok_klt & ok_fb & ok_border
+            self.lost["klt"] += int((~ok_klt).sum())
+            self.lost["forward_backward"] += int((ok_klt & ~ok_fb).sum())
+            self.lost["border"] += int((ok_klt & ok_fb & ~ok_border).sum())
+            # Snap to fresh corners: removes the frame-to-frame drift (only for points that
+            # are this module's corners: snap_radius_px = 0 turns it off).
+            corners = detect_corners(gray, cfg, max_corners=4 * cfg.max_corners) if cfg.snap_radius_px > 0 else []
             if len(corners):
                 dist, j = cKDTree(corners).query(new, distance_upper_bound=cfg.snap_radius_px)
                 snap = np.isfinite(dist) & ok
@@ -193,9 +215,30 @@ class ImageFeatureTracker:
             self.pts[idx] = new
             self.valid[idx[~ok]] = False
             self._reject_outliers()
+            self._lock_to_goal(gray)
         self.prev = gray
         s = np.where(self.valid[:, None], self.pts, np.nan)
         return s, self.valid.copy()
+
+    def _lock_to_goal(self, gray: np.ndarray) -> None:
+        v = np.flatnonzero(self.valid)
+        self.n_locked = 0
+        if self.goal_gray is None or len(v) < 4:
+            return
+        err = np.linalg.norm(self.pts[v] - self.x_goal_px[v], axis=1)
+        if np.median(err) > self.cfg.lock_radius_px:
+            return
+        w = self.cfg.lock_window_px
+        p0 = self.x_goal_px[v].astype(np.float32).reshape(-1, 1, 2)
+        init = self.pts[v].astype(np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            self.goal_gray, gray, p0, init.copy(), winSize=(w, w), maxLevel=2,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1 = p1.reshape(-1, 2).astype(float)
+        ok = (st.ravel() == 1) & (np.linalg.norm(p1 - self.pts[v], axis=1) < 2.0)
+        self.pts[v[ok]] = p1[ok]
+        self.n_locked = int(ok.sum())
 
     def _reject_outliers(self) -> None:
         """Drop tracks far off the dominant plane's homography (when the scene is mostly planar)."""
@@ -211,3 +254,4 @@ class ImageFeatureTracker:
         err = transfer_error_px(G, self.x_goal_px[v], self.pts[v])
         if np.mean(err < self.cfg.outlier_px) > 0.7:
             self.valid[v[err >= self.cfg.outlier_px]] = False
+            self.lost["outlier"] += int((err >= self.cfg.outlier_px).sum())

@@ -120,16 +120,24 @@ class RelayImageFeatures:
 
     name = "image"
 
-    def __init__(self, plan, duration_s: float, relay_images, start_frame_rgb, lead_s: float = 0.5):
-        from relaynav.features.tracking import ImageFeatureTracker
+    def __init__(self, plan, duration_s: float, relay_images, start_frame_rgb, lead_s: float = 0.5,
+                 tracker_config=None):
+        from relaynav.features.tracking import ImageFeatureTracker, TrackerConfig
+
+        # The links' points must be the tracker's own corners (relaynav.features.tracking.
+        # match_start_goal): snapping to fresh corners would move any other detector's
+        # points off their physical points (measured: most tracks then fail the outlier gate).
+        self.cfg = tracker_config or TrackerConfig()
 
         self.plan, self.duration_s, self.lead_s = plan, duration_s, lead_s
         self.relay_images = relay_images  # I_0 .. I_N (RGB or gray)
         self.slices = segment_slices(plan)
         seg1 = plan.segment(1)
-        self.trackers = {1: ImageFeatureTracker(start_frame_rgb, seg1.x_start_px, seg1.x_goal_px)}
+        self.trackers = {1: ImageFeatureTracker(start_frame_rgb, seg1.x_start_px, seg1.x_goal_px, self.cfg,
+                                                goal_image=relay_images[1])}
         self.started = {1}
         self.handover_found = []  # (segment, found, total) at each start
+        self.lost_per_segment = {}  # segment -> tracks lost by cause
 
     def measure(self, T_world_cam, frame=None, t_s=0.0):
         from relaynav.errors import DegenerateGeometryError
@@ -140,15 +148,16 @@ class RelayImageFeatures:
             seg = self.plan.segment(i)
             img = frame.rgb if hasattr(frame, "rgb") else frame
             try:
-                x, found = transfer_points(self.relay_images[i - 1], img, seg.x_start_px)
+                x, found = transfer_points(self.relay_images[i - 1], img, seg.x_start_px, self.cfg)
             except DegenerateGeometryError:
                 x, found = seg.x_start_px.copy(), np.zeros(seg.n_points, dtype=bool)
             self.handover_found.append((i, int(found.sum()), seg.n_points))
-            tr = ImageFeatureTracker(img, x, seg.x_goal_px, valid=found)
+            tr = ImageFeatureTracker(img, x, seg.x_goal_px, self.cfg, valid=found, goal_image=self.relay_images[i])
             self.trackers[i] = tr
             self.started.add(i)
         for i in list(self.trackers):
             if i not in need and i < max(need):
+                self.lost_per_segment[i] = dict(self.trackers[i].lost)
                 del self.trackers[i]  # a finished segment: stop tracking its points
         s = np.full((self.slices[-1].stop, 2), np.nan)
         valid = np.zeros(len(s), dtype=bool)

@@ -103,12 +103,6 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat)
         relays = chain.n_links - 1
         chain_info = chain.to_dict()
-        try:
-            plan = plan_relay(chain.to_chain_data(), K_hat, d_goal=d_hat, criterion=cfg.criterion,
-                              max_transfer_error_px=max_chain_error_px, v_max=0.6 * cfg.v_max, w_max=0.6 * cfg.w_max)
-        except PlanningError as exc:
-            return _no_run(cfg, "no_plan", f"no plan: {exc}", relays, chain_info, K_hat)
-        duration = plan.duration(0.6 * cfg.v_max, 0.6 * cfg.w_max)
         relay_imgs = [start_rgb]
         for p in chain.image_paths[1:-1]:
             bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
@@ -116,6 +110,25 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
             relay_imgs.append(bgr[..., ::-1])
         relay_imgs.append(goal_rgb)
+        # The database chose the images; the servo's own front end (Harris corners matched
+        # through a SIFT homography, the corners its tracker snaps to) gives each link's
+        # points, so that tracked and planned points are the same corners.
+        from relaynav.errors import DegenerateGeometryError
+        from relaynav.features.tracking import match_start_goal
+        from relaynav.planning.relay import RelayChainData
+
+        try:
+            links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
+        except DegenerateGeometryError as exc:
+            return _no_run(cfg, "no_plan", f"no plan: a relay link does not match with the servo's features: {exc}",
+                           relays, chain_info, K_hat)
+        chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
+        try:
+            plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                              max_transfer_error_px=max_chain_error_px, v_max=0.6 * cfg.v_max, w_max=0.6 * cfg.w_max)
+        except PlanningError as exc:
+            return _no_run(cfg, "no_plan", f"no plan: {exc}", relays, chain_info, K_hat)
+        duration = plan.duration(0.6 * cfg.v_max, 0.6 * cfg.w_max)
         gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
         ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
         feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
@@ -157,5 +170,9 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                                       controller="planned-relay", features=cfg.features)
         if writer is not None:
             writer.finish(res.status, metrics, detail=res.message)
+        for i, tr in feats.trackers.items():
+            feats.lost_per_segment[i] = dict(tr.lost)
+        chain_info = {**chain_info, "handover_found": feats.handover_found,
+                      "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
         return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, plan.diagnostics.to_dict(),
                                duration, K_hat, Path(log_path) if log_path else None, res)

@@ -174,7 +174,8 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
 
             match = match_start_goal(start_frame.rgb, goal_frame.rgb)
             x_start, x_goal = match.x_start_px, match.x_goal_px
-            make_features = lambda rows: ImageFeatureTracker(start_frame.rgb, x_start[rows], x_goal[rows])  # noqa: E731
+            make_features = lambda rows: ImageFeatureTracker(start_frame.rgb, x_start[rows], x_goal[rows],  # noqa: E731
+                                                             goal_image=goal_frame.rgb)
         if len(x_start) < 4:
             raise SimulationError(f"only {len(x_start)} features are visible in both the start and goal views")
 
@@ -204,6 +205,7 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
             # plan at 60 % of the limits: room for the feedback term
             duration = plan.duration(0.6 * cfg.v_max, 0.6 * cfg.w_max)
         except PlanningError as exc:
+            plan, diag, duration = None, None, None
             message = f"no plan: {exc}"
         stack_kin.close()
         if plan is None:

@@ -1,0 +1,455 @@
+"""Database builds on a Dask cluster: the indexer's stages as pure tasks, one writer.
+
+:func:`build_database_distributed` is :func:`~relaynav.database.build.build_database`
+with the three compute stages run as tasks on a ``dask.distributed`` cluster (a
+``LocalCluster`` of ``workers`` processes it starts, or an existing ``scheduler``):
+
+1. **images**: one task per image, ``extract_task`` (decode the PNG, extract features);
+2. **index**: the client fits the PCA projection (as the serial build), broadcasts the
+   descriptors once, and ``retrieve_task`` queries ``query_chunk`` images per task
+   against a :class:`~relaynav.database.index.RetrievalIndex` rebuilt (once) on each
+   worker;
+3. **pairs**: ``verify_task`` matches and verifies ``pair_chunk`` consecutive pairs (in
+   pair-id order, so a chunk shares its first image); each image's features are
+   scattered once and move between workers as dask needs them.
+
+The client process is the only writer: it writes each result to SQLite as it arrives
+(``as_completed``), in the same transactions as the serial build (an image with its
+keypoints and descriptors; a tried pair with its geometry; the graph with the completion
+flag), so a build interrupted anywhere resumes, with or without workers.
+
+What travels: plain data only. Tasks get numpy arrays, bytes, ``BuildConfig.to_settings()``
+dicts and ``Whitening.to_arrays()`` dicts and rebuild the frozen configs on the worker;
+they return dicts of arrays. Images travel as
+
+- **PNG bytes** (``image_transport="bytes"``): the client renders (sweep: one EGL
+  simulator, in the client) or reads the image, encodes the PNG it will store and sends
+  those bytes; the worker decodes them. Works with any cluster. The default for sweeps
+  and for an existing ``scheduler``;
+- **paths** (``image_transport="path"``, folder sources only): the worker reads the
+  source file itself, encodes the PNG and returns its bytes with the features (the
+  client writes the file). Only for storage every worker sees at the same path; the
+  default for a folder on a ``LocalCluster`` started here (same machine). Workers must
+  run the same OpenCV as the client, or the stored PNG bytes (not the pixels) may differ.
+
+Determinism (the same database whatever the number of workers): image ids are the
+source indices + 1 and images are written in id order (results are buffered until their
+turn, at most ``window`` in flight), so camera ids too are those of the serial build;
+the projection is fitted by the client on all descriptors in id order; a retrieval result
+depends only on the index and the query, and pairs keep the largest vote over both sides
+(order-free); a pair's geometry depends only on its two feature sets and the match config
+(RANSAC is reseeded with ``MatchConfig.seed`` before every estimation, in the worker's
+single task thread); pair rows are keyed by pair id, so their arrival order changes no
+table's content. ``tests/test_distributed_build.py`` compares the tables blob by blob.
+
+Dask is optional: importing this module does not import it; calling
+:func:`build_database_distributed` without it raises :class:`MissingDependencyError`
+naming ``pip install "relaynav[dask]"``. Workers on other machines need relaynav (same
+version) installed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from relaynav.database.build import (
+    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, decode_png, encode_png, image_name, run_build,
+    verify_pair,
+)
+from relaynav.database.index import RetrievalIndex
+from relaynav.database.schema import CONFIG_PLANAR
+from relaynav.database.store import TwoViewGeometry
+from relaynav.errors import InputError, RelaynavError
+from relaynav.features import Features, Whitening, extract_features
+
+#: What to install for distributed builds.
+DASK_INSTALL_HINT = 'pip install "relaynav[dask]"'
+
+#: ``image_transport`` values.
+IMAGE_TRANSPORTS = ("auto", "bytes", "path")
+
+
+class MissingDependencyError(RelaynavError):
+    """An optional dependency is not installed (the message names the ``pip install``)."""
+
+
+def import_distributed():
+    """The ``distributed`` module, or :class:`MissingDependencyError` naming the install."""
+    try:
+        import distributed
+    except ImportError:
+        raise MissingDependencyError(
+            f"distributed builds (--workers, --scheduler) need Dask: {DASK_INSTALL_HINT}") from None
+    return distributed
+
+
+# ------------------------------------------------------------------ plain-data codecs
+
+def features_to_arrays(features: Features) -> dict:
+    """A :class:`Features` as a dict of plain arrays (what crosses process boundaries)."""
+    return {"keypoints_px": features.keypoints_px, "descriptors": features.descriptors,
+            "level": features.level, "scale": features.scale,
+            "image_size": (int(features.image_size[0]), int(features.image_size[1]))}
+
+
+def features_from_arrays(d: dict) -> Features:
+    """Inverse of :func:`features_to_arrays`."""
+    return Features(keypoints_px=np.asarray(d["keypoints_px"], np.float64),
+                    descriptors=np.asarray(d["descriptors"], np.float32),
+                    level=np.asarray(d["level"], np.int64), scale=np.asarray(d["scale"], np.float64),
+                    image_size=tuple(int(v) for v in d["image_size"]))
+
+
+# ------------------------------------------------------------------ worker tasks (pure)
+
+def extract_task(item: dict, build_settings: dict, whitening_arrays: dict) -> dict:
+    """Features of one image. ``item``: ``{"image_id", "png": bytes}`` or
+    ``{"image_id", "path": str}`` (then the PNG is encoded here and returned).
+
+    Returns ``{"image_id", "png" (bytes or None), "width", "height", "features"
+    (features_to_arrays), "seconds"}``.
+    """
+    t0 = time.perf_counter()
+    config = BuildConfig.from_settings(build_settings)
+    whitening = Whitening.from_arrays(whitening_arrays)
+    iid = int(item["image_id"])
+    returned_png = None
+    if "png" in item:
+        png = item["png"]
+    else:
+        bgr = cv2.imread(str(item["path"]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"cannot read image {item['path']}")
+        png = returned_png = encode_png(bgr, image_name(iid))
+    bgr = decode_png(png, image_name(iid))  # features of exactly what is stored
+    feats = extract_features(bgr, config.feature, whitening)
+    return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
+            "features": features_to_arrays(feats), "seconds": time.perf_counter() - t0}
+
+
+#: Per worker process: the retrieval index of the current build (token, index).
+_INDEX_CACHE: dict[str, RetrievalIndex] = {}
+
+
+def index_payload(image_ids: list[int], features: list[Features], mean: np.ndarray,
+                  projection: np.ndarray) -> dict:
+    """Everything a worker needs to rebuild the retrieval index, as a few flat arrays."""
+    return {"image_ids": np.asarray(image_ids, np.int64),
+            "counts": np.array([len(f) for f in features], np.int64),
+            "keypoints_px": np.concatenate([f.keypoints_px.reshape(-1, 2) for f in features]),
+            "descriptors": np.concatenate([f.descriptors for f in features]),
+            "level": np.concatenate([f.level for f in features]),
+            "scale": np.concatenate([f.scale for f in features]),
+            "image_size": np.array([f.image_size for f in features], np.int64).reshape(-1, 2),
+            "mean": np.asarray(mean, np.float64), "projection": np.asarray(projection, np.float64)}
+
+
+def _payload_features(p: dict) -> list[Features]:
+    bounds = np.r_[0, np.cumsum(p["counts"])]
+    return [Features(keypoints_px=p["keypoints_px"][s:e], descriptors=p["descriptors"][s:e], level=p["level"][s:e],
+                     scale=p["scale"][s:e], image_size=(int(p["image_size"][j, 0]), int(p["image_size"][j, 1])))
+            for j, (s, e) in enumerate(zip(bounds[:-1], bounds[1:]))]
+
+
+def retrieve_task(token: str, payload: dict, build_settings: dict, positions: list[int]) -> dict:
+    """The ``top_k`` retrieved images of the images at ``positions`` (in the payload).
+
+    Returns ``{"hits": [(image_id, [(image_id, votes), ...]), ...], "seconds"}``. The
+    index is built once per worker and build (``token``) and kept for the next tasks.
+    """
+    t0 = time.perf_counter()
+    config = BuildConfig.from_settings(build_settings)
+    feats = _payload_features(payload)
+    index = _INDEX_CACHE.get(token)
+    if index is None:
+        _INDEX_CACHE.clear()
+        index = RetrievalIndex(payload["image_ids"].tolist(), feats, config.index,
+                               mean=payload["mean"], projection=payload["projection"])
+        _INDEX_CACHE[token] = index
+    ids = payload["image_ids"]
+    hits = [(int(ids[j]), index.retrieve(feats[j], config.top_k, exclude_image_id=int(ids[j]))) for j in positions]
+    return {"hits": hits, "seconds": time.perf_counter() - t0}
+
+
+def clear_worker_cache() -> None:
+    """Drop the cached retrieval index of this worker process."""
+    _INDEX_CACHE.clear()
+
+
+def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], features: list[dict],
+                build_settings: dict) -> dict:
+    """Match and verify pairs ``(id1, id2, votes)``; ``features[k]`` belongs to ``image_ids[k]``.
+
+    Returns ``{"results": [dict per pair], "seconds"}``; a result is ``{"a", "b", "votes",
+    "n_candidates", "inlier_pairs", "H", "rms_px", "message"}`` (the three geometry values
+    None for a rejected pair): :func:`relaynav.database.build.verify_pair` as plain data.
+    """
+    t0 = time.perf_counter()
+    config = BuildConfig.from_settings(build_settings).match
+    by_id = {int(i): features_from_arrays(f) for i, f in zip(image_ids, features)}
+    out = []
+    for a, b, votes in pairs:
+        p = verify_pair(int(a), int(b), float(votes), by_id[a], by_id[b], config)
+        g = p.geometry
+        out.append({"a": p.image_id1, "b": p.image_id2, "votes": p.votes, "n_candidates": int(p.n_candidates),
+                    "inlier_pairs": None if g is None else np.asarray(g.inlier_pairs),
+                    "H": None if g is None else np.asarray(g.H_2_1),
+                    "rms_px": None if g is None else float(g.rms_px), "message": p.message})
+    return {"results": out, "seconds": time.perf_counter() - t0}
+
+
+def _pair_result(r: dict) -> PairResult:
+    geo = None
+    if r["inlier_pairs"] is not None:
+        geo = TwoViewGeometry(r["a"], r["b"], r["inlier_pairs"], r["H"], CONFIG_PLANAR, r["rms_px"])
+    return PairResult(r["a"], r["b"], r["votes"], r["n_candidates"], geo, r["message"])
+
+
+def limit_threads() -> None:
+    """One OpenCV thread per worker process (workers are single-threaded processes)."""
+    cv2.setNumThreads(1)
+
+
+# ------------------------------------------------------------------ the engine
+
+@dataclass
+class TaskStats:
+    """Tasks, units (images, queries, pairs) and worker compute seconds of one stage."""
+
+    tasks: int = 0
+    units: int = 0
+    seconds: float = 0.0
+
+    def add(self, units: int, seconds: float) -> None:
+        self.tasks += 1
+        self.units += units
+        self.seconds += float(seconds)
+
+
+class DaskEngine:
+    """The stages of :func:`~relaynav.database.build.run_build` as tasks on ``client``
+    (see the module doc). ``window``: images in flight (submitted, not yet stored)."""
+
+    def __init__(self, client, image_transport: str = "bytes", window: int | None = None,
+                 query_chunk: int = 32, pair_chunk: int = 16):
+        if image_transport not in ("bytes", "path"):
+            raise InputError(f"image_transport must be 'bytes' or 'path', got {image_transport!r}")
+        if query_chunk < 1 or pair_chunk < 1:
+            raise InputError(f"query_chunk and pair_chunk must be >= 1, got {query_chunk}, {pair_chunk}")
+        self.client = client
+        self.n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+        self.image_transport = image_transport
+        self.window = int(window) if window else 4 * self.n_workers
+        self.query_chunk, self.pair_chunk = int(query_chunk), int(pair_chunk)
+        self.stats = {"image": TaskStats(), "retrieval": TaskStats(), "pair": TaskStats()}
+        self._futures: set = set()  # held on the cluster, released when consumed
+
+    # stage 1
+    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening):
+        from distributed import as_completed
+
+        settings, wh = config.to_settings(), whitening.to_arrays()
+        by_path = self.image_transport == "path" and isinstance(source, FolderSource)
+        meta: dict[int, tuple] = {}
+        ready: dict[int, dict] = {}
+        ac = as_completed()
+        order = [i + 1 for i in todo]
+        n_submitted = n_yielded = 0
+        while n_yielded < len(order):
+            while n_submitted < len(order) and n_submitted - n_yielded < self.window:
+                i = todo[n_submitted]
+                iid = i + 1
+                if by_path:
+                    item = {"image_id": iid, "path": str(source.files[i].resolve())}
+                    meta[iid] = (None, None, None, source.name(i), None)
+                else:
+                    img = source.get(i)
+                    png = encode_png(img.bgr, image_name(iid))
+                    item = {"image_id": iid, "png": png}
+                    meta[iid] = (png, img.K, img.K_source, img.source, img.T_world_cam)
+                fut = self.client.submit(extract_task, item, settings, wh, pure=False)
+                self._futures.add(fut)
+                ac.add(fut)
+                n_submitted += 1
+            while n_yielded < len(order) and order[n_yielded] in ready:
+                iid = order[n_yielded]
+                r = ready.pop(iid)
+                png, K, K_source, name, T = meta.pop(iid)
+                if png is None:
+                    png = r["png"]
+                    K, K_source = source.camera(r["width"], r["height"])
+                n_yielded += 1
+                yield ImageUnit(iid, png, r["width"], r["height"], K, K_source, name, T,
+                                features_from_arrays(r["features"]))
+            if n_yielded < len(order):
+                fut = next(ac)
+                r = fut.result()
+                self._futures.discard(fut)
+                self.stats["image"].add(1, r["seconds"])
+                ready[r["image_id"]] = r
+        self._futures.clear()
+
+    # stage 2
+    def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
+                        projection: np.ndarray, config: BuildConfig, progress: bool) -> dict:
+        from distributed import as_completed
+
+        settings = config.to_settings()
+        [payload] = self.client.scatter([index_payload(ids, features, mean, projection)], broadcast=True,
+                                        hash=False)
+        self._futures.add(payload)
+        chunks = [list(range(s, min(s + self.query_chunk, len(ids)))) for s in range(0, len(ids), self.query_chunk)]
+        futs = [self.client.submit(retrieve_task, payload.key, payload, settings, c, pure=False) for c in chunks]
+        self._futures.update(futs)
+        pairs: dict[tuple[int, int], float] = {}
+        for fut in as_completed(futs):
+            r = fut.result()
+            self._futures.discard(fut)
+            self.stats["retrieval"].add(len(r["hits"]), r["seconds"])
+            for iid, hits in r["hits"]:
+                for jid, votes in hits:
+                    key = (min(iid, jid), max(iid, jid))
+                    pairs[key] = max(pairs.get(key, 0.0), votes)  # order-free
+        self._futures.discard(payload)
+        del payload, futs
+        self.client.run(clear_worker_cache)
+        return pairs
+
+    # stage 3
+    def verify_pairs(self, todo: list[tuple[int, int, int, float]], by_id: dict[int, Features],
+                     config: BuildConfig):
+        from distributed import as_completed
+
+        if not todo:
+            return
+        settings = config.to_settings()
+        needed = sorted({a for _, a, _, _ in todo} | {b for _, _, b, _ in todo})
+        scattered = dict(zip(needed, self.client.scatter([features_to_arrays(by_id[i]) for i in needed],
+                                                         hash=False)))
+        self._futures.update(scattered.values())
+        futs = []
+        for s in range(0, len(todo), self.pair_chunk):
+            chunk = [(a, b, votes) for _, a, b, votes in todo[s:s + self.pair_chunk]]
+            cids = sorted({a for a, _, _ in chunk} | {b for _, b, _ in chunk})
+            futs.append(self.client.submit(verify_task, chunk, cids, [scattered[i] for i in cids], settings,
+                                           pure=False))
+        self._futures.update(futs)
+        done = as_completed(futs)
+        del futs  # a result is released once written
+        for fut in done:
+            r = fut.result()
+            self._futures.discard(fut)
+            self.stats["pair"].add(len(r["results"]), r["seconds"])
+            for res in r["results"]:
+                yield _pair_result(res)
+        self._futures.difference_update(scattered.values())
+
+    def close(self) -> None:
+        """Cancel whatever this build still has on the cluster (after an interruption)."""
+        if self._futures:
+            try:
+                self.client.cancel(list(self._futures))
+                self.client.run(clear_worker_cache)
+            except Exception:  # noqa: BLE001 - the cluster may already be gone
+                pass
+            self._futures.clear()
+
+
+# ------------------------------------------------------------------ the build
+
+@dataclass(frozen=True)
+class DistributedBuildReport(BuildReport):
+    """A :class:`BuildReport` with the cluster's share: workers and, per stage, tasks,
+    units and the seconds workers spent computing them (their sum, not wall time)."""
+
+    n_workers: int = 0
+    image_tasks: int = 0
+    image_task_s: float = 0.0
+    retrieval_tasks: int = 0
+    retrieval_task_s: float = 0.0
+    pair_tasks: int = 0
+    pair_task_s: float = 0.0
+
+
+def start_local_cluster(workers: int):
+    """``(cluster, client)``: a ``LocalCluster`` of ``workers`` single-threaded processes."""
+    distributed = import_distributed()
+    if int(workers) < 1:
+        raise InputError(f"workers must be >= 1, got {workers}")
+    cluster = distributed.LocalCluster(n_workers=int(workers), processes=True, threads_per_worker=1,
+                                       dashboard_address=":0")
+    client = distributed.Client(cluster)
+    client.run(limit_threads)
+    return cluster, client
+
+
+def build_database_distributed(source, out_dir: str | Path, config: BuildConfig = BuildConfig(),
+                               resume: bool = False, progress: bool = True,
+                               callback: Callable[[str, int], None] | None = None, *,
+                               workers: int | None = None, scheduler: str | None = None, client=None,
+                               image_transport: str = "auto", query_chunk: int = 32,
+                               pair_chunk: int = 16) -> DistributedBuildReport:
+    """:func:`~relaynav.database.build.build_database` on a Dask cluster (module doc).
+
+    Parameters
+    ----------
+    source, out_dir, config, resume, progress, callback
+        As :func:`~relaynav.database.build.build_database`; the database is the same.
+    workers : int, optional
+        Start a ``LocalCluster`` of this many processes (one thread each), closed at the end.
+    scheduler : str, optional
+        Address of an existing scheduler (``tcp://host:8786``).
+    client : distributed.Client, optional
+        An existing client (left open).
+    image_transport : {"auto", "bytes", "path"}
+        How images reach the workers (module doc); ``auto``: paths for a folder source on
+        a ``LocalCluster`` started here, PNG bytes otherwise.
+    query_chunk, pair_chunk : int
+        Retrieval queries and pair verifications per task.
+
+    Raises
+    ------
+    MissingDependencyError
+        Dask is not installed.
+    InputError
+        Not exactly one of ``workers``, ``scheduler``, ``client``; a bad option.
+    DatabaseError
+        As :func:`~relaynav.database.build.build_database`.
+    """
+    if sum(x is not None for x in (workers, scheduler, client)) != 1:
+        raise InputError("give exactly one of workers, scheduler or client, got "
+                         f"workers={workers!r}, scheduler={scheduler!r}, client={client!r}")
+    if image_transport not in IMAGE_TRANSPORTS:
+        raise InputError(f"image_transport must be one of {IMAGE_TRANSPORTS}, got {image_transport!r}")
+    distributed = import_distributed()
+    cluster = None
+    own_client = client is None
+    if workers is not None:
+        cluster, client = start_local_cluster(workers)
+    elif scheduler is not None:
+        try:
+            client = distributed.Client(scheduler)
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}") from None
+    if image_transport == "auto":
+        image_transport = "path" if cluster is not None and isinstance(source, FolderSource) else "bytes"
+    try:
+        engine = DaskEngine(client, image_transport, query_chunk=query_chunk, pair_chunk=pair_chunk)
+        rep = run_build(source, out_dir, config, resume, progress, callback, engine)
+        st = engine.stats
+        return DistributedBuildReport(
+            **{f.name: getattr(rep, f.name) for f in fields(BuildReport)}, n_workers=engine.n_workers,
+            image_tasks=st["image"].tasks, image_task_s=st["image"].seconds,
+            retrieval_tasks=st["retrieval"].tasks, retrieval_task_s=st["retrieval"].seconds,
+            pair_tasks=st["pair"].tasks, pair_task_s=st["pair"].seconds)
+    finally:
+        if own_client:
+            client.close()
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,127 @@
+"""Distributed builds (Dask): the same database as the serial build, resumable, optional.
+
+One LocalCluster of 2 single-threaded worker processes is shared by the module; the
+sweep is 20 views at 320x240 (as tests/test_database.py), top_k 4.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("distributed", reason='Dask is not installed (pip install "relaynav[dask]")')
+
+from relaynav.cli.main import main  # noqa: E402
+from relaynav.database import BuildConfig, FolderSource, SweepSource, build_database  # noqa: E402
+from relaynav.database.distributed import (  # noqa: E402
+    MissingDependencyError, build_database_distributed, import_distributed, start_local_cluster,
+)
+from relaynav.database.schema import TABLES  # noqa: E402
+from relaynav.sim.scene import load_scene  # noqa: E402
+
+COUNT, TOP_K = 20, 4
+CONFIG = BuildConfig(top_k=TOP_K)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    from relaynav.sim.simulator import Simulator
+
+    s = Simulator(load_scene("poster-wall"), robot="free", width=320, height=240)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster, client = start_local_cluster(2)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def _source(sim):
+    return SweepSource("poster-wall", count=COUNT, seed=3, width=320, height=240, simulator=sim)
+
+
+@pytest.fixture(scope="module")
+def serial_db(tmp_path_factory, sim):
+    out = tmp_path_factory.mktemp("serial") / "db"
+    build_database(_source(sim), out, CONFIG, progress=False)
+    return out
+
+
+def _dump(db_dir):
+    conn = sqlite3.connect(str(db_dir / "database.sqlite"))
+    try:
+        return {t: conn.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in TABLES} | {
+            "user_version": conn.execute("PRAGMA user_version").fetchall()}
+    finally:
+        conn.close()
+
+
+def _assert_same_database(a_dir, b_dir):
+    a, b = _dump(a_dir), _dump(b_dir)
+    for table in a:
+        assert len(a[table]) == len(b[table]), f"table {table}: {len(a[table])} rows vs {len(b[table])}"
+        for ra, rb in zip(a[table], b[table]):
+            assert ra == rb, f"table {table} differs at key {ra[0]!r}"  # blobs compared as bytes
+    names = sorted(p.name for p in (a_dir / "images").iterdir())
+    assert names == sorted(p.name for p in (b_dir / "images").iterdir())
+    for name in names:
+        assert (a_dir / "images" / name).read_bytes() == (b_dir / "images" / name).read_bytes(), name
+
+
+def test_two_workers_build_the_serial_database(tmp_path, serial_db, sim, client):
+    rep = build_database_distributed(_source(sim), tmp_path / "db", CONFIG, progress=False, client=client)
+    assert rep.n_workers == 2 and rep.n_images == COUNT and rep.n_edges > COUNT
+    assert rep.image_tasks == COUNT and rep.pair_tasks >= 2 and rep.pair_task_s > 0
+    _assert_same_database(serial_db, tmp_path / "db")
+
+
+def test_interrupted_build_resumes_with_workers(tmp_path, serial_db, sim, client):
+    out = tmp_path / "db"
+
+    def kill_at(stage, k_at):
+        def cb(s, k):
+            if s == stage and k == k_at:
+                raise KeyboardInterrupt
+        return cb
+
+    with pytest.raises(KeyboardInterrupt):  # a serial build, killed among the images
+        build_database(_source(sim), out, CONFIG, progress=False, callback=kill_at("image", 7))
+    with pytest.raises(KeyboardInterrupt):  # resumed on workers, killed among the pairs
+        build_database_distributed(_source(sim), out, CONFIG, resume=True, progress=False, client=client,
+                                   callback=kill_at("pair", 9))
+    rep = build_database_distributed(_source(sim), out, CONFIG, resume=True, progress=False, client=client)
+    assert rep.n_images_added == 0 and rep.n_pairs_added == rep.n_pairs_tried - 9
+    _assert_same_database(serial_db, out)
+
+
+def test_cli_workers_on_a_folder_by_paths(tmp_path, serial_db, capsys):
+    """``--workers 2`` on ``--images``: a LocalCluster started here, images sent as paths."""
+    folder = serial_db / "images"
+    build_database(FolderSource(folder), tmp_path / "serial", CONFIG, progress=False)
+    assert main(["build-db", "--images", str(folder), "--out", str(tmp_path / "dask"), "--top-k", str(TOP_K),
+                 "--workers", "2", "--quiet"]) == 0
+    assert "dask: 2 workers" in capsys.readouterr().out
+    _assert_same_database(tmp_path / "serial", tmp_path / "dask")
+
+
+def test_missing_dask_names_the_install(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(MissingDependencyError, match=r'pip install "relaynav\[dask\]"'):
+        import_distributed()
+    assert main(["build-db", "--scene", "poster-wall", "--count", "4", "--out", str(tmp_path / "db"),
+                 "--workers", "2", "--quiet"]) == 2
+    assert 'pip install "relaynav[dask]"' in capsys.readouterr().err
+    assert not (tmp_path / "db").exists()
+
+
+def test_relaynav_imports_without_dask():
+    code = ("import sys; sys.modules['dask'] = sys.modules['distributed'] = None; "
+            "import relaynav.database, relaynav.database.distributed, relaynav.cli.build_db")
+    subprocess.run([sys.executable, "-c", code], check=True)
