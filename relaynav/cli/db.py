@@ -1,4 +1,6 @@
-"""``relaynav db info DB_DIR [--check]``: summary and integrity check of an image database."""
+"""``relaynav db info DB_DIR [--check]``: summary and integrity check of an image database;
+``relaynav db calibrate DB_DIR``: estimate the camera's K from the database (planar
+self-calibration) and store it for ``relaynav run --db`` and ``relaynav query``."""
 
 from __future__ import annotations
 
@@ -13,6 +15,30 @@ def register(subparsers) -> None:
     info.add_argument("--check", action="store_true",
                       help="decode and checksum every blob, check every image file (exit 1 on a problem)")
     info.set_defaults(func=run_info)
+    cal = sub.add_parser("calibrate", help="estimate K from the verified collineations and store it")
+    cal.add_argument("db_dir", metavar="DB_DIR")
+    cal.add_argument("--max-views", type=int, default=80,
+                     help="views nearest the reference image used (default 80)")
+    cal.add_argument("--json", action="store_true", help="print the result as JSON")
+    cal.set_defaults(func=run_calibrate)
+
+
+def run_calibrate(args) -> int:
+    import json
+
+    from relaynav.database.calibrate import calibrate_database
+
+    cal = calibrate_database(args.db_dir, max_views=args.max_views)
+    if args.json:
+        print(json.dumps(cal.to_dict(), indent=1))
+        return 0
+    K, s = cal.K, cal.std_px
+    print(f"K estimated from {cal.n_views} views (reference image {cal.reference_image_id}), stored in {args.db_dir}:")
+    print(f"  fx {K[0, 0]:.2f} +- {s[0]:.2f} px   fy {K[1, 1]:.2f} +- {s[1]:.2f} px")
+    print(f"  cx {K[0, 2]:.2f} +- {s[2]:.2f} px   cy {K[1, 2]:.2f} +- {s[3]:.2f} px")
+    Kn = cal.K_nominal
+    print(f"  (the database's stored K: fx {Kn[0, 0]:.2f}, fy {Kn[1, 1]:.2f}, cx {Kn[0, 2]:.2f}, cy {Kn[1, 2]:.2f})")
+    return 0
 
 
 def run_info(args) -> int:

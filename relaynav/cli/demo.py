@@ -60,7 +60,7 @@ def run(args) -> int:
     from relaynav.database.build import BuildConfig, SweepSource, build_database
     from relaynav.database.store import DatabaseStore
     from relaynav.errors import DatabaseError
-    from relaynav.logs.review import review_log, write_review_plots
+    from relaynav.logs.plots import write_review_plots
     from relaynav.logs.reader import read_run_log
     from relaynav.servo.relay_task import run_relay_task
     from relaynav.servo.task import TaskConfig

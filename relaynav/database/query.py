@@ -97,6 +97,13 @@ class ImageDatabase:
             store.close()
             raise
 
+    def calibrated_K(self):
+        """(3, 3) K self-calibrated by ``relaynav db calibrate``, or None."""
+        from relaynav.database.calibrate import read_calibrated_K
+
+        cal = read_calibrated_K(self.db_dir)
+        return None if cal is None else cal.K
+
     def close(self) -> None:
         self._store.close()
 

@@ -93,7 +93,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                                   f"{cfg.robot}: {exc}") from None
         start_rgb = sim.render().rgb
         if k_source == "db":
-            K_hat = db.calibrated_K() if hasattr(db, "calibrated_K") else None
+            K_hat = db.calibrated_K()
             if K_hat is None:
                 raise SimulationError(f"{db_dir} holds no calibrated K: run `relaynav db calibrate {db_dir}`")
         else:
