@@ -12,6 +12,9 @@ def register(subparsers) -> None:
     p.add_argument("--goal", required=True, metavar="IMG", help="goal (desired) image, PNG/JPEG")
     p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image")
     p.add_argument("--json", action="store_true", help="print the chain as JSON")
+    p.add_argument("--k-source", choices=["auto", "db", "user"], default="auto",
+                   help="intrinsics for the chain's composition: db = self-calibrated (relaynav db calibrate), "
+                        "user = the database's stored camera K; auto (default): db when calibrated")
     p.set_defaults(func=run)
 
 
@@ -20,7 +23,14 @@ def run(args) -> int:
 
     start, goal = read_image(args.start, "start image"), read_image(args.goal, "goal image")
     with ImageDatabase.open(args.db) as db:
-        chain = db.query(start, goal, n_candidates=args.candidates)
+        K = None
+        if args.k_source in ("auto", "db"):
+            K = db.calibrated_K()
+            if K is None and args.k_source == "db":
+                from relaynav.errors import DatabaseError
+
+                raise DatabaseError(f"{args.db} holds no calibrated K: run `relaynav db calibrate {args.db}`")
+        chain = db.query(start, goal, n_candidates=args.candidates, K=K)
     if args.json:
         print(json.dumps(chain.to_dict(), indent=1))
         return 0

@@ -39,9 +39,10 @@ def register(sub) -> None:
                    help="potential controller: weight of the joint-limit repulsion (0 turns it off)")
     p.add_argument("--db", metavar="DB_DIR", help="servo through relay images of this image database "
                    "(start and goal may share nothing); without it: the two-image task")
-    p.add_argument("--k-source", choices=["user", "db"], default="user",
-                   help="with --db: intrinsics from the user (the simulator's, spoiled by --k-error) or "
-                        "self-calibrated from the database (relaynav db calibrate)")
+    p.add_argument("--k-source", choices=["auto", "user", "db"], default="auto",
+                   help="with --db: intrinsics self-calibrated from the database (db; relaynav db calibrate) "
+                        "or the user's (the simulator's, spoiled by --k-error); auto (default): db when "
+                        "the database is calibrated, else user")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
     p.add_argument("--features", choices=["image", "ideal"], default="image")
     p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",

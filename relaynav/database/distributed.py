@@ -115,7 +115,7 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict) -> di
     Returns ``{"image_id", "png" (bytes or None), "width", "height", "features"
     (features_to_arrays), "seconds"}``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     config = BuildConfig.from_settings(build_settings)
     whitening = Whitening.from_arrays(whitening_arrays)
     iid = int(item["image_id"])
@@ -130,7 +130,8 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict) -> di
     bgr = decode_png(png, image_name(iid))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
     return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
-            "features": features_to_arrays(feats), "seconds": time.perf_counter() - t0}
+            "features": features_to_arrays(feats), "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0}
 
 
 #: Per worker process: the retrieval index of the current build (token, index).
@@ -160,10 +161,10 @@ def _payload_features(p: dict) -> list[Features]:
 def retrieve_task(token: str, payload: dict, build_settings: dict, positions: list[int]) -> dict:
     """The ``top_k`` retrieved images of the images at ``positions`` (in the payload).
 
-    Returns ``{"hits": [(image_id, [(image_id, votes), ...]), ...], "seconds"}``. The
+    Returns ``{"hits": [(image_id, [(image_id, votes), ...]), ...], "seconds", "cpu_seconds"}``. The
     index is built once per worker and build (``token``) and kept for the next tasks.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     config = BuildConfig.from_settings(build_settings)
     feats = _payload_features(payload)
     index = _INDEX_CACHE.get(token)
@@ -174,7 +175,7 @@ def retrieve_task(token: str, payload: dict, build_settings: dict, positions: li
         _INDEX_CACHE[token] = index
     ids = payload["image_ids"]
     hits = [(int(ids[j]), index.retrieve(feats[j], config.top_k, exclude_image_id=int(ids[j]))) for j in positions]
-    return {"hits": hits, "seconds": time.perf_counter() - t0}
+    return {"hits": hits, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 def clear_worker_cache() -> None:
@@ -186,11 +187,11 @@ def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], featu
                 build_settings: dict) -> dict:
     """Match and verify pairs ``(id1, id2, votes)``; ``features[k]`` belongs to ``image_ids[k]``.
 
-    Returns ``{"results": [dict per pair], "seconds"}``; a result is ``{"a", "b", "votes",
+    Returns ``{"results": [dict per pair], "seconds", "cpu_seconds"}``; a result is ``{"a", "b", "votes",
     "n_candidates", "inlier_pairs", "H", "rms_px", "message"}`` (the three geometry values
     None for a rejected pair): :func:`relaynav.database.build.verify_pair` as plain data.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     config = BuildConfig.from_settings(build_settings).match
     by_id = {int(i): features_from_arrays(f) for i, f in zip(image_ids, features)}
     out = []
@@ -201,7 +202,7 @@ def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], featu
                     "inlier_pairs": None if g is None else np.asarray(g.inlier_pairs),
                     "H": None if g is None else np.asarray(g.H_2_1),
                     "rms_px": None if g is None else float(g.rms_px), "message": p.message})
-    return {"results": out, "seconds": time.perf_counter() - t0}
+    return {"results": out, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 def _pair_result(r: dict) -> PairResult:
@@ -220,16 +221,18 @@ def limit_threads() -> None:
 
 @dataclass
 class TaskStats:
-    """Tasks, units (images, queries, pairs) and worker compute seconds of one stage."""
+    """Tasks, units (images, queries, pairs), worker wall and CPU seconds of one stage."""
 
     tasks: int = 0
     units: int = 0
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
 
-    def add(self, units: int, seconds: float) -> None:
+    def add(self, units: int, result: dict) -> None:
         self.tasks += 1
         self.units += units
-        self.seconds += float(seconds)
+        self.seconds += float(result["seconds"])
+        self.cpu_seconds += float(result["cpu_seconds"])
 
 
 class DaskEngine:
@@ -291,7 +294,7 @@ class DaskEngine:
                 fut = next(ac)
                 r = fut.result()
                 self._futures.discard(fut)
-                self.stats["image"].add(1, r["seconds"])
+                self.stats["image"].add(1, r)
                 ready[r["image_id"]] = r
         self._futures.clear()
 
@@ -311,7 +314,7 @@ class DaskEngine:
         for fut in as_completed(futs):
             r = fut.result()
             self._futures.discard(fut)
-            self.stats["retrieval"].add(len(r["hits"]), r["seconds"])
+            self.stats["retrieval"].add(len(r["hits"]), r)
             for iid, hits in r["hits"]:
                 for jid, votes in hits:
                     key = (min(iid, jid), max(iid, jid))
@@ -345,7 +348,7 @@ class DaskEngine:
         for fut in done:
             r = fut.result()
             self._futures.discard(fut)
-            self.stats["pair"].add(len(r["results"]), r["seconds"])
+            self.stats["pair"].add(len(r["results"]), r)
             for res in r["results"]:
                 yield _pair_result(res)
         self._futures.difference_update(scattered.values())
@@ -365,16 +368,20 @@ class DaskEngine:
 
 @dataclass(frozen=True)
 class DistributedBuildReport(BuildReport):
-    """A :class:`BuildReport` with the cluster's share: workers and, per stage, tasks,
-    units and the seconds workers spent computing them (their sum, not wall time)."""
+    """A :class:`BuildReport` with the cluster's share: workers and, per stage, tasks and
+    the seconds workers spent in them (summed over tasks: wall ``*_task_s`` and CPU
+    ``*_task_cpu_s``; they differ when workers share cores)."""
 
     n_workers: int = 0
     image_tasks: int = 0
     image_task_s: float = 0.0
+    image_task_cpu_s: float = 0.0
     retrieval_tasks: int = 0
     retrieval_task_s: float = 0.0
+    retrieval_task_cpu_s: float = 0.0
     pair_tasks: int = 0
     pair_task_s: float = 0.0
+    pair_task_cpu_s: float = 0.0
 
 
 def start_local_cluster(workers: int):
@@ -446,8 +453,9 @@ def build_database_distributed(source, out_dir: str | Path, config: BuildConfig 
         return DistributedBuildReport(
             **{f.name: getattr(rep, f.name) for f in fields(BuildReport)}, n_workers=engine.n_workers,
             image_tasks=st["image"].tasks, image_task_s=st["image"].seconds,
-            retrieval_tasks=st["retrieval"].tasks, retrieval_task_s=st["retrieval"].seconds,
-            pair_tasks=st["pair"].tasks, pair_task_s=st["pair"].seconds)
+            image_task_cpu_s=st["image"].cpu_seconds, retrieval_tasks=st["retrieval"].tasks,
+            retrieval_task_s=st["retrieval"].seconds, retrieval_task_cpu_s=st["retrieval"].cpu_seconds,
+            pair_tasks=st["pair"].tasks, pair_task_s=st["pair"].seconds, pair_task_cpu_s=st["pair"].cpu_seconds)
     finally:
         if own_client:
             client.close()

@@ -92,8 +92,11 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             raise SimulationError(f"the start pose (goal pose + displacement) is unreachable for the "
                                   f"{cfg.robot}: {exc}") from None
         start_rgb = sim.render().rgb
+        K_db = db.calibrated_K() if k_source in ("auto", "db") else None
+        if k_source == "auto":
+            k_source = "db" if K_db is not None else "user"
         if k_source == "db":
-            K_hat = db.calibrated_K()
+            K_hat = K_db
             if K_hat is None:
                 raise SimulationError(f"{db_dir} holds no calibrated K: run `relaynav db calibrate {db_dir}`")
         else:
