@@ -112,7 +112,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log-runs", type=int, default=3, help="image-mode runs timed with and without --log")
     ap.add_argument("--out", help="write all results as JSON")
+    ap.add_argument("--max-time", type=float, default=40.0, help="timeout of each run (sim s)")
+    ap.add_argument("--summarize", metavar="JSON", help="print the tables of a (partial) --out file and exit")
     args = ap.parse_args()
+    if args.summarize:
+        data = json.loads(Path(args.summarize).read_text())
+        res = data.get("partial") or []
+        rows = [r for r in res if r["ok"]]
+        print(f"{len(res)} runs in {args.summarize}")
+        table([r for r in rows if r["kw"]["features"] == "ideal"], "ideal features")
+        table([r for r in rows if r["kw"]["features"] == "image"], "image features")
+        return
     from relaynav.errors import SimulationError
     from relaynav.servo.task import run_task, TaskConfig
 
@@ -131,15 +141,16 @@ def main() -> None:
     print(f"{len(starts)} reachable random starts (seed {args.seed})")
     ctrls = args.controllers.split(",")
     kes = [float(k) for k in args.k_errors.split(",")]
-    jobs = []
+    jobs, image_jobs = [], []
     for i, d in enumerate(starts):
         for ke in kes:
             for c in ctrls:
                 base = dict(displacement=d, controller=c, k_error=ke, depth_error=2.0 if ke else 1.0, seed=i,
-                            max_time_s=60.0, gain=10.0 if ke else 5.0)
+                            max_time_s=args.max_time, gain=10.0 if ke else 5.0)
                 jobs.append((dict(base, features="ideal", renderer="tiny"), None))
                 if i < args.image_count:
-                    jobs.append((dict(base, features="image"), None))
+                    image_jobs.append((dict(base, features="image"), None))
+    jobs += image_jobs  # the ideal suite first: a partial run still has it
     t0 = time.time()
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         results = []
@@ -147,6 +158,8 @@ def main() -> None:
             results.append(r)
             if (k + 1) % 10 == 0:
                 print(f"  {k + 1}/{len(jobs)} runs, {time.time() - t0:.0f} s", flush=True)
+                if args.out:  # partial results, readable with --summarize
+                    Path(args.out).write_text(json.dumps({"partial": results, "starts": starts}, default=float))
     failed = [r for r in results if not r["ok"]]
     rows = [r for r in results if r["ok"]]
     out = {"starts": starts, "errors": failed}
