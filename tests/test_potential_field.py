@@ -93,7 +93,8 @@ def test_without_constraints_the_path_is_the_straight_descent(wide_scene):
     # ... which is the optimal plan of spec §3 (geodesic + straight line, q = σ)
     b = plan_two_view(wide_scene.x_start_px, wide_scene.x_goal_px, wide_scene.K, wide_scene.d_goal_m)
     assert np.abs(p.predicted_px - b.points(p.sigma)).max() < 1e-9
-    assert np.abs(p.points(TT) - b.points(TT)).max() < 1e-5
+    # spline through 41 knots (MAX_KNOTS: drops the barrier chatter) against the closed form
+    assert np.abs(p.points(TT) - b.points(TT)).max() < 1e-3
     assert np.abs(p.camera_pose(TT) - b.camera_pose(TT)).max() < 1e-9
     assert np.abs(p.depths(TT) - b.depths(TT)).max() < 1e-6
     assert p.duration(0.1, 0.5) == pytest.approx(b.duration(0.1, 0.5), rel=1e-6)

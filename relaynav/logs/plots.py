@@ -92,6 +92,21 @@ def panel_followed(ax, log: RunLog) -> None:
     ax.legend(fontsize=7, loc="best")
 
 
+def handover_times_s(log: RunLog) -> list[float]:
+    """Interior relay times of a relay run (from the plan summary), else []."""
+    info = log.plan_info if isinstance(log.plan_info, dict) else {}
+    times = info.get("segment_times_s") or []
+    try:
+        return [float(t) for t in times[1:-1]]
+    except (TypeError, ValueError):
+        return []
+
+
+def _mark_handovers(ax, log: RunLog) -> None:
+    for k, t in enumerate(handover_times_s(log)):
+        ax.axvline(t, color="0.4", ls=":", lw=1.2, label="hand-over" if k == 0 else None)
+
+
 def panel_path3d(ax, log: RunLog) -> None:
     pts = []
     if log.planned_T_world_cam is not None:
@@ -103,6 +118,11 @@ def panel_path3d(ax, log: RunLog) -> None:
         ax.plot(c[:, 0], c[:, 1], c[:, 2], color=C_CURRENT, lw=1.5, label="executed")
         ax.scatter(*c[0], color=C_CURRENT, marker="o", s=30, label="start")
         pts.append(c)
+    ho = handover_times_s(log)
+    if ho and log.planned_T_world_cam is not None and log.planned_t_s is not None:
+        c = log.planned_T_world_cam[:, :3, 3]
+        r = np.array([[np.interp(t, log.planned_t_s, c[:, k]) for k in range(3)] for t in ho])
+        ax.scatter(r[:, 0], r[:, 1], r[:, 2], color="tab:purple", marker="s", s=30, label="relay poses")
     g = log.T_world_goal[:3, 3]
     ax.scatter(*g, color=C_GOAL, marker="*", s=80, label="goal")
     pts.append(g[None])
@@ -144,6 +164,7 @@ def panel_goal_error(ax, log: RunLog) -> None:
         return _empty(ax, title)
     _coords_vs_time(ax, log.t_s, log.s_px - log.s_goal_px[None], title,
                     "s(t) - s* (px)")
+    _mark_handovers(ax, log)
     ax.legend(fontsize=7, title_fontsize=7, title="coordinate", loc="best")
 
 
@@ -159,6 +180,7 @@ def panel_tracking_error(ax, log: RunLog) -> None:
     with np.errstate(invalid="ignore"):
         mean = np.nanmean(np.where(np.isfinite(norm), norm, np.nan), axis=1)
     ax.plot(log.t_s, mean, color="k", lw=1.8, label="mean |s - s*|")
+    _mark_handovers(ax, log)
     ax.legend(fontsize=7, loc="best")
 
 
@@ -177,6 +199,7 @@ def panel_velocity(ax, log: RunLog, ax_w=None) -> None:
                       ls="--" if ax_w is None else "-", label=f"w{axis} (deg/s)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
+    _mark_handovers(ax, log)
     if ax_w is None:
         ax.set_ylabel("v (cm/s), w (deg/s)")
         ax.set_xlabel("time (s)")

@@ -384,6 +384,10 @@ class PotentialFieldPlan:
         return s, v, self.depths(tau)
 
 
+#: most spline knots of a potential-field path (see plan_potential_field).
+MAX_KNOTS = 41
+
+
 def _spline(x, y):
     k = min(3, len(x) - 1)
     sp = make_interp_spline(x, y, k=k)
@@ -643,9 +647,18 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     xk = xk.copy()
     xk[0], xk[-1] = xs, xg  # the measured end points, exactly
     n = len(xg)
-    xsp, dxsp = _spline(sigma, xk.reshape(len(sigma), -1))
-    zsp, _ = _spline(sigma, d_goal * zk)
-    ysp, dysp = _spline(sigma, U)
+    knots = np.arange(len(sigma))
+    if len(sigma) > MAX_KNOTS:
+        # The normalized gradient steps zig-zag where a barrier is active (period ~2
+        # steps): interpolating every step puts that chatter into the velocities (seen
+        # as oscillating commands). Spline knots every 1/(MAX_KNOTS-1) of arc length keep
+        # the path's shape and drop the chatter; the discrete path is kept as it is.
+        knots = np.searchsorted(sigma, np.linspace(0.0, 1.0, MAX_KNOTS)).clip(0, len(sigma) - 1)
+        knots = np.unique(np.concatenate([[0], knots, [len(sigma) - 1]]))
+    sk = sigma[knots]
+    xsp, dxsp = _spline(sk, xk[knots].reshape(len(sk), -1))
+    zsp, _ = _spline(sk, d_goal * zk[knots])
+    ysp, dysp = _spline(sk, U[knots])
     return PotentialFieldPlan(
         geometry=g, K=K, d_goal=d_goal, criterion=criterion, x_start_px=xs, x_goal_px=xg, diagnostics=d,
         kept_rows=base.kept_rows, sigma=sigma, upsilon=U, predicted_px=xk.reshape(len(sigma), n, 2),
