@@ -72,18 +72,20 @@ def med(vals):
 
 def table(rows, title):
     print(f"\n{title}")
-    print(f"{'controller':13s} {'calib':>6s} {'runs':>5s} {'success':>8s} {'final px':>9s} {'track px':>9s} "
+    print(f"{'controller':13s} {'calib':>8s} {'runs':>5s} {'success':>8s} {'final px':>9s} {'track px':>9s} "
           f"{'line dev':>9s} {'statuses'}")
-    keys = sorted({(r["kw"]["controller"], r["kw"]["k_error"]) for r in rows}, key=lambda k: (k[1], k[0]))
+    keys = sorted({(r["kw"]["controller"], r["kw"]["k_error"], r["kw"].get("K_db") is not None) for r in rows},
+                  key=lambda k: (k[1], k[2], k[0]))
     summary = []
-    for ctrl, ke in keys:
-        rs = [r for r in rows if r["kw"]["controller"] == ctrl and r["kw"]["k_error"] == ke]
+    for ctrl, ke, kdb in keys:
+        rs = [r for r in rows if r["kw"]["controller"] == ctrl and r["kw"]["k_error"] == ke
+              and (r["kw"].get("K_db") is not None) == kdb]
         ms = [r["metrics"] for r in rs]
         ok = [m for m in ms if m["status"] == "converged"]
         statuses = {}
         for m in ms:
             statuses[m["status"]] = statuses.get(m["status"], 0) + 1
-        s = dict(controller=ctrl, k_error=ke, runs=len(ms), success=len(ok) / max(len(ms), 1),
+        s = dict(controller=ctrl, k_error=ke, k_db=kdb, runs=len(ms), success=len(ok) / max(len(ms), 1),
                  final_px=med([m["final_error_px"] for m in ok]),
                  tracking_px=med([m["max_tracking_error_px"] for m in ok]),
                  line_dev=med([m["straight_line_deviation"] for m in ok]), statuses=statuses)
@@ -92,12 +94,12 @@ def table(rows, title):
             s["visibility_active_share"] = float(np.mean([(p.get("n_visibility_active") or 0) > 0 for p in pl]))
             s["joint_active_share"] = float(np.mean([(p.get("n_joint_active") or 0) > 0 for p in pl]))
         summary.append(s)
-        calib = "true" if ke == 0 else f"{int(ke * 100)}%"
+        calib = "true" if ke == 0 else (f"{int(ke * 100)}%" + ("+db" if kdb else ""))
         extra = ""
         if ctrl == "potential":
             extra = (f"  constraint active in plan: visibility {100 * s['visibility_active_share']:.0f}% of runs, "
                      f"joints {100 * s['joint_active_share']:.0f}%")
-        print(f"{ctrl:13s} {calib:>6s} {len(ms):5d} {100 * s['success']:7.0f}% {s['final_px']:9.3f} "
+        print(f"{ctrl:13s} {calib:>8s} {len(ms):5d} {100 * s['success']:7.0f}% {s['final_px']:9.3f} "
               f"{s['tracking_px']:9.2f} {s['line_dev']:9.3f} {statuses}{extra}")
     return summary
 
@@ -114,6 +116,8 @@ def main() -> None:
     ap.add_argument("--out", help="write all results as JSON")
     ap.add_argument("--max-time", type=float, default=40.0, help="timeout of each run (sim s)")
     ap.add_argument("--summarize", metavar="JSON", help="print the tables of a (partial) --out file and exit")
+    ap.add_argument("--k-db", metavar="DB_DIR", help="add runs with the wrong K replaced by this database's "
+                    "self-calibrated K (relaynav db calibrate); images at the database's size")
     args = ap.parse_args()
     if args.summarize:
         data = json.loads(Path(args.summarize).read_text())
@@ -151,6 +155,23 @@ def main() -> None:
                 if i < args.image_count:
                     image_jobs.append((dict(base, features="image"), None))
     jobs += image_jobs  # the ideal suite first: a partial run still has it
+    if args.k_db:
+        from relaynav.database.calibrate import read_calibrated_K
+        from relaynav.database.store import DatabaseStore
+
+        cal = read_calibrated_K(args.k_db)
+        if cal is None:
+            raise SystemExit(f"{args.k_db} is not calibrated: run relaynav db calibrate {args.k_db}")
+        with DatabaseStore(args.k_db) as st:
+            im = st.read_images()[0]
+        Kd = (cal.K[0, 0], cal.K[1, 1], cal.K[0, 2], cal.K[1, 2])
+        jobs = []  # the calibration comparison only: true K, wrong K, wrong K replaced by the database's
+        for i, d in enumerate(starts):
+            for ke, kdb in ((0.0, None), (0.5, None), (0.5, Kd)):
+                kw = dict(displacement=d, controller="planned", k_error=ke, depth_error=1.0, seed=i,
+                          max_time_s=args.max_time, gain=10.0 if ke else 5.0, features="ideal", renderer="tiny",
+                          width_px=im.width, height_px=im.height, K_db=kdb)
+                jobs.append((kw, None))
     t0 = time.time()
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         results = []

@@ -87,7 +87,7 @@ def run(args) -> int:
         result = run_relay_task(cfg, args.db, log_path=log, progress=show, k_source=args.k_source)
     else:
         if args.k_source == "db":
-            raise InputError("--k-source db needs --db DB_DIR")
+            raise InputError("--k-source db needs --db DB_DIR (the database whose self-calibrated K to use)")
         result = run_task(cfg, log_path=log, progress=show)
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))

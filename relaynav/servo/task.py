@@ -61,6 +61,7 @@ class TaskConfig:
     height_px: int | None = None
     visibility_weight: float = 1.0
     joint_weight: float = 1.0
+    K_db: tuple | None = None  # (fx, fy, cx, cy) self-calibrated from a database: used instead of the user's K
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
@@ -161,6 +162,9 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         start_frame = sim.render()
         d_true = plane_distance_m(scene, T_world_goal)
         K_hat = perturb_intrinsics(K, cfg.k_error, cfg.seed) if cfg.k_error else K.copy()
+        if cfg.K_db is not None:  # --k-source db: the database's self-calibrated K replaces the user's
+            fx, fy, cx, cy = cfg.K_db
+            K_hat = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         d_hat = d_true * cfg.depth_error
 
         if cfg.features == "ideal":
