@@ -38,9 +38,10 @@ def test_image_mode_large_displacement_converges():
     assert r.n_features >= 30
 
 
-def test_ideal_mode_with_wrong_calibration_converges():
-    """K off by 50 % and the plane distance off by 2: converges, tracking error below 8 px."""
-    r = run_task(TaskConfig(displacement=LARGE, features="ideal", renderer="tiny", k_error=0.5, depth_error=2.0,
+def test_image_mode_with_wrong_calibration_converges():
+    """K off by 50 % and the plane distance off by 2 (paper section 6): converges, tracking
+    error below 8 px, final error below 0.5 px, in image mode."""
+    r = run_task(TaskConfig(displacement=LARGE, features="image", k_error=0.5, depth_error=2.0,
                             seed=5, gain=10.0, max_time_s=60))
     m = r.metrics
     assert m.status == "converged", r.message
