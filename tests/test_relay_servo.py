@@ -49,8 +49,9 @@ def chain_run():
         feats = RelayImageFeatures(plan, dur, imgs, imgs[0])
         res = run_servo(_FreeCam(sim), feats, ctrl, ServoConfig(dt_s=0.04, max_time_s=dur + 15), render=sim.render,
                         T_world_goal=poses[-1], plan_end_s=dur)
+    chain = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
     return dict(scene=scene, poses=poses, K=K, plan=plan, res=res, ctrl=ctrl, feats=feats, overlap=overlap,
-                direct=direct, d_goal=d_goal)
+                direct=direct, d_goal=d_goal, chain=chain)
 
 
 def test_start_and_goal_share_nothing(chain_run):
@@ -76,3 +77,37 @@ def test_servo_through_three_relays_converges_with_small_tracking_error(chain_ru
     assert all(found >= 20 for _, found, _ in feats.handover_found)
     T = res.T_world_cam
     assert np.linalg.norm(T[-1, :3, 3] - chain_run["poses"][-1][:3, 3]) < 2e-3
+
+
+def _plane_points(scene, K, T_world_cam, x_px):
+    """World points of the poster seen at pixels x_px from a known pose (ground truth)."""
+    m = np.column_stack([x_px, np.ones(len(x_px))]) @ np.linalg.inv(K).T @ T_world_cam[:3, :3].T
+    c = T_world_cam[:3, 3]
+    s = (scene.plane_normal_world @ (scene.plane_point_world - c)) / (m @ scene.plane_normal_world)
+    return c + m * s[:, None]
+
+
+def test_spec_least_squares_depths_are_ill_conditioned_on_real_relay_links(chain_run):
+    """Spec section 2 step 4 solves every point's depth by least squares. On real matches
+    over short relay baselines that solve is badly conditioned: the planned points leave
+    the image of the planned camera motion by pixels mid-segment. The plane points' own
+    depth (1 / n^T m, relaynav's default depth_source="plane") keeps them on it."""
+    from relaynav.geometry.camera import project_points
+
+    c = chain_run
+    T_goal = c["poses"][-1]
+    worst = {}
+    for source in ("plane", "least_squares"):
+        plan = plan_relay(c["chain"], c["K"], d_goal=c["d_goal"], v_max=0.06, w_max=0.36, depth_source=source)
+        w = 0.0
+        for i in range(1, plan.n_links + 1):
+            seg = plan.segment(i)
+            p_world = _plane_points(c["scene"], c["K"], c["poses"][i - 1], seg.x_start_px)
+            for t in np.linspace(seg.t_start, seg.t_end, 7)[1:-1]:
+                x, _ = project_points(c["K"], T_goal @ plan.camera_pose(t), p_world)
+                # the worst point: an ill-conditioned solve throws single points far off
+                w = max(w, float(np.linalg.norm(x - seg.points(t), axis=1).max()))
+        worst[source] = w
+    print(worst)
+    assert worst["plane"] < 2.5
+    assert worst["least_squares"] > 1.5 * worst["plane"]  # measured 3.8 vs 2.0 px here
