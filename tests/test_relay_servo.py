@@ -111,3 +111,31 @@ def test_spec_least_squares_depths_are_ill_conditioned_on_real_relay_links(chain
     print(worst)
     assert worst["plane"] < 2.5
     assert worst["least_squares"] > 1.5 * worst["plane"]  # measured 3.8 vs 2.0 px here
+
+
+@pytest.mark.parametrize("round_corners", [False, True])
+def test_feed_forward_velocity_at_relays(chain_run, round_corners):
+    """The chain's straight segments meet at corners: the planned velocity jumps at each
+    relay (one timing law keeps only the speed continuous). With the corners rounded over
+    the hand-over window the feed-forward command is continuous."""
+    plan, K = chain_run["plan"], chain_run["K"]
+    dur = plan.duration(0.06, 0.36)
+    ctrl = RelayController(plan, K, ServoGains(gain=5.0, v_max=10, w_max=10), dur, period_s=0.004,
+                           round_corners=round_corners)
+    jumps = []
+    for t_relay in np.array(plan.segment_times[1:-1]) * dur:  # around each interior relay
+        tw = []
+        for t in np.arange(t_relay - 0.4, t_relay + 0.4, 0.004):
+            s = np.full((ctrl.n_total, 2), np.nan)
+            for k, _, _, _, _ in plan.handover_references(t, dur):
+                # zero tracking error: the command is the feed-forward alone
+                s[ctrl.slices[k - 1]] = (plan.blended_reference(k, t, dur)[0] if round_corners
+                                         else plan.segment(k).reference(t, dur)[0])
+            tw.append(ctrl.command(t, s, np.isfinite(s[:, 0])).twist_cam)
+        jumps.append(np.abs(np.diff(np.array(tw)[:, 3:], axis=0)).max())
+    jump_w = max(jumps)  # rad/s per 4 ms step
+    print(f"round_corners={round_corners}: largest angular-velocity step {jump_w:.4f} rad/s per 4 ms")
+    if round_corners:
+        assert jump_w < 0.02  # measured 0.011: spread over the window
+    else:
+        assert jump_w > 0.1  # measured 0.196: the corner, which blending the feature sets alone keeps

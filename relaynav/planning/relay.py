@@ -549,6 +549,21 @@ class RelaySegment:
             dhat[sel] = piece.d_hat
         return h, dh, dtau, dhat, scalar
 
+    def on_line(self, j: int, t: float):
+        """``(x (n, 2) px, depth (n,))`` of this segment's points seen from the camera on
+        segment ``j``'s straight line (and geodesic), EXTENDED beyond its interval.
+
+        ``j`` in ``index - 1 .. index + 1``. Used to round the path's corner at a relay
+        (:meth:`RelayPlan.blended_reference`).
+        """
+        piece = self._pieces.get(int(j))
+        if piece is None:
+            raise InputError(f"segment {self.index} has no points on segment {j}'s line")
+        t1 = np.atleast_1d(np.asarray(t, dtype=float))
+        tau, _ = self._timing.tau(t1, np.full(len(t1), int(j)))
+        h, _ = piece.h(tau)
+        return h[0, :, :2] / h[0, :, 2:3], piece.d_hat * h[0, :, 2]
+
     def points(self, t):
         """Planned pixel positions of the link's points: t scalar -> (n, 2); (m,) -> (m, n, 2)."""
         h, _, _, _, scalar = self._eval(t)
@@ -764,6 +779,28 @@ class RelayPlan:
             s, v, z = self.segment(k).reference(t_s, duration_s)
             out.append((k, float(wk), s, v, z))
         return out
+
+    def blended_reference(self, k: int, t_s: float, duration_s: float):
+        """``(s* (n_k, 2), depths (n_k,))`` of segment k's points on the path with rounded corners.
+
+        The chain's path is straight between relays, so its velocity jumps at each relay
+        (one timing law keeps only the speed continuous). Inside the hand-over window
+        ``[t_i - h, t_i + h]`` of relay i the reference is ``(1 - w) x_on_line_i + w
+        x_on_line_{i+1}`` with the hand-over weight ``w`` (smoothstep, C1): the image of a
+        camera that leaves line i for line i+1 smoothly (to first order in the window),
+        so the feed-forward velocity is continuous. Outside the windows it is the plan's
+        own reference. Take the time derivative by differences (the servo's secant).
+        """
+        if not duration_s > 0:
+            raise InputError(f"duration_s must be positive, got {duration_s}")
+        t = min(max(t_s / duration_s, 0.0), 1.0)
+        i, w = self.handover_weight(t)
+        seg = self.segment(k)
+        if w == 0.0 or k not in (i, i + 1):
+            return seg.points(t), seg.depths(t)
+        xa, za = seg.on_line(i, t)
+        xb, zb = seg.on_line(i + 1, t)
+        return (1.0 - w) * xa + w * xb, (1.0 - w) * za + w * zb
 
     def reference(self, t_s: float, duration_s: float):
         """``(segment_index, s* (n_i, 2), ds*/dt px/s (n_i, 2), depths (n_i,))`` at real time t_s.

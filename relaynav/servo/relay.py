@@ -44,8 +44,10 @@ class RelayController:
 
     name = "planned"
 
-    def __init__(self, plan, K: np.ndarray, gains: ServoGains, duration_s: float, period_s: float | None = None):
+    def __init__(self, plan, K: np.ndarray, gains: ServoGains, duration_s: float, period_s: float | None = None,
+                 round_corners: bool = True):
         self.plan = plan
+        self.round_corners = round_corners
         self.K = np.asarray(K, dtype=float)
         self.gains = gains
         self.duration_s = float(duration_s)
@@ -64,9 +66,15 @@ class RelayController:
         primary = max(refs, key=lambda r: r[1])[0]
         for k, w, s_star, ds, z in refs:
             sl = self.slices[k - 1]
-            s_star_all[sl] = s_star
-            if self.period_s:
+            if self.round_corners:
+                # the path with rounded corners (continuous velocity at relays); secant
+                # feed-forward over the control period
+                s_star, z = self.plan.blended_reference(k, t_s, self.duration_s)
+                dt = self.period_s or 1e-3
+                ds = (self.plan.blended_reference(k, t_s + dt, self.duration_s)[0] - s_star) / dt
+            elif self.period_s:
                 ds = (self.plan.segment(k).reference(t_s + self.period_s, self.duration_s)[0] - s_star) / self.period_s
+            s_star_all[sl] = s_star
             v = valid[sl] & np.all(np.isfinite(s_px[sl]), axis=1)
             if v.sum() < 4 or w <= 0:
                 continue
