@@ -17,8 +17,10 @@ def register(subparsers) -> None:
     info.set_defaults(func=run_info)
     cal = sub.add_parser("calibrate", help="estimate K from the verified collineations and store it")
     cal.add_argument("db_dir", metavar="DB_DIR")
-    cal.add_argument("--max-views", type=int, default=80,
-                     help="views nearest the reference image used (default 80)")
+    cal.add_argument("--references", type=int, default=5,
+                     help="reference views, each calibrated with its neighbourhood, then averaged (default 5)")
+    cal.add_argument("--max-hops", type=int, default=2,
+                     help="views within this many verified pairs of a reference are used (default 2)")
     cal.add_argument("--json", action="store_true", help="print the result as JSON")
     cal.set_defaults(func=run_calibrate)
 
@@ -28,12 +30,12 @@ def run_calibrate(args) -> int:
 
     from relaynav.database.calibrate import calibrate_database
 
-    cal = calibrate_database(args.db_dir, max_views=args.max_views)
+    cal = calibrate_database(args.db_dir, n_references=args.references, max_hops=args.max_hops)
     if args.json:
         print(json.dumps(cal.to_dict(), indent=1))
         return 0
     K, s = cal.K, cal.std_px
-    print(f"K estimated from {cal.n_views} views (reference image {cal.reference_image_id}), stored in {args.db_dir}:")
+    print(f"K estimated from {cal.n_views} views ({cal.message.split(';')[0]}), stored in {args.db_dir}:")
     print(f"  fx {K[0, 0]:.2f} +- {s[0]:.2f} px   fy {K[1, 1]:.2f} +- {s[1]:.2f} px")
     print(f"  cx {K[0, 2]:.2f} +- {s[2]:.2f} px   cy {K[1, 2]:.2f} +- {s[3]:.2f} px")
     Kn = cal.K_nominal
