@@ -13,8 +13,9 @@ directory with the default settings. Prints per stage: images (render + features
 storage), index (PCA + cKDTree + retrieval of every image's top-k), pairs (verification),
 total; images/s and pairs/s; the pairs verified against the ``n (n - 1) / 2`` of
 exhaustive matching; the speed-up of the whole build over 1 worker of the same size;
-and, with workers, the measured per-task costs (worker compute seconds per image, per
-retrieval query and per pair), from which a larger build can be extrapolated.
+and, with workers, the measured per-task costs (worker CPU milliseconds per image, per
+retrieval query and per pair: CPU, not wall, so that a machine shared with other jobs
+does not inflate them), from which a larger build can be extrapolated.
 Feature-extraction throughput itself is measured by tools/bench_features.py.
 """
 
@@ -28,6 +29,7 @@ import time
 from pathlib import Path
 
 from relaynav.database import BuildConfig, SweepSource, build_database
+from relaynav.features import FeatureConfig
 from relaynav.sim.scene import load_scene
 from relaynav.sim.simulator import Simulator
 
@@ -48,9 +50,11 @@ def main() -> None:
     ap.add_argument("--top-k", type=int, default=8)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
     ap.add_argument("--workers", default="0", help="comma-separated worker counts; 0 = serial (default 0)")
     args = ap.parse_args()
     worker_counts = _parse_workers(args.workers)
+    config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints), top_k=args.top_k)
     scene = load_scene("poster-wall")
     sim = Simulator(scene, robot="free", width=args.width, height=args.height)
     print(f"renderer {sim.renderer_name}, {args.width}x{args.height}, top_k {args.top_k}, "
@@ -74,14 +78,14 @@ def main() -> None:
                                              simulator=sim)
                         t0 = time.perf_counter()
                         if client is None:
-                            rep = build_database(source, tmp / "db", BuildConfig(top_k=args.top_k), progress=False)
+                            rep = build_database(source, tmp / "db", config, progress=False)
                             costs = ("-", "-", "-")
                         else:
-                            rep = build_database_distributed(source, tmp / "db", BuildConfig(top_k=args.top_k),
+                            rep = build_database_distributed(source, tmp / "db", config,
                                                              progress=False, client=client)
-                            costs = (f"{1e3 * rep.image_task_s / max(rep.n_images_added, 1):.1f}",
-                                     f"{1e3 * rep.retrieval_task_s / max(rep.n_images, 1):.1f}",
-                                     f"{1e3 * rep.pair_task_s / max(rep.n_pairs_added, 1):.1f}")
+                            costs = (f"{1e3 * rep.image_task_cpu_s / max(rep.n_images_added, 1):.1f}",
+                                     f"{1e3 * rep.retrieval_task_cpu_s / max(rep.n_images, 1):.1f}",
+                                     f"{1e3 * rep.pair_task_cpu_s / max(rep.n_pairs_added, 1):.1f}")
                         total = time.perf_counter() - t0
                         totals[(w, n)] = total
                         base = totals.get((1, n), totals.get((worker_counts[0], n)))

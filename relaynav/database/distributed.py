@@ -14,9 +14,10 @@ with the three compute stages run as tasks on a ``dask.distributed`` cluster (a
    scattered once and move between workers as dask needs them.
 
 The client process is the only writer: it writes each result to SQLite as it arrives
-(``as_completed``), in the same transactions as the serial build (an image with its
-keypoints and descriptors; a tried pair with its geometry; the graph with the completion
-flag), so a build interrupted anywhere resumes, with or without workers.
+(``as_completed``; images through a window of ``wait(..., "FIRST_COMPLETED")``), in the
+same transactions as the serial build (an image with its keypoints and descriptors; a
+tried pair with its geometry; the graph with the completion flag), so a build
+interrupted anywhere resumes, with or without workers.
 
 What travels: plain data only. Tasks get numpy arrays, bytes, ``BuildConfig.to_settings()``
 dicts and ``Whitening.to_arrays()`` dicts and rebuild the frozen configs on the worker;
@@ -219,6 +220,25 @@ def limit_threads() -> None:
 
 # ------------------------------------------------------------------ the engine
 
+def _completed(futures):
+    """Yield ``futures`` as they finish, each exactly once.
+
+    ``distributed.as_completed``, then ``distributed.wait`` on whatever it did not yield:
+    the end is when nothing is pending, not when an iterator runs dry (an incrementally
+    fed ``as_completed`` once stopped early here, under heavy load, dask 2026.11).
+    """
+    from distributed import as_completed, wait
+
+    pending = set(futures)
+    for fut in as_completed(list(pending)):
+        if fut in pending:
+            pending.discard(fut)
+            yield fut
+    while pending:
+        done, pending = wait(pending, return_when="FIRST_COMPLETED")
+        yield from done
+
+
 @dataclass
 class TaskStats:
     """Tasks, units (images, queries, pairs), worker wall and CPU seconds of one stage."""
@@ -255,13 +275,13 @@ class DaskEngine:
 
     # stage 1
     def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening):
-        from distributed import as_completed
+        from distributed import wait
 
         settings, wh = config.to_settings(), whitening.to_arrays()
         by_path = self.image_transport == "path" and isinstance(source, FolderSource)
         meta: dict[int, tuple] = {}
         ready: dict[int, dict] = {}
-        ac = as_completed()
+        pending: set = set()
         order = [i + 1 for i in todo]
         n_submitted = n_yielded = 0
         while n_yielded < len(order):
@@ -278,7 +298,7 @@ class DaskEngine:
                     meta[iid] = (png, img.K, img.K_source, img.source, img.T_world_cam)
                 fut = self.client.submit(extract_task, item, settings, wh, pure=False)
                 self._futures.add(fut)
-                ac.add(fut)
+                pending.add(fut)
                 n_submitted += 1
             while n_yielded < len(order) and order[n_yielded] in ready:
                 iid = order[n_yielded]
@@ -291,18 +311,17 @@ class DaskEngine:
                 yield ImageUnit(iid, png, r["width"], r["height"], K, K_source, name, T,
                                 features_from_arrays(r["features"]))
             if n_yielded < len(order):
-                fut = next(ac)
-                r = fut.result()
-                self._futures.discard(fut)
-                self.stats["image"].add(1, r)
-                ready[r["image_id"]] = r
+                done, pending = wait(pending, return_when="FIRST_COMPLETED")
+                for fut in done:
+                    r = fut.result()
+                    self._futures.discard(fut)
+                    self.stats["image"].add(1, r)
+                    ready[r["image_id"]] = r
         self._futures.clear()
 
     # stage 2
     def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
                         projection: np.ndarray, config: BuildConfig, progress: bool) -> dict:
-        from distributed import as_completed
-
         settings = config.to_settings()
         [payload] = self.client.scatter([index_payload(ids, features, mean, projection)], broadcast=True,
                                         hash=False)
@@ -311,7 +330,7 @@ class DaskEngine:
         futs = [self.client.submit(retrieve_task, payload.key, payload, settings, c, pure=False) for c in chunks]
         self._futures.update(futs)
         pairs: dict[tuple[int, int], float] = {}
-        for fut in as_completed(futs):
+        for fut in _completed(futs):
             r = fut.result()
             self._futures.discard(fut)
             self.stats["retrieval"].add(len(r["hits"]), r)
@@ -327,8 +346,6 @@ class DaskEngine:
     # stage 3
     def verify_pairs(self, todo: list[tuple[int, int, int, float]], by_id: dict[int, Features],
                      config: BuildConfig):
-        from distributed import as_completed
-
         if not todo:
             return
         settings = config.to_settings()
@@ -343,7 +360,7 @@ class DaskEngine:
             futs.append(self.client.submit(verify_task, chunk, cids, [scattered[i] for i in cids], settings,
                                            pure=False))
         self._futures.update(futs)
-        done = as_completed(futs)
+        done = _completed(futs)
         del futs  # a result is released once written
         for fut in done:
             r = fut.result()
