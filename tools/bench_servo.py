@@ -187,6 +187,7 @@ def main() -> None:
     out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"], "ideal features (xArm6, TinyRenderer only for start/goal)")
     out["image"] = table([r for r in rows if r["kw"]["features"] == "image"], "image features (xArm6, rendered, Harris + KLT)")
     img = [r for r in rows if r["kw"]["features"] == "image"]
+    img = [r for r in img if r.get("cost_ms")]  # runs refused before the loop have no costs
     if img:
         cost = {k: float(np.mean([r["cost_ms"][k] for r in img])) for k in img[0]["cost_ms"]}
         print("\nservo loop cost per iteration, image mode (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in cost.items()))
