@@ -46,7 +46,7 @@ from scipy.interpolate import make_interp_spline
 from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, make_pose, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix, skew
-from relaynav.planning.timing import check_criterion, timing_dq, timing_peak, timing_q
+from relaynav.planning.timing import check_criterion, check_normalized_time, timing_dq, timing_peak, timing_q
 from relaynav.planning.two_view import TwoViewPlan, plan_two_view
 
 #: Default influence distance of the border barrier [px] (clipped below the goal margin).
@@ -324,12 +324,7 @@ class PotentialFieldPlan:
         return x, self.d_goal * z
 
     def _check_t(self, t):
-        t_arr = np.asarray(t, dtype=float)
-        if t_arr.ndim > 1:
-            raise InputError(f"t must be a scalar or a 1-D array, got shape {t_arr.shape}")
-        if not np.all(np.isfinite(t_arr)) or np.any(t_arr < -1e-12) or np.any(t_arr > 1 + 1e-12):
-            raise InputError("t is normalized time and must lie in [0, 1]")
-        return np.atleast_1d(np.clip(t_arr, 0.0, 1.0)), t_arr.ndim == 0
+        return check_normalized_time(t)
 
     def points(self, t):
         """Planned pixel positions: t scalar -> (n, 2); t (m,) -> (m, n, 2)."""

@@ -70,7 +70,8 @@ from relaynav.geometry.homography import (
     transfer_error_px,
 )
 from relaynav.geometry.rotations import matrix_from_rotvec, nearest_rotation, rotvec_from_matrix, skew
-from relaynav.planning.timing import check_criterion, timing_dq, timing_peak, timing_q
+from relaynav.planning.timing import (check_criterion, check_normalized_time, exp_similar_to_skew, timing_dq,
+                                      timing_peak, timing_q)
 
 #: a composed ``Ĥ_i`` with ``|b̄_i|`` below this carries no information on the normal.
 MIN_BASELINE_FOR_NORMAL = 1e-3
@@ -414,20 +415,6 @@ def _localize_bad_link(H_pairs, links, K, normal_prior):
 # Evaluation helpers
 # --------------------------------------------------------------------------------------
 
-def _exp_similar_to_skew(L, s):
-    """``exp(s L)`` (m, 3, 3) for s (m,), L similar to a skew matrix (``L^3 = -θ^2 L``)."""
-    L2 = L @ L
-    theta2 = max(-0.5 * np.trace(L2), 0.0)
-    theta = np.sqrt(theta2)
-    s = np.asarray(s, dtype=float)
-    if theta < 1e-8:
-        c1, c2 = s, 0.5 * s * s
-    else:
-        c1 = np.sin(s * theta) / theta
-        c2 = (1.0 - np.cos(s * theta)) / theta2
-    return np.eye(3) + c1[:, None, None] * L + c2[:, None, None] * L2
-
-
 def _inverse_q(sigma, criterion):
     sigma = np.asarray(sigma, dtype=float)
     if criterion == "energy":
@@ -448,12 +435,7 @@ class _Timing:
     t: np.ndarray  # (N+1,) normalized time at the relays
 
     def check_t(self, t):
-        t_arr = np.asarray(t, dtype=float)
-        if t_arr.ndim > 1:
-            raise InputError(f"t must be a scalar or a 1-D array, got shape {t_arr.shape}")
-        if not np.all(np.isfinite(t_arr)) or np.any(t_arr < -1e-12) or np.any(t_arr > 1 + 1e-12):
-            raise InputError("t is normalized time and must lie in [0, 1]")
-        return np.atleast_1d(np.clip(t_arr, 0.0, 1.0)), t_arr.ndim == 0
+        return check_normalized_time(t)
 
     def index(self, t1):
         """Segment (1..N) of each time: ``t_{i-1} <= t < t_i``, t = 1 in segment N."""
@@ -478,7 +460,7 @@ class _Piece:
     d_hat: float
 
     def h(self, tau):
-        M = _exp_similar_to_skew(self.L, -tau)
+        M = exp_similar_to_skew(self.L, -tau)
         p = self.u[None] + tau[:, None, None] * self.w[None]
         h = np.einsum("mij,mnj->mni", M, p)
         dh = -np.einsum("ij,mnj->mni", self.L, h) + np.einsum("mij,nj->mni", M, self.w)

@@ -25,7 +25,8 @@ from relaynav.errors import InputError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.geometry.two_view import TwoViewGeometry, estimate_two_view_geometry
-from relaynav.planning.timing import check_criterion, timing_dq, timing_peak, timing_q
+from relaynav.planning.timing import (check_criterion, check_normalized_time, exp_similar_to_skew, timing_dq,
+                                      timing_peak, timing_q)
 
 
 @dataclass(frozen=True)
@@ -47,24 +48,6 @@ class PlanDiagnostics:
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-def _exp_similar_to_skew(L: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """``exp(s L)`` for each scalar of ``s`` (m,), L (3, 3) similar to a skew matrix.
-
-    Returns (m, 3, 3). Uses ``L^3 = -θ^2 L`` with ``θ^2 = -tr(L^2) / 2``.
-    """
-    L2 = L @ L
-    theta2 = max(-0.5 * np.trace(L2), 0.0)
-    theta = np.sqrt(theta2)
-    s = np.asarray(s, dtype=float)
-    st = s * theta
-    if theta < 1e-8:
-        c1, c2 = s, 0.5 * s * s
-    else:
-        c1 = np.sin(st) / theta
-        c2 = (1.0 - np.cos(st)) / theta2
-    return np.eye(3) + c1[:, None, None] * L + c2[:, None, None] * L2
 
 
 def _power_by_eigen(eigvals: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -102,7 +85,7 @@ class TwoViewPlan:
 
     def _A0_power(self, s: np.ndarray) -> np.ndarray:
         if self._eig is None:
-            return _exp_similar_to_skew(self._L, s)
+            return exp_similar_to_skew(self._L, s)
         return _power_by_eigen(*self._eig, s)
 
     @property
@@ -110,12 +93,7 @@ class TwoViewPlan:
         return len(self.x_goal_px)
 
     def _check_t(self, t):
-        t_arr = np.asarray(t, dtype=float)
-        if t_arr.ndim > 1:
-            raise InputError(f"t must be a scalar or a 1-D array, got shape {t_arr.shape}")
-        if not np.all(np.isfinite(t_arr)) or np.any(t_arr < -1e-12) or np.any(t_arr > 1 + 1e-12):
-            raise InputError("t is normalized time and must lie in [0, 1]")
-        return np.atleast_1d(np.clip(t_arr, 0.0, 1.0)), t_arr.ndim == 0
+        return check_normalized_time(t)
 
     def _h(self, t1: np.ndarray):
         """(m, n, 3) ``h_i(q(t))``, (m,) q and (m, 3, 3) ``A0^-q``."""
