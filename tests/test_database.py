@@ -20,13 +20,6 @@ COUNT, TOP_K = 24, 4
 CONFIG = BuildConfig(top_k=TOP_K)
 
 
-@pytest.fixture(scope="module")
-def sim():
-    from relaynav.sim.simulator import Simulator
-
-    s = Simulator(load_scene("poster-wall"), robot="free", width=320, height=240)
-    yield s
-    s.close()
 
 
 def _source(sim):

@@ -26,13 +26,6 @@ COUNT, TOP_K = 20, 4
 CONFIG = BuildConfig(top_k=TOP_K)
 
 
-@pytest.fixture(scope="module")
-def sim():
-    from relaynav.sim.simulator import Simulator
-
-    s = Simulator(load_scene("poster-wall"), robot="free", width=320, height=240)
-    yield s
-    s.close()
 
 
 @pytest.fixture(scope="module")

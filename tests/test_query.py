@@ -22,13 +22,6 @@ T_START = sweep_pose(SCENE, -0.14, -0.11, 0.2, 0.0, 0.0, 30.0)
 T_GOAL = sweep_pose(SCENE, 0.14, 0.11, 0.2, 5.0, 90.0, -120.0)
 
 
-@pytest.fixture(scope="module")
-def sim():
-    from relaynav.sim.simulator import Simulator
-
-    s = Simulator(SCENE, robot="free", width=320, height=240)
-    yield s
-    s.close()
 
 
 def _render(sim, T):

@@ -46,7 +46,7 @@ from scipy.interpolate import make_interp_spline
 from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, make_pose, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix, skew
-from relaynav.planning.timing import check_criterion, check_normalized_time, timing_dq, timing_peak, timing_q
+from relaynav.planning.timing import check_criterion, check_normalized_time, servo_reference, timing_dq, timing_peak, timing_q
 from relaynav.planning.two_view import TwoViewPlan, plan_two_view
 
 #: Default influence distance of the border barrier [px] (clipped below the goal margin).
@@ -371,12 +371,7 @@ class PotentialFieldPlan:
 
     def reference(self, t_s: float, duration_s: float):
         """``(s* (n, 2) px, ds*/dt (n, 2) px/s, depth (n,))`` at real time ``t_s`` (spec §5)."""
-        if duration_s <= 0:
-            raise InputError(f"duration_s must be positive, got {duration_s}")
-        tau = min(max(t_s / duration_s, 0.0), 1.0)
-        s = self.points(tau)
-        v = self.velocities(tau) / duration_s if t_s < duration_s else np.zeros_like(s)
-        return s, v, self.depths(tau)
+        return servo_reference(self, t_s, duration_s)
 
 
 #: most spline knots of a potential-field path (see plan_potential_field).

@@ -66,3 +66,18 @@ def exp_similar_to_skew(L: np.ndarray, s) -> np.ndarray:
         c1 = np.sin(s * theta) / theta
         c2 = (1.0 - np.cos(s * theta)) / theta2
     return np.eye(3) + c1[:, None, None] * L + c2[:, None, None] * L2
+
+
+def servo_reference(plan, t_s: float, duration_s: float):
+    """The servo's reference at real time ``t_s`` for a plan of ``duration_s`` seconds.
+
+    ``plan`` has ``points``, ``velocities`` (per unit normalized time) and ``depths``.
+    Returns ``(s_star_px (n, 2), ds_star_dt_px_per_s (n, 2), depth (n,))``; after the
+    plan's end the reference holds at the goal with zero velocity (spec section 5).
+    """
+    if duration_s <= 0:
+        raise InputError(f"duration_s must be positive, got {duration_s}")
+    tau = min(max(t_s / duration_s, 0.0), 1.0)
+    s = plan.points(tau)
+    v = plan.velocities(tau) / duration_s if t_s < duration_s else np.zeros_like(s)
+    return s, v, plan.depths(tau)

@@ -25,7 +25,8 @@ from relaynav.errors import InputError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.geometry.two_view import TwoViewGeometry, estimate_two_view_geometry
-from relaynav.planning.timing import (check_criterion, check_normalized_time, exp_similar_to_skew, timing_dq,
+from relaynav.planning.timing import (check_criterion, check_normalized_time, exp_similar_to_skew, servo_reference,
+                                      timing_dq,
                                       timing_peak, timing_q)
 
 
@@ -164,12 +165,7 @@ class TwoViewPlan:
         Returns ``(s_star_px (n, 2), ds_star_dt_px_per_s (n, 2), depth (n,))``; after the
         plan's end the reference holds at the goal with zero velocity (spec section 5).
         """
-        if duration_s <= 0:
-            raise InputError(f"duration_s must be positive, got {duration_s}")
-        tau = min(max(t_s / duration_s, 0.0), 1.0)
-        s = self.points(tau)
-        v = self.velocities(tau) / duration_s if t_s < duration_s else np.zeros_like(s)
-        return s, v, self.depths(tau)
+        return servo_reference(self, t_s, duration_s)
 
 
 def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "energy",
