@@ -275,3 +275,70 @@ def test_collineations_to_reference_chains_a_view_graph():
     assert sorted(collineations_to_reference(edges, reference=0, require_all=False)) == [1, 2, 3, 4, 5, 6]
     with pytest.raises(InputError, match="reference view 99"):
         collineations_to_reference(edges, reference=99)
+
+
+# ------------------------------------------------------ all pairs jointly
+
+def _pair_graph(m, seed, noise_px, p_edge=0.15):
+    """A random view graph of a sweep: pairwise collineations x_b ~ G x_a, true normals."""
+    from relaynav.geometry.self_calibration import plane_collineations as pc
+
+    rng = np.random.default_rng(seed)
+    poses = [sweep_pose(rng) for _ in range(m)]
+    pairs = {}
+    for a in range(m):
+        for b in range(a + 1, m):
+            if rng.random() < p_edge or b == a + 1:  # a chain keeps the graph connected
+                pairs[(a, b)] = pc(K_TRUE, SIZE, [poses[a], poses[b]], rng, noise_px)[0]
+    normals = {}
+    for v, T in enumerate(poses):
+        n = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])  # the plane z = 0's normal in camera v
+        normals[v] = n if n[2] > 0 else -n
+    return pairs, normals
+
+
+def test_all_pairs_refinement_is_exact_on_exact_collineations_and_finds_the_normals():
+    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs, view_normals_from_pairs
+
+    pairs, normals_true = _pair_graph(30, seed=21, noise_px=0.0)
+    K0 = off_by(K_TRUE, (+1, -1, +1, -1), error=0.05)  # the start: a reference's estimate, a few % off
+    start = view_normals_from_pairs(pairs, SIZE, K0)
+    res = refine_intrinsics_all_pairs(pairs, SIZE, K0, start)
+    assert np.allclose(res.K, K_TRUE, rtol=0, atol=1e-5)
+    assert res.n_views == 30 and res.n_pairs == len(pairs)
+    for v, n in res.normals.items():
+        assert np.degrees(np.arccos(np.clip(n @ normals_true[v], -1, 1))) < 1e-4
+
+
+def test_all_pairs_refinement_beats_one_chained_reference_on_noisy_pairs():
+    """0.5 px noise, 60 views: the joint fit's error is within 3 sigma of its own
+    uncertainty, and below the chained single-reference estimate's (averaged over seeds)."""
+    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs, view_normals_from_pairs
+
+    err_joint, err_chain = [], []
+    for seed in range(3):
+        pairs, _ = _pair_graph(60, seed=30 + seed, noise_px=0.5)
+        chained = collineations_to_reference(pairs, reference=0)
+        ref = estimate_intrinsics_planar(list(chained.values()), SIZE, K_init=K_START)
+        res = refine_intrinsics_all_pairs(pairs, SIZE, ref.K, view_normals_from_pairs(pairs, SIZE, ref.K))
+        e = errors(res.K) * np.array([K_TRUE[0, 0], K_TRUE[1, 1], 1, 1])  # px
+        assert np.all(np.abs(e) < 3 * res.std + 1e-6), (e, res.std)
+        err_joint.append(np.abs(e))
+        err_chain.append(np.abs(errors(ref.K) * np.array([K_TRUE[0, 0], K_TRUE[1, 1], 1, 1])))
+    assert np.mean(err_joint) < np.mean(err_chain)
+
+
+def test_all_pairs_refinement_refuses_pure_translations_parallel_to_the_plane():
+    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs
+
+    rng = np.random.default_rng(4)
+    T0 = _reference_pose()
+    poses = _translations_parallel(rng, 8)
+    pairs = {(a, a + 1): plane_collineations(K_TRUE, SIZE, [poses[a], poses[a + 1]], rng, 0.5)[0]
+             for a in range(len(poses) - 1)}
+    n = T0[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    normals = {v: (n if n[2] > 0 else -n) for v in range(len(poses))}
+    with pytest.raises(DegenerateGeometryError, match="do not determine K"):
+        refine_intrinsics_all_pairs(pairs, SIZE, K_TRUE, normals)
+    with pytest.raises(DegenerateGeometryError, match="at least 4"):
+        refine_intrinsics_all_pairs(dict(list(pairs.items())[:3]), SIZE, K_TRUE, normals)

@@ -100,7 +100,7 @@ def table(rows, title):
             extra = (f"  constraint active in plan: visibility {100 * s['visibility_active_share']:.0f}% of runs, "
                      f"joints {100 * s['joint_active_share']:.0f}%")
         print(f"{ctrl:13s} {calib:>8s} {len(ms):5d} {100 * s['success']:7.0f}% {s['final_px']:9.3f} "
-              f"{s['tracking_px']:9.2f} {s['line_dev']:9.3f} {statuses}{extra}")
+              f"{s['tracking_px']:9.2f} {s['line_dev']:9.4f} {statuses}{extra}")
     return summary
 
 
@@ -162,14 +162,32 @@ def main() -> None:
         cal = read_calibrated_K(args.k_db)
         if cal is None:
             raise SystemExit(f"{args.k_db} is not calibrated: run relaynav db calibrate {args.k_db}")
+        from relaynav.sim.simulator import Simulator
+
         with DatabaseStore(args.k_db) as st:
             im = st.read_images()[0]
+        # The task's camera must be the database's: the two renderers differ by half a
+        # pixel in the principal point (EGL (W-1)/2, Tiny W/2), which alone moves the
+        # camera off the straight line by 0.3 % of the path (measured).
+        renderer = None
+        for cand in ("tiny", "auto"):
+            with Simulator("poster-wall", robot="free", renderer=cand, width=im.width, height=im.height) as sim:
+                if np.allclose(sim.K, cal.K_nominal, atol=1e-6):
+                    renderer = cand
+                    break
+        if renderer is None:
+            raise SystemExit(f"{args.k_db}: its camera K {cal.K_nominal.round(3).tolist()} is no renderer's at "
+                             f"{im.width}x{im.height}; build the database with the simulator")
         Kd = (cal.K[0, 0], cal.K[1, 1], cal.K[0, 2], cal.K[1, 2])
+        print(f"database camera: renderer {renderer}, {im.width}x{im.height}; self-calibrated K "
+              f"fx {Kd[0]:.2f} fy {Kd[1]:.2f} cx {Kd[2]:.2f} cy {Kd[3]:.2f} (true {cal.K_nominal[0, 0]:.2f}, "
+              f"{cal.K_nominal[1, 1]:.2f}, {cal.K_nominal[0, 2]:.2f}, {cal.K_nominal[1, 2]:.2f})")
         jobs = []  # the calibration comparison only: true K, wrong K, wrong K replaced by the database's
         for i, d in enumerate(starts):
-            for ke, kdb in ((0.0, None), (0.5, None), (0.5, Kd)):
+            # The database's K is meant to be a calibration: it runs with the calibrated gain.
+            for ke, kdb, gain in ((0.0, None, 5.0), (0.5, None, 10.0), (0.5, Kd, 5.0)):
                 kw = dict(displacement=d, controller="planned", k_error=ke, depth_error=1.0, seed=i,
-                          max_time_s=args.max_time, gain=10.0 if ke else 5.0, features="ideal", renderer="tiny",
+                          max_time_s=args.max_time, gain=gain, features="ideal", renderer=renderer,
                           width_px=im.width, height_px=im.height, K_db=kdb)
                 jobs.append((kw, None))
     t0 = time.time()

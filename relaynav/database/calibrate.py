@@ -41,20 +41,24 @@ class DatabaseCalibration:
 
 
 def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_init=None,
-                       store: bool = True) -> DatabaseCalibration:
+                       refine: bool = True, store: bool = True) -> DatabaseCalibration:
     """Estimate the database camera's K from its verified pair collineations.
 
     Several reference views, none adjacent to another (the best-connected first), each
     with the views within ``max_hops`` verified pairs of it (errors multiply along a chain
     of collineations, so chains stay short): one self-calibration per reference, combined
     by inverse-variance weighting. One reference alone scatters by +-0.2-0.5 % on f on a
-    200-view sweep; five give -0.04 %. ``K_init``: the start (default the stored camera K,
+    200-view sweep; five give -0.04 %. With ``refine`` (default) that average is the start
+    of a joint fit on every verified pair (each view's plane normal an unknown,
+    :func:`~relaynav.geometry.self_calibration.refine_intrinsics_all_pairs`), which
+    keeps no chain of collineations at all. ``K_init``: the start (default the stored camera K,
     for a folder of user images a guess). Raises :class:`DegenerateGeometryError` when no
     reference's views determine K, :class:`DatabaseError` for several cameras or no pairs.
     """
     from relaynav.database.store import DatabaseStore
     from relaynav.errors import DegenerateGeometryError
-    from relaynav.geometry.self_calibration import collineations_to_reference, estimate_intrinsics_planar
+    from relaynav.geometry.self_calibration import (collineations_to_reference, estimate_intrinsics_planar,
+                                                    refine_intrinsics_all_pairs, view_normals_from_pairs)
 
     with DatabaseStore(db_dir) as st:
         cams = st.read_cameras()
@@ -97,6 +101,18 @@ def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_in
         K = np.array([[mean[0], 0.0, mean[2]], [0.0, mean[1], mean[3]], [0.0, 0.0, 1.0]])
         msg = (f"{len(params)} reference views {refs[:len(params)]}, each with its views within {max_hops} pairs; "
                f"fx per reference {np.round(p[:, 0], 2).tolist()}" + (f"; refused: {refusals}" if refusals else ""))
+        if refine:
+            # Every verified pair at once, each view's plane normal an unknown: no chain of
+            # collineations, so no multiplied error (the references' fx scatter by ~0.4 %).
+            try:
+                normals = view_normals_from_pairs(H, size, K)
+                ref = refine_intrinsics_all_pairs(H, size, K, normals, weights={(a, b): n for a, b, n in pairs})
+            except DegenerateGeometryError as exc:
+                msg += f"; all-pairs refinement refused ({exc}), kept the references' average"
+            else:
+                msg += (f"; refined on all pairs (fx {K[0, 0]:.2f} -> {ref.K[0, 0]:.2f}): {ref.message}")
+                K, std = ref.K, ref.std
+                used |= set(ref.normals)
         cal = DatabaseCalibration(K=K, std_px=std, n_views=len(used), reference_image_id=int(refs[0]),
                                   K_nominal=K_nom, message=msg)
         if store:
