@@ -268,3 +268,27 @@ def test_section_8_2_three_outcomes(section_8_2):
     # fig. 21: both -> in view and within the limits
     assert both["min_border_margin_px"] > 0 and both["min_joint_margin"] > 0
     assert both["min_border_margin_true_px"] > 0 and both["max_plan_vs_projection_px"] < 0.5
+
+
+def test_the_robot_start_anchors_the_plan_when_K_is_wrong():
+    """With K̂ 10 % off the estimated start pose is 16 cm from the true one (it made the
+    planner refuse: "q_start does not reach the start pose"): the planner places the
+    planned displacements on the start pose the joints give (q_start), so the joint path
+    starts at q_start; with the true K both anchors agree."""
+    from relaynav.sim.kinematics import ArmKinematics
+
+    exp = _experiment()
+    task = exp.setup_task((0.02, 0.01, -0.1, 3.0, -3.0, 80.0))
+    with ArmKinematics() as kin:
+        q0 = exp.start_configuration(kin, task)
+        assert np.abs(kin.fk(q0) - task["T_world_start"]).max() < 1e-6
+        common = dict(T_world_goal=task["T_world_goal"], kinematics=kin, q_start=q0,
+                      image_size=(task["W"], task["H"]))
+        good = plan_potential_field(task["x_start"], task["x_goal"], task["K"], task["d_goal"], **common)
+        T_goal_pred = kin.fk(good.joint_path[-1])
+        assert np.abs(T_goal_pred[:3, 3] - task["T_world_goal"][:3, 3]).max() < 2e-3  # m
+        K_hat = perturb_intrinsics(task["K"], 0.1, seed=2)
+        bad = plan_potential_field(task["x_start"], task["x_goal"], K_hat, task["d_goal"], **common)
+        assert np.abs(bad.joint_path[0] - q0).max() < 1e-6
+        assert bad.diagnostics.converged
+        assert np.abs(bad.points(1.0) - task["x_goal"]).max() < 1e-6  # the image end points stay exact

@@ -400,7 +400,9 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     on_behind : as for :func:`relaynav.planning.plan_two_view` (its geometry, spec §2,
         is the planner's; ``base_plan`` may pass one already built from the same data).
     T_world_goal : (4, 4) goal camera pose in the robot's base frame (metres); needed
-        with ``kinematics``. The planned poses are placed with ``d_goal``.
+        with ``kinematics``. The planned poses are placed with ``d_goal``. With
+        ``q_start`` given the robot's start pose anchors them instead (the goal is then
+        predicted as the start pose composed with the estimated displacement).
     kinematics : an :class:`relaynav.sim.kinematics.ArmKinematics` (or anything with
         ``joint_limits``, ``ik``, ``jacobian``, ``solve``); None turns the joint term off.
     q_start : (6,) joints at the start pose (the robot's); default: ``kinematics.solve``.
@@ -470,6 +472,13 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     if kinematics is not None:
         if q_start is not None:
             q = np.asarray(q_start, dtype=float)
+            # The robot's measured start anchors the plan: the planned displacements (from
+            # the images, with K̂ and d̂) are applied to the start pose the joints give,
+            # not to T_world_goal. With a wrong K̂ or d̂ the estimated start pose is off by
+            # up to metres from the true one and would be unreachable from q_start; with
+            # the right ones the two anchors agree (to the estimation noise).
+            T_goal_start = make_pose(matrix_from_rotvec(Y0[3:]), d_goal * Y0[:3])
+            field.T_world_goal = kinematics.fk(q) @ np.linalg.inv(T_goal_start)
             r = field.ik(Y0, q)
             if not r.reached:
                 raise PlanningError(f"q_start does not reach the start pose (residual {r.position_error_m * 1e3:.2f} mm,"
@@ -481,7 +490,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
             # As for the border: a goal configuration inside the joint barrier would be a
             # spurious local minimum next to the goal. The goal joints are estimated by IK
             # from the start configuration (the branch the arm is on).
-            rg = kinematics.ik(T_world_goal, q, iterations=100)
+            rg = kinematics.ik(field.T_world_goal, q, iterations=100)
             if rg.reached and rg.within_limits:
                 field.rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
 
