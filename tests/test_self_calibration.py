@@ -342,3 +342,19 @@ def test_all_pairs_refinement_refuses_pure_translations_parallel_to_the_plane():
         refine_intrinsics_all_pairs(pairs, SIZE, K_TRUE, normals)
     with pytest.raises(DegenerateGeometryError, match="at least 4"):
         refine_intrinsics_all_pairs(dict(list(pairs.items())[:3]), SIZE, K_TRUE, normals)
+
+
+def test_fixed_principal_point_model_recovers_f_and_needs_fewer_views():
+    """f alone (square pixels, principal point held at the true one): 3 unknowns with the
+    normal, so 2 collineations (3 images) already over-determine it."""
+    G, _ = sweep(2, seed=3, noise_px=0.0)
+    pp = (K_TRUE[0, 2], K_TRUE[1, 2])
+    res = estimate_intrinsics_planar(G, SIZE, K_init=K_START, square_pixels=True, principal_point=pp)
+    assert res.fixed_principal_point and res.n_views == 3
+    assert abs(res.K[0, 0] / K_TRUE[0, 0] - 1) < 1e-6 and res.K[0, 2] == pytest.approx(pp[0])
+    assert res.std[2] == 0.0 and res.std[3] == 0.0
+    G, _ = sweep(1, seed=3)
+    with pytest.raises(DegenerateGeometryError, match="at least 2 collineations"):
+        estimate_intrinsics_planar(G, SIZE, square_pixels=True, principal_point=pp)
+    with pytest.raises(InputError, match="principal_point"):
+        estimate_intrinsics_planar(G, SIZE, principal_point=(-5, 10))

@@ -154,9 +154,9 @@ def fmt_result(res) -> str:
             f"(views {res.n_views}, rms {res.residual_rms:.1e}, start {res.start})")
 
 
-def calibrate_and_print(label: str, G, size, K_init, square: bool) -> None:
+def calibrate_and_print(label: str, G, size, K_init, square: bool, pp=None) -> None:
     try:
-        res = estimate_intrinsics_planar(G, size, K_init=K_init, square_pixels=square)
+        res = estimate_intrinsics_planar(G, size, K_init=K_init, square_pixels=square, principal_point=pp)
         print(f"    {label:<22} {fmt_result(res)}")
         if not res.inlier_views.all():
             print(f"    {'':<22} rejected views {(np.flatnonzero(~res.inlier_views) + 2).tolist()} (imgN)")
@@ -168,7 +168,7 @@ def calibrate_and_print(label: str, G, size, K_init, square: bool) -> None:
             # The same fit without the acceptance test, to show what the data say.
             try:
                 res = estimate_intrinsics_planar(G, size, K_init=K_init, square_pixels=square,
-                                                 max_rel_std=np.inf)
+                                                 principal_point=pp, max_rel_std=np.inf)
                 print(f"    {'  (untrusted fit)':<22} {fmt_result(res)}")
             except RelaynavError as exc2:
                 print(f"    {'  (untrusted fit)':<22} {exc2}")
@@ -214,14 +214,18 @@ def oxford(data: Path) -> None:
         # A nominal start: 50 deg horizontal field of view, principal point at the centre.
         f0 = 0.5 * W / np.tan(np.radians(25))
         K_init = np.array([[f0, 0, (W - 1) / 2], [0, f0, (Hh - 1) / 2], [0, 0, 1]])
-        for square in (False, True):
-            model = "fx = fy (square pixels)" if square else "fx, fy, cx, cy"
+        centre = ((W - 1) / 2, (Hh - 1) / 2)
+        # The last model, f alone with the principal point at the image centre (3 unknowns
+        # with the normal), is the usual fallback when the views cannot place the point.
+        for square, pp in ((False, None), (True, None), (True, centre)):
+            model = ("fx = fy (square pixels)" if square else "fx, fy, cx, cy") + (
+                ", principal point fixed at the image centre" if pp else "")
             print(f"   model {model}; K_init fx = fy = {f0:.0f} (50 deg HFOV), centre")
             for name, G in (("SIFT", G_est), ("ground truth", H_true)):
-                calibrate_and_print(f"{name}, all 5", G, size, K_init, square)
+                calibrate_and_print(f"{name}, all 5", G, size, K_init, square, pp)
                 for leave in range(5):
                     sub = [g for i, g in enumerate(G) if i != leave]
-                    calibrate_and_print(f"{name}, without img{leave + 2}", sub, size, K_init, square)
+                    calibrate_and_print(f"{name}, without img{leave + 2}", sub, size, K_init, square, pp)
 
 
 def main(argv=None) -> None:

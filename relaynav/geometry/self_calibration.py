@@ -106,6 +106,7 @@ class SelfCalibration:
     singular_values : of the Jacobian at the solution (parameters log fx, log fy or
         log f, cx/s, cy/s, normal p, q with s the image size scale).
     square_pixels : whether fx = fy was imposed.
+    fixed_principal_point : whether the principal point was held fixed (its std is 0).
     """
 
     K: np.ndarray
@@ -121,6 +122,7 @@ class SelfCalibration:
     inlier_views: np.ndarray = field(repr=False)
     singular_values: np.ndarray = field(repr=False)
     square_pixels: bool = False
+    fixed_principal_point: bool = False
 
     @property
     def rel_std(self) -> np.ndarray:
@@ -206,27 +208,54 @@ def _view_residuals(Hhat: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.ndar
     return np.stack([(aa - bb) / den, 2.0 * ab / den], axis=-1)
 
 
-def _K_from_params(x: np.ndarray, square: bool) -> tuple[np.ndarray, float, float]:
+@dataclass(frozen=True)
+class _Model:
+    """Which intrinsics are unknown: ``square`` imposes fx = fy; ``pp_n`` fixes the
+    principal point (normalized coordinates) instead of estimating it."""
+
+    square: bool = False
+    pp_n: tuple | None = None
+
+    @property
+    def n_k(self) -> int:
+        return (1 if self.square else 2) + (0 if self.pp_n is not None else 2)
+
+    def k_index(self) -> list:
+        """Parameter index of fx, fy, cx, cy (None where fixed)."""
+        nf = 1 if self.square else 2
+        ic = [None, None] if self.pp_n is not None else [nf, nf + 1]
+        return [0, 0 if self.square else 1, *ic]
+
+    def names(self) -> list:
+        f = ["log f"] if self.square else ["log fx", "log fy"]
+        c = [] if self.pp_n is not None else ["cx", "cy"]
+        return f + c + ["normal p", "normal q"]
+
+
+def _K_from_params(x: np.ndarray, model: _Model) -> tuple[np.ndarray, float, float]:
     """Normalized K and the normal parameters (p, q) from the parameter vector."""
-    if square:
-        fx = fy = np.exp(x[0])
-        cx, cy, p, q = x[1:5]
+    fx = np.exp(x[0])
+    fy = fx if model.square else np.exp(x[1])
+    j = 1 if model.square else 2
+    if model.pp_n is None:
+        cx, cy = x[j], x[j + 1]
+        j += 2
     else:
-        fx, fy = np.exp(x[0]), np.exp(x[1])
-        cx, cy, p, q = x[2:6]
+        cx, cy = model.pp_n
+    p, q = x[j], x[j + 1]
     Kn = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     return Kn, p, q
 
 
-def _params_from_K(Kn: np.ndarray, p: float, q: float, square: bool) -> np.ndarray:
-    if square:
-        return np.array([np.log(np.sqrt(Kn[0, 0] * Kn[1, 1])), Kn[0, 2], Kn[1, 2], p, q])
-    return np.array([np.log(Kn[0, 0]), np.log(Kn[1, 1]), Kn[0, 2], Kn[1, 2], p, q])
+def _params_from_K(Kn: np.ndarray, p: float, q: float, model: _Model) -> np.ndarray:
+    f = [np.log(np.sqrt(Kn[0, 0] * Kn[1, 1]))] if model.square else [np.log(Kn[0, 0]), np.log(Kn[1, 1])]
+    c = [] if model.pp_n is not None else [Kn[0, 2], Kn[1, 2]]
+    return np.array(f + c + [p, q])
 
 
-def _residual_fun(Gn: np.ndarray, square: bool):
+def _residual_fun(Gn: np.ndarray, model: _Model):
     def fun(x):
-        Kn, p, q = _K_from_params(x, square)
+        Kn, p, q = _K_from_params(x, model)
         _, r1, r2 = plane_frame(p, q)
         Hhat = np.linalg.solve(Kn, Gn) @ Kn
         return _view_residuals(Hhat, r1, r2).ravel()
@@ -303,7 +332,8 @@ def _describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
 
 
 def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=None,
-                               square_pixels: bool = False, robust_loss: str = "soft_l1",
+                               square_pixels: bool = False, principal_point=None,
+                               robust_loss: str = "soft_l1",
                                max_rel_std: float = MAX_REL_STD,
                                max_nfev: int = 300) -> SelfCalibration:
     """K of one camera from the collineations of one plane between views 0 and 1..m.
@@ -326,6 +356,9 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
     image_size : (W, H) in px, the same camera in every view.
     K_init : (3, 3) optional estimate (a start only, e.g. nominal; 50 % off is fine).
     square_pixels : impose fx = fy.
+    principal_point : optional (cx, cy) px to hold fixed (e.g. the image centre) when the
+        views cannot determine it: fewer unknowns, at the price of a model error if the
+        true principal point is elsewhere.
     robust_loss : a ``least_squares`` loss ("linear" for none; "soft_l1" default).
     max_rel_std : largest accepted 1-sigma uncertainty of fx, fy relative to them (and of
         cx, cy relative to the focal length), at the measured noise but not less than
@@ -356,22 +389,32 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
     if not max_rel_std > 0:
         raise InputError(f"max_rel_std must be > 0, got {max_rel_std!r}")
     m = len(G)
-    n_par = 5 if square_pixels else 6
+    T, s, c0 = _pixel_normalization(W, H)
+    pp_n = None
+    if principal_point is not None:
+        try:
+            cpx = np.asarray(principal_point, dtype=float).reshape(2)
+        except (TypeError, ValueError):
+            raise InputError(f"principal_point must be (cx, cy) in px, got {principal_point!r}") from None
+        if not (np.all(np.isfinite(cpx)) and 0 <= cpx[0] <= W - 1 and 0 <= cpx[1] <= H - 1):
+            raise InputError(f"principal_point {cpx.tolist()} is not inside the {W}x{H} image")
+        pp_n = tuple(((cpx - c0) / s).tolist())
+    mdl = _Model(square=bool(square_pixels), pp_n=pp_n)
+    n_par = mdl.n_k + 2
     m_min = n_par // 2 + 1  # smallest m with 2 m > n_par
-    model = "fx = fy, cx, cy" if square_pixels else "fx, fy, cx, cy"
+    model = ("fx = fy" if square_pixels else "fx, fy") + (", cx, cy" if pp_n is None else " (principal point fixed)")
     if m < m_min:
         raise DegenerateGeometryError(
             f"{m} collineations ({m + 1} images) cannot calibrate: K ({model}) and the plane's normal "
             f"in view 0 make {n_par} unknowns and each collineation gives 2 real equations, so at least "
             f"{m_min} collineations ({m_min + 1} images) are needed for an over-determined system"
             + (" (3 would determine the 6 unknowns exactly, leaving no redundancy to check them)"
-               if not square_pixels else ""))
+               if n_par == 6 else ""))
 
-    T, s, c0 = _pixel_normalization(W, H)
     Tinv = np.linalg.inv(T)
     Gn = T @ G @ Tinv
     Gn /= np.cbrt(np.linalg.det(Gn))[:, None, None]
-    fun_all = _residual_fun(Gn, square_pixels)
+    fun_all = _residual_fun(Gn, mdl)
 
     # --- starts
     starts: list[tuple[str, np.ndarray]] = []
@@ -380,9 +423,11 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
         Kn0 = T @ K0
         Kn0 = np.array([[Kn0[0, 0], 0.0, Kn0[0, 2]], [0.0, Kn0[1, 1], Kn0[1, 2]], [0.0, 0.0, 1.0]])
         p0, q0, _ = _best_normal(Gn, Kn0)
-        starts.append(("K_init", _params_from_K(Kn0, p0, q0, square_pixels)))
+        if pp_n is not None:
+            Kn0[0, 2], Kn0[1, 2] = pp_n
+        starts.append(("K_init", _params_from_K(Kn0, p0, q0, mdl)))
     Kg, pg, qg = _grid_start(Gn)
-    starts.append(("grid", _params_from_K(Kg, pg, qg, square_pixels)))
+    starts.append(("grid", _params_from_K(Kg, pg, qg, mdl)))
 
     solutions = []
     for name, x0 in starts:
@@ -411,7 +456,7 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
                 f"only {int(inliers.sum())} of {m} collineations agree on one camera and one plane "
                 f"(residual <= {thr:.1e}); at least {m_min} are needed")
     Gin = Gn[inliers]
-    fun_in = _residual_fun(Gin, square_pixels)
+    fun_in = _residual_fun(Gin, mdl)
     final = least_squares(fun_in, res.x, loss="linear", method="trf", x_scale="jac", jac="3-point",
                           ftol=1e-14, xtol=1e-14, gtol=1e-14, max_nfev=max_nfev)
     x = final.x
@@ -427,20 +472,15 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
         var_unit = np.array([np.sum(np.where(Vt[:, k] != 0, Vt[:, k] ** 2 * inv_s2, 0.0))
                              for k in range(Vt.shape[1])])
 
-    Kn, p, q = _K_from_params(x, square_pixels)
+    Kn, p, q = _K_from_params(x, mdl)
     K = Tinv @ Kn
     K[1, 0] = K[2, 0] = K[2, 1] = 0.0
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    # Parameter -> pixel scale factors: d fx = fx d log fx, d cx = s d cx_n.
-    if square_pixels:
-        idx = [0, 0, 1, 2]
-        scale = np.array([fx, fy, s, s])
-        names = ["log f", "cx", "cy", "normal p", "normal q"]
-    else:
-        idx = [0, 1, 2, 3]
-        scale = np.array([fx, fy, s, s])
-        names = ["log fx", "log fy", "cx", "cy", "normal p", "normal q"]
-    std_unit = np.sqrt(np.maximum(var_unit[idx], 0.0)) * scale
+    # Parameter -> pixel scale factors: d fx = fx d log fx, d cx = s d cx_n (0: fixed).
+    scale = np.array([fx, fy, s, s])
+    names = mdl.names()
+    var_k = np.array([var_unit[i] if i is not None else 0.0 for i in mdl.k_index()])
+    std_unit = np.sqrt(np.maximum(var_k, 0.0)) * scale
     with np.errstate(invalid="ignore"):
         std = np.where(np.isfinite(std_unit), np.sqrt(sigma2) * std_unit, np.inf)
     # The refusal test uses a one-sided 95 % upper bound of σ (σ̂² dof / χ²_dof(0.05)): with
@@ -484,7 +524,8 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
     return SelfCalibration(K=K, std=std, n_views=int(inliers.sum()) + 1, cost=float(final.cost),
                            residual_rms=float(np.sqrt(np.mean(r ** 2))), I0=I0, n_ref=n_ref,
                            converged=bool(final.status > 0), start=start, message="; ".join(msgs),
-                           inlier_views=inliers, singular_values=sv, square_pixels=bool(square_pixels))
+                           inlier_views=inliers, singular_values=sv, square_pixels=bool(square_pixels),
+                           fixed_principal_point=pp_n is not None)
 
 
 # --------------------------------------------------------------------- view graphs
