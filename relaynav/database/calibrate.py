@@ -110,7 +110,8 @@ def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_in
             except DegenerateGeometryError as exc:
                 msg += f"; all-pairs refinement refused ({exc}), kept the references' average"
             else:
-                msg += (f"; refined on all pairs (fx {K[0, 0]:.2f} -> {ref.K[0, 0]:.2f}): {ref.message}")
+                msg = (f"{ref.n_pairs} of {ref.n_pairs_given} verified pairs jointly, from the average of "
+                       f"{len(params)} reference views (fx {K[0, 0]:.2f} -> {ref.K[0, 0]:.2f}); {ref.message}; {msg}")
                 K, std = ref.K, ref.std
                 used |= set(ref.normals)
         cal = DatabaseCalibration(K=K, std_px=std, n_views=len(used), reference_image_id=int(refs[0]),
