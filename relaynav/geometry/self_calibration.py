@@ -201,11 +201,16 @@ def _view_residuals(Hhat: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.ndar
     """
     a = np.einsum("mij,...j->m...i", Hhat, r1)
     b = np.einsum("mij,...j->m...i", Hhat, r2)
+    return _triggs_ratio(a, b)[0]
+
+
+def _triggs_ratio(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``w^T w / w^H w`` as (..., 2) reals, and ``w^H w``, for ``w = a + ib`` ((..., 3) each)."""
     aa = np.einsum("...i,...i->...", a, a)
     bb = np.einsum("...i,...i->...", b, b)
     ab = np.einsum("...i,...i->...", a, b)
     den = aa + bb
-    return np.stack([(aa - bb) / den, 2.0 * ab / den], axis=-1)
+    return np.stack([(aa - bb) / den, 2.0 * ab / den], axis=-1), den
 
 
 @dataclass(frozen=True)
@@ -619,13 +624,9 @@ def _pair_residuals(Kn: np.ndarray, Gn: np.ndarray, p: np.ndarray, q: np.ndarray
     nb, _, _ = plane_frame(p[ib], q[ib])
     a = np.einsum("mij,mj->mi", Hhat, r1)
     b = np.einsum("mij,mj->mi", Hhat, r2)
-    aa = np.einsum("mi,mi->m", a, a)
-    bb = np.einsum("mi,mi->m", b, b)
-    ab = np.einsum("mi,mi->m", a, b)
-    den = aa + bb
+    ratio, den = _triggs_ratio(a, b)
     root = np.sqrt(den)
-    return np.column_stack([(aa - bb) / den, 2.0 * ab / den,
-                            np.einsum("mi,mi->m", a, nb) / root, np.einsum("mi,mi->m", b, nb) / root])
+    return np.column_stack([ratio, np.einsum("mi,mi->m", a, nb) / root, np.einsum("mi,mi->m", b, nb) / root])
 
 
 def view_normals_from_pairs(G_pairs: Mapping[tuple, np.ndarray], image_size, K) -> dict:
