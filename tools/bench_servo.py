@@ -116,8 +116,9 @@ def main() -> None:
     ap.add_argument("--out", help="write all results as JSON")
     ap.add_argument("--max-time", type=float, default=40.0, help="timeout of each run (sim s)")
     ap.add_argument("--summarize", metavar="JSON", help="print the tables of a (partial) --out file and exit")
-    ap.add_argument("--k-db", metavar="DB_DIR", help="add runs with the wrong K replaced by this database's "
-                    "self-calibrated K (relaynav db calibrate); images at the database's size")
+    ap.add_argument("--k-db", metavar="DB_DIR", help="instead, compare true K, wrong K and the wrong K replaced "
+                    "by this database's self-calibrated K (relaynav db calibrate), for the planned and potential "
+                    "controllers among --controllers; images at the database's size and renderer")
     args = ap.parse_args()
     if args.summarize:
         data = json.loads(Path(args.summarize).read_text())
@@ -185,11 +186,12 @@ def main() -> None:
         jobs = []  # the calibration comparison only: true K, wrong K, wrong K replaced by the database's
         for i, d in enumerate(starts):
             # The database's K is meant to be a calibration: it runs with the calibrated gain.
-            for ke, kdb, gain in ((0.0, None, 5.0), (0.5, None, 10.0), (0.5, Kd, 5.0)):
-                kw = dict(displacement=d, controller="planned", k_error=ke, depth_error=1.0, seed=i,
-                          max_time_s=args.max_time, gain=gain, features="ideal", renderer=renderer,
-                          width_px=im.width, height_px=im.height, K_db=kdb)
-                jobs.append((kw, None))
+            for c in [c for c in ctrls if c in ("planned", "potential")] or ["planned"]:
+                for ke, kdb, gain in ((0.0, None, 5.0), (0.5, None, 10.0), (0.5, Kd, 5.0)):
+                    kw = dict(displacement=d, controller=c, k_error=ke, depth_error=1.0, seed=i,
+                              max_time_s=args.max_time, gain=gain, features="ideal", renderer=renderer,
+                              width_px=im.width, height_px=im.height, K_db=kdb)
+                    jobs.append((kw, None))
     t0 = time.time()
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         results = []
