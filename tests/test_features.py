@@ -122,6 +122,26 @@ def test_local_jet_subpixel_agrees_with_taylor_expansion():
     assert abs(j1[1] - (Lx + Lxx * dx + Lxy * dy)) < 0.05 * abs(j1[1]) + 1e-4
 
 
+@pytest.mark.parametrize("h, w, dtype", [(60, 70, np.float32), (60, 70, np.float64), (3, 5, np.float32), (1, 9, np.float64)])
+def test_local_jet_outside_points_and_tiny_images_reflect_101(h, w, dtype):
+    """Points outside the image and images smaller than the kernel: the reflect-101 extension.
+
+    Reference: the same jets on the image padded explicitly (numpy's "reflect" is
+    reflect-101, repeated as often as needed), where every point is inside.
+    """
+    rng = np.random.default_rng(11)
+    img = rng.random((h, w)).astype(dtype)
+    pad = 30
+    big = np.pad(img, pad, mode="reflect")
+    pts = np.stack([rng.uniform(-6, w + 5, 50), rng.uniform(-6, h + 5, 50)], axis=1)
+    pts[:5] = [[0, 0], [w - 1, h - 1], [-3.4, 0.2], [w + 2.6, h - 0.5], [0.5, -0.5]]
+    for sigma in (1.0, 2.0):
+        jet = local_jet(img, pts, sigma)
+        ref = local_jet(big, pts + pad, sigma)
+        tol = (1e-5 if dtype == np.float32 else 1e-12) * np.abs(ref).max(axis=0)
+        np.testing.assert_allclose(jet, ref, rtol=0, atol=tol.max())
+
+
 def test_local_jet_rejects_bad_input():
     with pytest.raises(InputError, match="sigma"):
         local_jet(np.zeros((20, 20)), np.zeros((1, 2)), 0.0)
@@ -246,6 +266,18 @@ def test_whitening_round_trips_and_whitens(tmp_path):
     assert abs(maha - eucl) < 1e-4 * maha
 
 
+def test_whitening_apply_in_blocks_equals_one_product():
+    """apply() takes the product in row blocks (BLAS in the calling thread): same result."""
+    rng = np.random.default_rng(12)
+    for d in (3, 24, 300):
+        wh = Whitening(mean=rng.normal(size=d), W=rng.normal(size=(d, d)))
+        for n in (0, 1, 113, 114, 2500):
+            v = rng.normal(size=(n, d))
+            out = wh.apply(v)
+            assert out.shape == (n, d) and out.dtype == np.float32
+            np.testing.assert_allclose(out, (v - wh.mean) @ wh.W.T, rtol=1e-6, atol=1e-6 * np.sqrt(d))
+
+
 def test_whitening_rejects_bad_arrays():
     with pytest.raises(InputError, match="W"):
         Whitening(mean=np.zeros(3), W=np.eye(4))
@@ -294,6 +326,22 @@ def test_gray_colour_uint8_float_uint16_give_the_same_features():
         # (a signed 4th root near 0 can amplify float rounding in a rare component)
         diff = np.abs(f.descriptors[j[same]] - ref.descriptors[same])
         assert np.quantile(diff, 0.999) < 1e-2 and np.median(diff) < 1e-4
+
+
+def test_features_do_not_depend_on_the_thread_count():
+    """Detection runs its levels on cv2.getNumThreads() threads: same result on one."""
+    images = [make_synthetic_image(14 + i, 320, 240) for i in range(2)]
+    ref = [extract_features(im) for im in images]
+    n = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        one = [extract_features(im) for im in images]
+    finally:
+        cv2.setNumThreads(n)
+    for a, b in zip(ref, one):
+        np.testing.assert_array_equal(a.keypoints_px, b.keypoints_px)
+        np.testing.assert_array_equal(a.descriptors, b.descriptors)
+        np.testing.assert_array_equal(a.level, b.level)
 
 
 def test_features_layout_and_any_size():

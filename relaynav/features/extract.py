@@ -8,7 +8,8 @@ Pipeline of :func:`extract_features`:
    ``1 / scale_factor**l``;
 3. Harris points (OpenCV ``goodFeaturesToTrack(useHarrisDetector=True)`` + ``cornerSubPix``)
    on each detection level ``0 .. n_levels - 1``, the keypoint budget spread over the
-   levels in proportion to their area;
+   levels in proportion to their area (the levels run on ``cv2.getNumThreads()`` threads,
+   OpenCV's own thread budget; the result does not depend on it);
 4. for a point detected at level ``l``, the scale-normalized local jet at ``jet_sigma``
    (level pixels) on levels ``l + o`` for each ``o`` in ``descriptor_level_offsets``
    (default (0, 2, 4): scales 1, 1.44, 2.07 times the detection scale), reduced to the
@@ -23,7 +24,11 @@ handles zooms up to ``1.2**(n_levels - 1)``.
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -68,6 +73,10 @@ class FeatureConfig:
         Corners closer than this to a level's border are dropped, pixels.
     subpix_window : int
         Half-size of the ``cornerSubPix`` window, pixels (0 disables refinement).
+    subpix_iterations : int
+        Most ``cornerSubPix`` iterations per corner.
+    subpix_epsilon : float
+        ``cornerSubPix`` stops when an iteration moves the corner by less than this, pixels.
     grid_cells : int
         Spread the corners of a level over a grid about this many cells wide, taking
         them round-robin by strength (0: just the strongest).
@@ -90,6 +99,8 @@ class FeatureConfig:
     min_distance: float = 3.0
     border: int = 4
     subpix_window: int = 2
+    subpix_iterations: int = 5
+    subpix_epsilon: float = 0.05
     grid_cells: int = 16
     level_budget_exponent: float = 0.5
     grid_oversample: int = 4
@@ -178,29 +189,37 @@ def detect_harris_level(image: np.ndarray, max_corners: int, config: FeatureConf
     b = config.border
     if max_corners < 1 or min(h, w) <= 2 * b + config.harris_block_size:
         return np.zeros((0, 2))
-    mask = np.zeros((h, w), np.uint8)
-    mask[b:h - b, b:w - b] = 255
     spread = config.grid_cells > 0
     corners = cv2.goodFeaturesToTrack(
         image, maxCorners=int(max_corners * (config.grid_oversample if spread else 1)),
         qualityLevel=config.harris_quality,
-        minDistance=config.min_distance, mask=mask, blockSize=config.harris_block_size,
+        minDistance=config.min_distance, mask=_border_mask(h, w, b), blockSize=config.harris_block_size,
         useHarrisDetector=True, k=config.harris_k)
     if corners is None or len(corners) == 0:
         return np.zeros((0, 2))
+    corners = corners.reshape(-1, 2)
     if spread and len(corners) > max_corners:
-        corners = corners[_spread_over_grid(corners.reshape(-1, 2), w, h, int(max_corners), config.grid_cells)]
+        corners = corners[_spread_over_grid(corners, w, h, int(max_corners), config.grid_cells)]
     if config.subpix_window > 0:
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.02)
+        # Only the corners kept by the grid spread are refined.
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, config.subpix_iterations, config.subpix_epsilon)
         win = (config.subpix_window, config.subpix_window)
-        refined = cv2.cornerSubPix(image, corners.copy(), win, (-1, -1), crit).reshape(-1, 2)
-        start = corners.reshape(-1, 2)
+        refined = cv2.cornerSubPix(image, corners.reshape(-1, 1, 2).copy(), win, (-1, -1), crit).reshape(-1, 2)
         # A refinement that wanders off (no real corner nearby) keeps the integer corner.
-        moved = np.linalg.norm(refined - start, axis=1) > config.subpix_window
-        corners = np.where(moved[:, None], start, refined)
-    pts = corners.reshape(-1, 2).astype(np.float64)
+        moved = np.linalg.norm(refined - corners, axis=1) > config.subpix_window
+        corners = np.where(moved[:, None], corners, refined)
+    pts = corners.astype(np.float64)
     keep = (pts[:, 0] >= b) & (pts[:, 0] <= w - 1 - b) & (pts[:, 1] >= b) & (pts[:, 1] <= h - 1 - b)
     return pts[keep]
+
+
+@lru_cache(maxsize=64)
+def _border_mask(h: int, w: int, b: int) -> np.ndarray:
+    """(h, w) uint8 mask, 255 except for a ``b``-pixel margin (cached, read-only)."""
+    mask = np.zeros((h, w), np.uint8)
+    mask[b:h - b, b:w - b] = 255
+    mask.setflags(write=False)
+    return mask
 
 
 def _spread_over_grid(pts: np.ndarray, w: int, h: int, n_keep: int, cells: int) -> np.ndarray:
@@ -212,15 +231,15 @@ def _spread_over_grid(pts: np.ndarray, w: int, h: int, n_keep: int, cells: int) 
     """
     side = max(w, h) / cells
     cell = (pts[:, 1] // side).astype(np.int64) * (cells + 1) + (pts[:, 0] // side).astype(np.int64)
-    order = np.arange(len(pts))
-    # rank of each point within its cell (points arrive sorted by response)
-    srt = np.lexsort((order, cell))
+    # rank of each point within its cell (points arrive sorted by response; a stable
+    # sort keeps that order within a cell)
+    srt = np.argsort(cell, kind="stable")
     c_sorted = cell[srt]
     start = np.r_[0, np.nonzero(c_sorted[1:] != c_sorted[:-1])[0] + 1]
     rank_sorted = np.arange(len(pts)) - np.repeat(start, np.diff(np.r_[start, len(pts)]))
     rank = np.empty(len(pts), np.int64)
     rank[srt] = rank_sorted
-    return np.sort(np.lexsort((order, rank))[:n_keep])
+    return np.sort(np.argsort(rank, kind="stable")[:n_keep])
 
 
 def compute_invariants(pyramid: _Pyramid, keypoints_px: np.ndarray, level: np.ndarray,
@@ -228,30 +247,71 @@ def compute_invariants(pyramid: _Pyramid, keypoints_px: np.ndarray, level: np.nd
     """Un-whitened descriptors (n, 8 K) of points (n, 2) input px detected at ``level`` (n,)."""
     n = keypoints_px.shape[0]
     offsets = config.descriptor_level_offsets
-    jets = np.zeros((n, len(offsets), 10))
+    K = len(offsets)
     top = len(pyramid.images) - 1
-    for k, off in enumerate(offsets):
-        target = np.minimum(level + off, top)
-        for m in np.unique(target):
-            sel = np.nonzero(target == m)[0]
-            x_m = _input_to_level(keypoints_px[sel], pyramid.scale_xy[m])
-            jet = local_jet(pyramid.images[m], x_m, config.jet_sigma)
-            jets[sel, k] = scale_normalize_jet(jet, config.jet_sigma)
-    return photometric_invariants(jets).reshape(n, len(offsets) * 8)
+    # (point, offset) pairs flattened as i * K + k; one local_jet call per pyramid level
+    target = np.minimum(level[:, None] + np.asarray(offsets)[None, :], top).reshape(-1)
+    point = np.repeat(np.arange(n), K)
+    jets = np.empty((n * K, 10))
+    order = np.argsort(target, kind="stable")
+    bounds = np.searchsorted(target[order], np.arange(top + 2))
+    for m in range(top + 1):
+        sel = order[bounds[m]:bounds[m + 1]]
+        if sel.size:
+            x_m = _input_to_level(keypoints_px[point[sel]], pyramid.scale_xy[m])
+            jets[sel] = local_jet(pyramid.images[m], x_m, config.jet_sigma)
+    jets = scale_normalize_jet(jets, config.jet_sigma).reshape(n, K, 10)
+    return photometric_invariants(jets).reshape(n, K * 8)
+
+
+def _level_budgets(pyramid: _Pyramid, config: FeatureConfig) -> np.ndarray:
+    """Keypoint budget of each detection level, (n_det,) int (``level_budget_exponent``)."""
+    n_det = min(config.n_levels, len(pyramid.images))
+    areas = np.array([im.size for im in pyramid.images[:n_det]], dtype=np.float64)
+    weights = areas ** config.level_budget_exponent
+    return np.maximum(1, np.round(config.max_keypoints * weights / weights.sum())).astype(int)
+
+
+def _map_levels(fn, n: int) -> list:
+    """``[fn(0), ..., fn(n - 1)]``, on ``cv2.getNumThreads()`` threads when that is > 1.
+
+    The levels are independent and OpenCV releases the GIL, so they run in parallel with
+    the thread budget OpenCV's own parallel code uses (1 where OpenCV is limited to one
+    thread, as in the distributed build's workers); largest level first. The result does
+    not depend on the number of threads.
+    """
+    n_threads = min(cv2.getNumThreads(), n)
+    if n_threads > 1:
+        return list(_thread_pool(n_threads).map(fn, range(n)))
+    return [fn(i) for i in range(n)]
 
 
 def detect_keypoints(pyramid: _Pyramid, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
     """Harris points of every detection level: (n, 2) input px and (n,) levels."""
-    n_det = min(config.n_levels, len(pyramid.images))
-    areas = np.array([im.size for im in pyramid.images[:n_det]], dtype=np.float64)
-    weights = areas ** config.level_budget_exponent
-    budget = np.maximum(1, np.round(config.max_keypoints * weights / weights.sum())).astype(int)
-    pts_all, lev_all = [], []
-    for lev in range(n_det):
-        pts = detect_harris_level(pyramid.images[lev], budget[lev], config)
-        pts_all.append(_level_to_input(pts, pyramid.scale_xy[lev]))
-        lev_all.append(np.full(len(pts), lev, dtype=np.int64))
-    return np.concatenate(pts_all), np.concatenate(lev_all)
+    budget = _level_budgets(pyramid, config)
+
+    def detect(lev: int) -> tuple[np.ndarray, np.ndarray]:
+        pts = detect_harris_level(pyramid.images[lev], int(budget[lev]), config)
+        return _level_to_input(pts, pyramid.scale_xy[lev]), np.full(len(pts), lev, dtype=np.int64)
+
+    per_level = _map_levels(detect, len(budget))
+    return np.concatenate([p for p, _ in per_level]), np.concatenate([v for _, v in per_level])
+
+
+_POOL: dict[str, object] = {"pool": None, "size": 0, "pid": 0}
+_POOL_LOCK = threading.Lock()
+
+
+def _thread_pool(n_threads: int) -> ThreadPoolExecutor:
+    """The module's pool of ``n_threads`` worker threads (re-made if the count changes or
+    after a fork: a forked child has the pool object but not its threads)."""
+    with _POOL_LOCK:
+        if _POOL["pool"] is None or _POOL["size"] != n_threads or _POOL["pid"] != os.getpid():
+            # (a replaced pool finishes what it was given; its idle threads exit once it is
+            # garbage-collected)
+            _POOL.update(pool=ThreadPoolExecutor(n_threads, thread_name_prefix="relaynav-features"),
+                         size=n_threads, pid=os.getpid())
+        return _POOL["pool"]
 
 
 def extract_raw_features(image: np.ndarray, config: FeatureConfig = FeatureConfig()
@@ -265,8 +325,8 @@ def extract_raw_features(image: np.ndarray, config: FeatureConfig = FeatureConfi
     pyramid = build_pyramid(gray, n_total, config)
     pts, lev = detect_keypoints(pyramid, config)
     raw = compute_invariants(pyramid, pts, lev, config)
-    scale = np.array([np.sqrt(pyramid.scale_xy[m][0] * pyramid.scale_xy[m][1]) for m in lev])
-    return pts, raw, lev, scale.reshape(-1), (gray.shape[1], gray.shape[0])
+    level_scale = np.sqrt(np.prod(np.asarray(pyramid.scale_xy, dtype=np.float64), axis=1))
+    return pts, raw, lev, level_scale[lev], (gray.shape[1], gray.shape[0])
 
 
 def extract_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),

@@ -41,16 +41,17 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
             raise InputError(f"{name} must have 1, 3 (BGR) or 4 (BGRA) channels, got shape {arr.shape}")
     elif arr.ndim != 2:
         raise InputError(f"{name} must be (H, W) or (H, W, C), got shape {arr.shape}")
-    if arr.dtype == np.uint8:
-        gray = arr.astype(np.float32) * np.float32(1.0 / 255.0)
+    if arr.dtype == np.uint8:  # (one pass: cast and scale in float32)
+        gray = np.multiply(arr, np.float32(1.0 / 255.0), dtype=np.float32)
     elif arr.dtype == np.uint16:
-        gray = arr.astype(np.float32) * np.float32(1.0 / 65535.0)
+        gray = np.multiply(arr, np.float32(1.0 / 65535.0), dtype=np.float32)
     else:
         gray = arr.astype(np.float32)
     if gray.ndim == 3:
         code = cv2.COLOR_BGR2GRAY if gray.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
         gray = cv2.cvtColor(gray, code)
-    if not np.all(np.isfinite(gray)):
+    # (integers are always finite, but a float64 beyond the float32 range is not once cast)
+    if not np.issubdtype(arr.dtype, np.integer) and not np.all(np.isfinite(gray)):
         raise InputError(f"{name} has non-finite values")
     h, w = gray.shape
     if min(h, w) < MIN_SIDE_PX:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from relaynav.errors import InputError
@@ -104,17 +105,38 @@ def _kernel_table(sigma: float, radius: int, moment_corrected: bool) -> np.ndarr
 
 
 def interpolated_kernels(offsets: np.ndarray, sigma: float, radius: int,
-                         moment_corrected: bool = True) -> np.ndarray:
+                         moment_corrected: bool = True, dtype=np.float64) -> np.ndarray:
     """:func:`gaussian_derivative_kernels` for offsets in [-0.5, 0.5], from a cached table.
 
     Linear interpolation between table entries keeps the order-0 sums and the moment
     conditions of orders 0 and 1 exact; the error elsewhere is ~1e-5 relative.
+    ``dtype`` (float64 or float32) is the type of the result and of the arithmetic.
     """
-    table = _kernel_table(float(sigma), int(radius), bool(moment_corrected))
+    table, step = _kernel_table_and_steps(float(sigma), int(radius), bool(moment_corrected), np.dtype(dtype).str)
     f = (np.clip(offsets, -0.5, 0.5) + 0.5) * KERNEL_TABLE_STEPS
     i0 = np.minimum(np.floor(f).astype(np.intp), KERNEL_TABLE_STEPS - 1)
-    w = (f - i0)[:, None, None]
-    return table[i0] * (1.0 - w) + table[i0 + 1] * w
+    w = (f - i0).astype(dtype)[:, None, None]
+    # table[i0] * (1 - w) + table[i0 + 1] * w, as table[i0] + w * (table[i0 + 1] - table[i0])
+    out = step[i0]
+    out *= w
+    out += table[i0]
+    return out
+
+
+@lru_cache(maxsize=64)
+def _kernel_table_and_steps(sigma: float, radius: int, moment_corrected: bool, dtype: str
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel table (S + 1, 4, T) in ``dtype`` and its forward differences (S, 4, T)."""
+    table = _kernel_table(sigma, radius, moment_corrected)
+    step = np.diff(table, axis=0).astype(dtype)
+    table = table.astype(dtype)
+    table.setflags(write=False)
+    step.setflags(write=False)
+    return table, step
+
+
+_JET_A = np.array([o[0] for o in JET_ORDERS])
+_JET_B = np.array([o[1] for o in JET_ORDERS])
 
 
 def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float,
@@ -149,23 +171,55 @@ def local_jet(image: np.ndarray, points_px: np.ndarray, sigma: float,
     if n == 0:
         return np.zeros((0, 10))
     radius = kernel_radius(sigma)
-    h, w = img.shape
-    cx = np.rint(pts[:, 0]).astype(np.intp)
-    cy = np.rint(pts[:, 1]).astype(np.intp)
-    kx = interpolated_kernels(pts[:, 0] - cx, sigma, radius, moment_corrected)
-    ky = interpolated_kernels(pts[:, 1] - cy, sigma, radius, moment_corrected)
-    t = np.arange(-radius, radius + 1)
-    cols = _reflect101(cx[:, None] + t[None, :], w)
-    rows = _reflect101(cy[:, None] + t[None, :], h)
     # float32 images are contracted in float32 (relative error ~1e-7, twice as fast)
     dtype = np.float32 if img.dtype == np.float32 else np.float64
-    patches = img[rows[:, :, None], cols[:, None, :]].astype(dtype, copy=False)  # (n, T, T)
+    img = img.astype(dtype, copy=False)
+    cx = np.rint(pts[:, 0]).astype(np.intp)
+    cy = np.rint(pts[:, 1]).astype(np.intp)
+    # one call for the x and the y kernels: (2n, 4, T)
+    k = interpolated_kernels(np.concatenate([pts[:, 0] - cx, pts[:, 1] - cy]), sigma, radius,
+                             moment_corrected, dtype)
+    kx, ky = k[:n], k[n:]
+    patches = _patches(img, cx, cy, radius)  # (n, T, T): patches[i, t, s] = I[cy_i + t, cx_i + s]
     # tmp[n, b, s] = sum_t ky[n, b, t] patch[n, t, s]  (y-derivative of order b)
-    tmp = np.matmul(ky.astype(dtype), patches)
-    full = np.matmul(kx.astype(dtype), tmp.transpose(0, 2, 1)).astype(np.float64)  # [n, a, b]: x order a, y order b
-    a = np.array([o[0] for o in JET_ORDERS])
-    b = np.array([o[1] for o in JET_ORDERS])
-    return full[:, a, b]
+    tmp = np.matmul(ky, patches)
+    full = np.matmul(kx, tmp.transpose(0, 2, 1))  # [n, a, b]: x order a, y order b
+    return full[:, _JET_A, _JET_B].astype(np.float64)
+
+
+def _patches(img: np.ndarray, cx: np.ndarray, cy: np.ndarray, radius: int) -> np.ndarray:
+    """(n, T, T) windows of ``img`` centred on the integer pixels ``(cx, cy)``, reflect-101 border.
+
+    Windows of centres inside the image are read from a view of windows of the image
+    padded once by ``radius`` (a copy of T contiguous rows per point); the others (centres
+    outside the image) by reflecting each index.
+    """
+    h, w = img.shape
+    T = 2 * radius + 1
+    inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+    out = np.empty((cx.shape[0], T, T), img.dtype)
+    if inside.any():
+        if min(h, w) > radius + 1:
+            padded = cv2.copyMakeBorder(img, radius, radius, radius, radius, cv2.BORDER_REFLECT_101)
+        else:  # tiny image: the border is reflected more than once
+            r = _reflect101(np.arange(-radius, h + radius), h)
+            c = _reflect101(np.arange(-radius, w + radius), w)
+            padded = img[r[:, None], c[None, :]]
+        # windows[y, x] = padded[y:y + T, x:x + T] (a read-only strided view, as
+        # sliding_window_view makes, without its per-call overhead)
+        s0, s1 = padded.strides
+        windows = np.lib.stride_tricks.as_strided(
+            padded, (padded.shape[0] - T + 1, padded.shape[1] - T + 1, T, T), (s0, s1, s0, s1), writeable=False)
+        if inside.all():
+            return windows[cy, cx]
+        out[inside] = windows[cy[inside], cx[inside]]
+    out_idx = np.flatnonzero(~inside)
+    if out_idx.size:
+        t = np.arange(-radius, radius + 1)
+        cols = _reflect101(cx[out_idx, None] + t[None, :], w)
+        rows = _reflect101(cy[out_idx, None] + t[None, :], h)
+        out[out_idx] = img[rows[:, :, None], cols[:, None, :]]
+    return out
 
 
 def _reflect101(idx: np.ndarray, size: int) -> np.ndarray:
@@ -189,28 +243,41 @@ def invariants_from_jet(jet: np.ndarray) -> np.ndarray:
     Expanded formulas (Schmid & Mohr 1997; checked against the tensor contractions in the
     tests). 0 = L; 1 = Lx^2 + Ly^2; 2 = L_i L_ij L_j; 3 = Lxx + Lyy; 4 = L_ij L_ji;
     5..8 = third-order invariants (5 and 7 change sign under a mirror reflection).
+    Any leading shape ``(..., 10) -> (..., 9)`` is accepted.
     """
     j = np.asarray(jet, dtype=np.float64)
-    L, Lx, Ly, Lxx, Lxy, Lyy, Lxxx, Lxxy, Lxyy, Lyyy = (j[..., i] for i in range(10))
-    x2, y2 = Lx * Lx, Ly * Ly
-    inv = np.stack([
-        L,
-        x2 + y2,
-        x2 * Lxx + 2.0 * Lx * Ly * Lxy + y2 * Lyy,
-        Lxx + Lyy,
-        Lxx * Lxx + 2.0 * Lxy * Lxy + Lyy * Lyy,
-        Lxxx * Ly ** 3 - 3.0 * Lxxy * Lx * y2 + 3.0 * Lxyy * x2 * Ly - Lyyy * Lx ** 3,
-        (Lxyy * Lx ** 3 - 2.0 * Lxxy * x2 * Ly + Lyyy * x2 * Ly + Lxxx * Lx * y2
-         - 2.0 * Lxyy * Lx * y2 + Lxxy * Ly ** 3),
-        (Lxxx * x2 * Ly - Lxxy * Lx ** 3 - 2.0 * Lxyy * x2 * Ly + 2.0 * Lxxy * Lx * y2
-         - Lyyy * Lx * y2 + Lxyy * Ly ** 3),
-        Lxxx * Lx ** 3 + 3.0 * Lxxy * x2 * Ly + 3.0 * Lxyy * Lx * y2 + Lyyy * Ly ** 3,
-    ], axis=-1)
-    return inv
+    # derivative-major copy: every product below runs on contiguous arrays
+    c = np.moveaxis(j, -1, 0).reshape(10, -1).copy()
+    L, Lx, Ly, Lxx, Lxy, Lyy, Lxxx, Lxxy, Lxyy, Lyyy = c
+    x2, y2, xy = Lx * Lx, Ly * Ly, Lx * Ly
+    x3, y3, x2y, xy2 = x2 * Lx, y2 * Ly, x2 * Ly, Lx * y2
+    out = np.empty((9, c.shape[1]))
+    out[0] = L
+    out[1] = x2 + y2
+    out[2] = x2 * Lxx + 2.0 * xy * Lxy + y2 * Lyy
+    out[3] = Lxx + Lyy
+    out[4] = Lxx * Lxx + 2.0 * Lxy * Lxy + Lyy * Lyy
+    out[5] = Lxxx * y3 - 3.0 * Lxxy * xy2 + 3.0 * Lxyy * x2y - Lyyy * x3
+    out[6] = Lxyy * x3 - 2.0 * Lxxy * x2y + Lyyy * x2y + Lxxx * xy2 - 2.0 * Lxyy * xy2 + Lxxy * y3
+    out[7] = Lxxx * x2y - Lxxy * x3 - 2.0 * Lxyy * x2y + 2.0 * Lxxy * xy2 - Lyyy * xy2 + Lxyy * y3
+    out[8] = Lxxx * x3 + 3.0 * Lxxy * x2y + 3.0 * Lxyy * xy2 + Lyyy * y3
+    return np.moveaxis(out.reshape((9,) + j.shape[:-1]), 0, -1)
 
 
 #: Degree of each invariant in the derivatives (homogeneity under I -> a I).
 INVARIANT_DEGREES = np.array([1, 2, 3, 1, 2, 4, 4, 4, 4], dtype=np.float64)
+
+
+def _signed_root(v: np.ndarray, degree: int) -> np.ndarray:
+    """``sign(v) |v|^(1 / degree)`` for degree 1, 2, 3 or 4 (sqrt / cbrt, no pow)."""
+    if degree == 1:
+        return v
+    if degree == 3:
+        return np.cbrt(v)
+    r = np.sqrt(np.abs(v))
+    if degree == 4:
+        np.sqrt(r, out=r)
+    return np.copysign(r, v)
 
 
 def photometric_invariants(jets_sn: np.ndarray) -> np.ndarray:
@@ -236,5 +303,7 @@ def photometric_invariants(jets_sn: np.ndarray) -> np.ndarray:
     c = np.sqrt(np.mean(g2 + h2, axis=-1)) + 1e-12  # (n,)
     jn = j / c[:, None, None]
     inv = invariants_from_jet(jn)[..., 1:]
-    deg = INVARIANT_DEGREES[1:]
-    return np.sign(inv) * np.abs(inv) ** (1.0 / deg)
+    out = np.empty(inv.shape)
+    for i, deg in enumerate(INVARIANT_DEGREES[1:].astype(int)):
+        out[..., i] = _signed_root(inv[..., i], int(deg))
+    return out

@@ -1,6 +1,6 @@
 """Estimate the default whitening (``default_whitening.json``) from synthetic warps.
 
-Run ``python -m relaynav.features.make_whitening`` (about a minute). How it is made:
+Run ``python -m relaynav.features.make_whitening`` (a few seconds). How it is made:
 
 1. ``n_images`` procedural images (:func:`~relaynav.features.synthetic.make_synthetic_image`,
    seeds 1000..), 640x480 — no real data, so the Oxford evaluation stays independent;
