@@ -94,7 +94,19 @@ def make_chain(seed=0, N=4, spacing=1.2, height=1.2, n_plane=30, n_off=0, relief
     for i in range(1, N + 1):
         both = vis[i - 1] & vis[i]
         ip = np.flatnonzero(both & ~off)[:n_plane]
-        io = np.flatnonzero(both & off)[:n_off]
+        io = np.flatnonzero(both & off)
+        if n_off and len(ip) >= 4:
+            # Off-plane points must be off the plane in the images too: a point whose
+            # parallax is within the collineation's 1 px inlier threshold is a plane point
+            # to any robust fit (hypothesis found one at 0.86 px, seed 4025).
+            H_link = fit_homography_dlt(project_points(K, T_goal_cam[i - 1], P[ip])[0],
+                                        project_points(K, T_goal_cam[i], P[ip])[0])
+            xo_prev = project_points(K, T_goal_cam[i - 1], P[io])[0]
+            xo_next = project_points(K, T_goal_cam[i], P[io])[0]
+            xo_h = np.column_stack([xo_prev, np.ones(len(io))]) @ H_link.T
+            parallax = np.linalg.norm(xo_next - xo_h[:, :2] / xo_h[:, 2:], axis=1)
+            io = io[parallax > 3.0]
+        io = io[:n_off]
         assert len(ip) == n_plane and len(io) == n_off, f"link {i}: too few common points"
         idx = np.concatenate([ip, io])
         P_links.append(P[idx])
