@@ -215,14 +215,22 @@ def _experiment():
     return mod
 
 
-@pytest.fixture(scope="module")
-def section_8_2():
-    """The tool's displacement (0.38 m, 128 deg at 0.45 m) with joint 3's upper limit at
-    -1.0 rad (see tools/potential_field_experiment.py: the URDF ranges are too wide for
-    a mid-path limit on this task)."""
+@pytest.fixture(scope="module", params=["urdf_limits", "home_safety_limit"])
+def section_8_2(request):
+    """The paper's §8.2 on the xArm6, two ways (tools/potential_field_experiment.py):
+    ``urdf_limits``, the tool's default: goal view low beside the base, 0.49 m and 132 deg
+    of displacement, the URDF joint limits (joint 2 passes its lower limit mid-path);
+    ``home_safety_limit``: goal at the home view, 0.38 m and 128 deg, with joint 3's upper
+    limit tightened to -1.0 rad (from home no URDF limit falls mid-path)."""
     exp = _experiment()
-    task = exp.setup_task(exp.DEFAULT_DISPLACEMENT)
-    with exp.make_kinematics(exp.DEFAULT_JOINT3_UPPER) as kin:
+    if request.param == "urdf_limits":
+        task = exp.setup_task(exp.DEFAULT_DISPLACEMENT, T_world_goal=exp.default_goal())
+        j3 = None
+    else:
+        task = exp.setup_task(exp.HOME_DISPLACEMENT)
+        j3 = exp.HOME_JOINT3_UPPER
+    assert exp.start_visible(task)
+    with exp.make_kinematics(j3) as kin:
         q0, res = exp.run_cases(task, kin)
         yield exp, task, kin, q0, res
 
@@ -258,13 +266,16 @@ def test_joint_repulsion_keeps_joints_inside_their_limits(section_8_2):
 
 def test_section_8_2_three_outcomes(section_8_2):
     exp, task, kin, q0, (free, vis, both) = section_8_2
-    disp = np.asarray(exp.DEFAULT_DISPLACEMENT)
-    assert np.linalg.norm(disp[3:]) > 120
+    disp = np.asarray(task["displacement"])
+    assert np.linalg.norm(disp[3:]) > 120 and np.linalg.norm(disp[:3]) > 0.8 * task["d_goal"]
     assert kin.margin(q0) > 0.05  # the start configuration is inside the limits
     # fig. 19: no repulsion -> features leave the image and a joint reaches its limit
     assert free["min_border_margin_px"] < 0 and free["min_joint_margin"] < 0
     # fig. 20: visibility only -> in view, but a joint reaches its limit
     assert vis["status"] == "planned" and vis["min_border_margin_px"] > 0 and vis["min_joint_margin"] < 0
+    for r in (free, vis):  # ... in the middle of the path: both ends are inside the limits
+        Q = r["plan"].joint_path
+        assert kin.margin(Q[0]) > 0.05 and kin.margin(Q[-1]) > 0.05 and kin.margin(Q).min() < 0
     # fig. 21: both -> in view and within the limits
     assert both["min_border_margin_px"] > 0 and both["min_joint_margin"] > 0
     assert both["min_border_margin_true_px"] > 0 and both["max_plan_vs_projection_px"] < 0.5

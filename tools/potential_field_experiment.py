@@ -19,10 +19,16 @@ With ``--servo`` the plans are also tracked by ``relaynav.servo.loop.run_servo``
 
     python tools/potential_field_experiment.py                 # the default displacement
     python tools/potential_field_experiment.py --servo         # + closed-loop runs
-    python tools/potential_field_experiment.py --search 300    # look for displacements
+    python tools/potential_field_experiment.py --figure docs/figures/potential_field_section_8_2.png
+    python tools/potential_field_experiment.py --search 300    # look for displacements (home goal)
 
-Displacement: start camera pose in the goal camera frame, TX TY TZ (m) and θu (deg),
-as in the paper's tables (82/80/45 cm, 37/45/125 deg at the paper's scale).
+Goal: a view of the sweep (``relaynav.sim.scene.sweep_pose`` of the scene's sweep
+parameters: offsets on the poster, distance, tilt, tilt azimuth, roll), low beside the
+arm's base, where the shoulder (joint 2) has room at both ends of the task but not in the
+middle of the optimal path. Displacement: start camera pose in the goal camera frame,
+TX TY TZ (m) and θu (deg), as in the paper's tables (82/80/45 cm, 37/45/125 deg at the
+paper's scale). The joint limits are the xArm6 URDF's; ``--goal-home`` with
+``--displacement`` and ``--joint3-upper`` gives other experiments.
 """
 
 from __future__ import annotations
@@ -40,25 +46,28 @@ from relaynav.planning import plan_two_view
 from relaynav.planning.potential_field import LocalMinimumError, plan_potential_field
 from relaynav.servo.task import pose_from_6
 from relaynav.sim.kinematics import ArmKinematics
-from relaynav.sim.scene import load_scene, sample_visible_points
+from relaynav.sim.scene import load_scene, sample_visible_points, sweep_pose
 
-#: Found with --search (seed 1, candidate 1): |t| = 0.38 m at a 0.45 m viewing distance,
-#: θ = 128 deg. The optimal path takes points 64 px out of the image.
-DEFAULT_DISPLACEMENT = (0.157, 0.338, -0.085, -3.623, -40.154, 121.759)
-#: With the xArm6's URDF limits no displacement of this size we tried (several thousand
-#: look-at starts, see --search) brings a joint to its limit in the MIDDLE of the optimal
-#: path with the goal configuration on the same branch inside the limits: the ranges are
-#: wide (joints 1, 4, 6: ±2 pi). The experiment therefore uses a tighter (safety) upper
-#: limit on joint 3 (elbow), -1.0 rad instead of 0.192 rad; the start (-1.134) and goal
-#: (-1.112) configurations are inside it, the optimal path (up to -0.976) is not.
-DEFAULT_JOINT3_UPPER = -1.0
+#: Found by a search over goal views and displacements (goals near the base, the arm
+#: folded; 688 random goals and 1,710 straight-path screens, then hill-climbing), with
+#: the URDF joint limits: |t| = 0.49 m at 0.36-0.40 m from the plane, θ = 132.5 deg.
+#: The optimal path takes joint 2 (shoulder) 0.58 rad past its lower limit (-2.059 rad)
+#: at a third of the path, and points 217 px out of the image.
+DEFAULT_GOAL_SWEEP = (-0.0944707, 0.1298603, 0.3846024, 19.8743524, 335.4951261, 136.4911604)
+DEFAULT_DISPLACEMENT = (0.377, -0.288, 0.135, 26.328, -70.779, -108.826)
+#: The previous experiment: from the home view (0.45 m above the poster) no displacement
+#: of several thousand tried brings a URDF limit into the middle of the optimal path, so
+#: it needs joint 3's upper limit tightened to -1.0 rad (a safety range; URDF 0.192):
+#: ``--goal-home --displacement 0.157 0.338 -0.085 -3.623 -40.154 121.759 --joint3-upper -1``.
+HOME_DISPLACEMENT = (0.157, 0.338, -0.085, -3.623, -40.154, 121.759)
+HOME_JOINT3_UPPER = -1.0
 #: A joint "reaches its limit" when its normalized margin 1 - |q_norm| is under this (the
 #: simulator stops a joint 1e-3 rad from its limit: ~4e-4 in normalized units).
 JOINT_LIMIT_REACHED = 1e-3
 CASES = (("no repulsion", 0.0, 0.0), ("visibility only", 1.0, 0.0), ("visibility + joints", 1.0, 1.0))
 
 
-def make_kinematics(joint3_upper=DEFAULT_JOINT3_UPPER):
+def make_kinematics(joint3_upper=None):
     """The arm's kinematics, with joint 3's upper limit replaced (None: the URDF limits)."""
     if joint3_upper is None:
         return ArmKinematics()
@@ -68,13 +77,17 @@ def make_kinematics(joint3_upper=DEFAULT_JOINT3_UPPER):
     return ArmKinematics(joint_limits=lim)
 
 
-def setup_task(displacement, *, scene_name="poster-wall", n_points=16, seed=0, window_margin_px=100.0, K=None):
-    """Goal/start poses, world points in a central window of the goal image, their images."""
+def setup_task(displacement, *, scene_name="poster-wall", n_points=16, seed=0, window_margin_px=100.0, K=None,
+               T_world_goal=None):
+    """Goal/start poses, world points in a central window of the goal image, their images.
+
+    ``T_world_goal``: the goal camera pose (default the scene's home view).
+    """
     scene = load_scene(scene_name) if isinstance(scene_name, str) else scene_name
     W, H = scene.width_px, scene.height_px
     if K is None:  # the EGL renderer's intrinsics (the Simulator's K for renderer "egl")
         K = intrinsics_from_fov(W, H, scene.vfov_deg, W / 2 - 0.5, H / 2 - 0.5)
-    T_world_goal = scene.T_world_home_cam.copy()
+    T_world_goal = (scene.T_world_home_cam if T_world_goal is None else np.asarray(T_world_goal, float)).copy()
     T_world_start = T_world_goal @ pose_from_6(displacement, "displacement")
     p, on_plane = sample_visible_points(scene, T_world_goal, K, W, H, n_points, seed, margin_px=window_margin_px)
     x_goal = project_points(K, T_world_goal, p)[0]
@@ -82,6 +95,11 @@ def setup_task(displacement, *, scene_name="poster-wall", n_points=16, seed=0, w
     d = float(abs(scene.plane_normal_world @ (T_world_goal[:3, 3] - scene.plane_point_world)))
     return dict(scene=scene, K=K, W=W, H=H, T_world_goal=T_world_goal, T_world_start=T_world_start, p_world=p,
                 x_goal=x_goal, x_start=x_start, z_start=z_start, d_goal=d, displacement=tuple(displacement))
+
+
+def default_goal(scene_name="poster-wall") -> np.ndarray:
+    """``T_world_goal`` of the default experiment (:data:`DEFAULT_GOAL_SWEEP`)."""
+    return sweep_pose(load_scene(scene_name), *DEFAULT_GOAL_SWEEP)
 
 
 def start_visible(task, margin_px=5.0) -> bool:
@@ -241,6 +259,52 @@ def search(n, seed, kin, **kw):
     return found
 
 
+def plot_cases(task, kin, res, path_png) -> None:
+    """One column per case: planned image trajectories inside the image border (top) and
+    the planned joints normalized to [-1, 1] by their limits (bottom), as figs. 19-21."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    W, H = task["W"], task["H"]
+    fig, axes = plt.subplots(2, len(res), figsize=(4.6 * len(res), 8.2), squeeze=False)
+    for col, ((name, g, c), r) in enumerate(zip(CASES, res)):
+        ax, axj = axes[0, col], axes[1, col]
+        ax.set_title(f"{name} (γ = {g:g}, χ = {c:g})\nborder margin {r['min_border_margin_px']:+.0f} px, "
+                     f"joint margin {r['min_joint_margin']:+.3f}", fontsize=9)
+        ax.add_patch(matplotlib.patches.Rectangle((-0.5, -0.5), W, H, fill=False, lw=1.5, color="k"))
+        plan = r["plan"]
+        if plan is None:
+            ax.text(0.5, 0.5, r["status"], transform=ax.transAxes, ha="center")
+            continue
+        x = plan.points(np.linspace(0.0, 1.0, 201))
+        for k in range(x.shape[1]):
+            ax.plot(x[:, k, 0], x[:, k, 1], lw=0.8, color="tab:blue")
+        ax.plot(x[0, :, 0], x[0, :, 1], "o", ms=3, color="tab:green", label="start")
+        ax.plot(x[-1, :, 0], x[-1, :, 1], "s", ms=3, color="tab:red", label="goal")
+        ax.set_xlim(min(-0.5, x[..., 0].min()) - 20, max(W, x[..., 0].max()) + 20)
+        ax.set_ylim(max(H, x[..., 1].max()) + 20, min(-0.5, x[..., 1].min()) - 20)
+        ax.set_aspect("equal")
+        ax.set_xlabel("u (px)")
+        ax.set_ylabel("v (px)")
+        ax.legend(loc="lower right", fontsize=7)
+        qn = kin.normalized(plan.joint_path)
+        for j in range(qn.shape[1]):
+            axj.plot(plan.sigma, qn[:, j], label=f"joint {j + 1}")
+        axj.axhline(1.0, color="k", lw=1)
+        axj.axhline(-1.0, color="k", lw=1)
+        axj.set_ylim(min(-1.2, qn.min() - 0.05), max(1.2, qn.max() + 0.05))
+        axj.set_xlabel("path parameter σ (knots of the plan)")
+        axj.set_ylabel("joint, normalized to [-1, 1] by its limits")
+        axj.legend(loc="best", fontsize=7, ncol=2)
+    fig.suptitle(f"§8.2 on the xArm6: |t| = {np.linalg.norm(task['displacement'][:3]):.2f} m, "
+                 f"θ = {np.linalg.norm(task['displacement'][3:]):.0f}° at {task['d_goal']:.2f} m from the poster")
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=90)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--displacement", type=float, nargs=6, default=DEFAULT_DISPLACEMENT,
@@ -249,21 +313,26 @@ def main(argv=None):
     ap.add_argument("--servo", action="store_true", help="also track each plan on the Simulator")
     ap.add_argument("--search", type=int, default=0, metavar="N", help="try N random large displacements")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--joint3-upper", type=float, default=DEFAULT_JOINT3_UPPER,
-                    help="upper limit of joint 3 for the planner and the evaluation [rad] (URDF: 0.192)")
-    ap.add_argument("--urdf-limits", action="store_true", help="use the URDF joint limits unchanged")
+    ap.add_argument("--goal-home", action="store_true", help="goal at the scene's home view (default: the "
+                    "sweep view DEFAULT_GOAL_SWEEP beside the base)")
+    ap.add_argument("--joint3-upper", type=float, default=None,
+                    help="a tighter upper limit of joint 3 for the planner and the evaluation [rad] (default: "
+                    "the URDF's 0.192)")
+    ap.add_argument("--figure", metavar="PNG", help="draw the three plans (image trajectories, joints)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    with make_kinematics(None if a.urdf_limits else a.joint3_upper) as kin:
+    with make_kinematics(a.joint3_upper) as kin:
         if a.search:
             found = search(a.search, a.seed, kin, n_points=a.n_points)
             print(f"{len(found)} displacements show the three outcomes: {found}")
             return 0
-        task = setup_task(a.displacement, n_points=a.n_points)
+        task = setup_task(a.displacement, n_points=a.n_points, T_world_goal=None if a.goal_home else default_goal())
         if not start_visible(task):
             print("some points are not visible in the start view", file=sys.stderr)
             return 2
         q0, res = run_cases(task, kin)
+        if a.figure:
+            plot_cases(task, kin, res, a.figure)
     out = {"displacement": list(a.displacement), "q_start": q0.tolist(), "cases": {}}
     print(f"displacement (start in goal frame): t = {a.displacement[:3]} m, θu = {a.displacement[3:]} deg "
           f"(|t| = {np.linalg.norm(a.displacement[:3]):.3f} m, θ = {np.linalg.norm(a.displacement[3:]):.0f} deg), "
@@ -273,7 +342,7 @@ def main(argv=None):
         out["cases"][name] = {k: v for k, v in r.items() if k != "plan"}
     print("three outcomes of the paper:", "YES" if outcome_ok(res) else "NO")
     if a.servo:
-        with make_kinematics(None if a.urdf_limits else a.joint3_upper) as kin:
+        with make_kinematics(a.joint3_upper) as kin:
             for (name, _, _), r in zip(CASES, res):
                 if r["plan"] is None:
                     continue
