@@ -6,6 +6,12 @@ mappings (pixels of imgN). SIFT runs through the same verification (ratio test 0
 mutual check, the same MAGSAC + guided refit). Usage::
 
     .venv/bin/python tools/eval_oxford.py [--data DIR] [--sequences boat graf]
+    .venv/bin/python tools/eval_oxford.py --diagnose boat 4   # residuals of one pair's inliers
+
+``--diagnose SEQ N`` prints, for relaynav and SIFT, the residuals ``H1toNp x_1 - x_N`` of
+the verified matches against the ground truth: by detection level of the img1 point and
+as the mean residual vector in a 5 x 5 grid of img1 (where the inliers are, and whether
+their disagreement with the ground truth is spatially coherent).
 """
 
 from __future__ import annotations
@@ -118,15 +124,52 @@ def format_table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def diagnose(data: Path, seq: str, n: int) -> str:
+    """Ground-truth residuals of the inliers of pair ``seq`` 1-``n`` (see module doc)."""
+    img1, imgn, H_true = load_pair(data, seq, n)
+    h, w = img1.shape[:2]
+    sift = cv2.SIFT_create()
+    runs = {"relaynav": (extract_features(img1), extract_features(imgn), MatchConfig()),
+            "SIFT": (sift_features(img1, sift), sift_features(imgn, sift), SIFT_MATCH)}
+    lines = []
+    for name, (fa, fb, cfg) in runs.items():
+        m = match_features(fa, fb, cfg)
+        r = project_points(H_true, m.x_a_px) - m.x_b_px
+        rn = np.linalg.norm(r, axis=1)
+        lines.append(f"{name} {seq} 1-{n}: corner error {corner_error_px(m.H_b_a, H_true, w, h):.2f} px, "
+                     f"{m.n_inliers} inliers, GT residual rms {np.sqrt(np.mean(rn ** 2)):.2f} "
+                     f"median {np.median(rn):.2f} px (own-H rms {m.rms_error_px:.2f})")
+        if name == "relaynav":
+            lev = fa.level[m.inlier_pairs[:, 0]]
+            lines.append("  by img1 level: " + ", ".join(
+                f"L{v}: n={np.sum(lev == v)} rms={np.sqrt(np.mean(rn[lev == v] ** 2)):.2f}" for v in np.unique(lev)))
+        iy = np.clip((m.x_a_px[:, 1] * 5 / h).astype(int), 0, 4)
+        ix = np.clip((m.x_a_px[:, 0] * 5 / w).astype(int), 0, 4)
+        lines.append("  5x5 grid of img1: inliers / mean GT residual (du, dv) px of img" + str(n))
+        for y in range(5):
+            cells = []
+            for x in range(5):
+                k = (iy == y) & (ix == x)
+                cells.append(f"{k.sum():4d} ({r[k, 0].mean():+.2f},{r[k, 1].mean():+.2f})" if k.any()
+                             else f"{0:4d}      --      ")
+            lines.append("   " + " | ".join(cells))
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--sequences", nargs="+", default=["boat", "graf"])
     parser.add_argument("--no-sift", action="store_true")
+    parser.add_argument("--diagnose", nargs=2, metavar=("SEQ", "N"),
+                        help="print the ground-truth residuals of the inliers of one pair")
     args = parser.parse_args(argv)
     if not args.data.is_dir():
         print(f"data folder not found: {args.data}")
         return 2
+    if args.diagnose:
+        print(diagnose(args.data, args.diagnose[0], int(args.diagnose[1])))
+        return 0
     t0 = time.perf_counter()
     rows = evaluate(args.data, args.sequences, with_sift=not args.no_sift)
     print(format_table(rows))
