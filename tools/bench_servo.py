@@ -204,7 +204,9 @@ def main() -> None:
     failed = [r for r in results if not r["ok"]]
     rows = [r for r in results if r["ok"]]
     out = {"starts": starts, "errors": failed}
-    out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"], "ideal features (xArm6, TinyRenderer only for start/goal)")
+    rend = "the database's renderer" if args.k_db else "TinyRenderer"
+    out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"],
+                         f"ideal features (xArm6, {rend} only for start/goal)")
     out["image"] = table([r for r in rows if r["kw"]["features"] == "image"], "image features (xArm6, rendered, Harris + KLT)")
     img = [r for r in rows if r["kw"]["features"] == "image"]
     img = [r for r in img if r.get("cost_ms")]  # runs refused before the loop have no costs
