@@ -1,6 +1,18 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures shared by the test modules, and the hypothesis profiles.
+
+Locally hypothesis draws new examples every run (and replays the failures it saved);
+under CI (the ``CI`` environment variable set) it is derandomized, so that a submission's
+CI run is reproducible: a case found locally is fixed, not left to chance in CI.
+"""
+
+import os
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 @pytest.fixture(scope="module")
