@@ -153,3 +153,16 @@ def test_killed_build_resumes_to_the_same_database(tmp_path, full_db, sim):
     for name in sorted(p.name for p in (full_db[0] / "images").iterdir()):
         assert (full_db[0] / "images" / name).read_bytes() == (out / "images" / name).read_bytes()
 
+
+
+def test_settings_of_an_older_build_keep_the_values_it_was_built_with():
+    """A database built before the sub-pixel settings were stored was built with
+    cornerSubPix (10 iterations, 0.02 px): its queries must use those, not today's defaults."""
+    from relaynav.database.build import LEGACY_FEATURE_SETTINGS, BuildConfig
+
+    now = BuildConfig().to_settings()
+    assert BuildConfig.from_settings(now) == BuildConfig()  # a current build round-trips
+    old = {**now, "feature": {k: v for k, v in now["feature"].items() if k not in LEGACY_FEATURE_SETTINGS}}
+    cfg = BuildConfig.from_settings(old).feature
+    assert (cfg.subpix_iterations, cfg.subpix_epsilon) == (10, 0.02)
+    assert (BuildConfig().feature.subpix_iterations, BuildConfig().feature.subpix_epsilon) == (5, 0.05)

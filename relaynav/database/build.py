@@ -58,6 +58,12 @@ from relaynav.geometry.camera import intrinsics_from_fov
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
+#: Feature settings added after schema v1's first builds, with the values those builds used
+#: (then fixed in the code): a database built before stores none of them and must be
+#: queried as it was built, not with today's defaults.
+LEGACY_FEATURE_SETTINGS = {"subpix_iterations": 10, "subpix_epsilon": 0.02}
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """Parameters of a build (all stored in the ``settings`` table).
@@ -98,6 +104,8 @@ class BuildConfig:
         try:
             feat = dict(s["feature"])
             feat["descriptor_level_offsets"] = tuple(feat["descriptor_level_offsets"])
+            for key, legacy in LEGACY_FEATURE_SETTINGS.items():
+                feat.setdefault(key, legacy)
             return cls(feature=FeatureConfig(**feat), match=MatchConfig(**s["match"]),
                        index=IndexConfig(**s["index"]), top_k=int(s["top_k"]))
         except (KeyError, TypeError, ValueError) as exc:
