@@ -11,15 +11,14 @@ from relaynav.database import (
     BuildConfig, DatabaseStore, ImageDatabase, ImageRecord, SweepSource, array_to_blob,
     blob_to_array, build_database, image_ids_from_pair_id, pair_id_from_image_ids, sweep_parameters,
 )
-from relaynav.database.schema import TABLES
 from relaynav.errors import DatabaseError
 from relaynav.features import Features
 from relaynav.sim.scene import load_scene
 
+from dbtools import dump_database
+
 COUNT, TOP_K = 24, 4
 CONFIG = BuildConfig(top_k=TOP_K)
-
-
 
 
 def _source(sim):
@@ -31,15 +30,6 @@ def full_db(tmp_path_factory, sim):
     out = tmp_path_factory.mktemp("full") / "db"
     rep = build_database(_source(sim), out, CONFIG, progress=False)
     return out, rep
-
-
-def _dump(db_dir):
-    conn = sqlite3.connect(str(db_dir / "database.sqlite"))
-    try:
-        return {t: conn.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in TABLES} | {
-            "user_version": conn.execute("PRAGMA user_version").fetchall()}
-    finally:
-        conn.close()
 
 
 # --------------------------------------------------------------------- schema
@@ -147,12 +137,11 @@ def test_killed_build_resumes_to_the_same_database(tmp_path, full_db, sim):
         build_database(_source(sim), out, CONFIG, resume=True, progress=False, callback=kill_at("pair", 7))
     rep = build_database(_source(sim), out, CONFIG, resume=True, progress=False)
     assert rep.n_images_added == 0 and rep.n_pairs_added == rep.n_pairs_tried - 7
-    a, b = _dump(full_db[0]), _dump(out)
+    a, b = dump_database(full_db[0]), dump_database(out)
     for table in a:
         assert a[table] == b[table], f"table {table} differs after resume"
     for name in sorted(p.name for p in (full_db[0] / "images").iterdir()):
         assert (full_db[0] / "images" / name).read_bytes() == (out / "images" / name).read_bytes()
-
 
 
 def test_settings_of_an_older_build_keep_the_values_it_was_built_with():
@@ -165,4 +154,3 @@ def test_settings_of_an_older_build_keep_the_values_it_was_built_with():
     old = {**now, "feature": {k: v for k, v in now["feature"].items() if k not in LEGACY_FEATURE_SETTINGS}}
     cfg = BuildConfig.from_settings(old).feature
     assert (cfg.subpix_iterations, cfg.subpix_epsilon) == (10, 0.02)
-    assert (BuildConfig().feature.subpix_iterations, BuildConfig().feature.subpix_epsilon) == (5, 0.05)

@@ -6,7 +6,6 @@ sweep is 20 views at 320x240 (as tests/test_database.py), top_k 4.
 
 from __future__ import annotations
 
-import sqlite3
 import subprocess
 import sys
 
@@ -19,13 +18,12 @@ from relaynav.database import BuildConfig, FolderSource, SweepSource, build_data
 from relaynav.database.distributed import (  # noqa: E402
     MissingDependencyError, build_database_distributed, import_distributed, start_local_cluster,
 )
-from relaynav.database.schema import TABLES  # noqa: E402
 from relaynav.sim.scene import load_scene  # noqa: E402
+
+from dbtools import dump_database  # noqa: E402
 
 COUNT, TOP_K = 20, 4
 CONFIG = BuildConfig(top_k=TOP_K)
-
-
 
 
 @pytest.fixture(scope="module")
@@ -47,17 +45,8 @@ def serial_db(tmp_path_factory, sim):
     return out
 
 
-def _dump(db_dir):
-    conn = sqlite3.connect(str(db_dir / "database.sqlite"))
-    try:
-        return {t: conn.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in TABLES} | {
-            "user_version": conn.execute("PRAGMA user_version").fetchall()}
-    finally:
-        conn.close()
-
-
 def _assert_same_database(a_dir, b_dir):
-    a, b = _dump(a_dir), _dump(b_dir)
+    a, b = dump_database(a_dir), dump_database(b_dir)
     for table in a:
         assert len(a[table]) == len(b[table]), f"table {table}: {len(a[table])} rows vs {len(b[table])}"
         for ra, rb in zip(a[table], b[table]):

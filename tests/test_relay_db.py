@@ -66,3 +66,21 @@ def test_relay_run_with_wrong_K_is_refused_then_succeeds_with_the_database_K(db)
     assert r.relays >= 2 and r.handovers == r.relays
     assert m.max_tracking_error_px < 5.0
     assert m.final_error_px < 0.5
+
+
+def test_database_K_is_refused_for_another_renderers_camera(db):
+    """The database was rendered with EGL (principal point ((W-1)/2, (H-1)/2)); the
+    TinyRenderer's camera is half a pixel off (W/2, H/2 - 1): the database's K does not
+    describe it, and the run says which renderer would."""
+    from relaynav.errors import SimulationError
+    from relaynav.sim.simulator import Simulator
+
+    db_dir, K_true = db
+    if read_calibrated_K(db_dir) is None:
+        calibrate_database(db_dir)
+    with Simulator("poster-wall", robot="free", renderer="tiny", width=320, height=240) as tiny:
+        assert np.abs(np.array(tiny.K) - K_true).max() == pytest.approx(0.5)  # the two cameras
+    goal6, disp = demo_poses()
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", renderer="tiny", max_time_s=1)
+    with pytest.raises(SimulationError, match="another camera.*--renderer egl"):
+        run_relay_task(cfg, db_dir, k_source="db")

@@ -163,19 +163,15 @@ def main() -> None:
         cal = read_calibrated_K(args.k_db)
         if cal is None:
             raise SystemExit(f"{args.k_db} is not calibrated: run relaynav db calibrate {args.k_db}")
-        from relaynav.sim.simulator import Simulator
+        from relaynav.sim.scene import load_scene
+        from relaynav.sim.simulator import renderer_with_intrinsics
 
         with DatabaseStore(args.k_db) as st:
             im = st.read_images()[0]
         # The task's camera must be the database's: the two renderers differ by half a
         # pixel in the principal point (EGL (W-1)/2, Tiny W/2), which alone moves the
         # camera off the straight line by 0.3 % of the path (measured).
-        renderer = None
-        for cand in ("tiny", "auto"):
-            with Simulator("poster-wall", robot="free", renderer=cand, width=im.width, height=im.height) as sim:
-                if np.allclose(sim.K, cal.K_nominal, atol=1e-6):
-                    renderer = cand
-                    break
+        renderer = renderer_with_intrinsics(load_scene("poster-wall"), cal.K_nominal, im.width, im.height)
         if renderer is None:
             raise SystemExit(f"{args.k_db}: its camera K {cal.K_nominal.round(3).tolist()} is no renderer's at "
                              f"{im.width}x{im.height}; build the database with the simulator")

@@ -176,6 +176,26 @@ def _pixel_normalization(W: int, H: int) -> tuple[np.ndarray, float, np.ndarray]
     return T, s, c0
 
 
+def _normalized_collineations(G: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) ``T G T^-1`` scaled to det 1: collineations in normalized pixels."""
+    Gn = T @ G @ np.linalg.inv(T)
+    return Gn / np.cbrt(np.linalg.det(Gn))[:, None, None]
+
+
+def _normalized_K(K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``T K`` with zero skew: intrinsics in normalized pixels."""
+    Kn = T @ K
+    return np.array([[Kn[0, 0], 0.0, Kn[0, 2]], [0.0, Kn[1, 1], Kn[1, 2]], [0.0, 0.0, 1.0]])
+
+
+def _grid_normal_of_view(Gn: np.ndarray, ia: np.ndarray, ib: np.ndarray, v: int, Kn: np.ndarray):
+    """(p, q) of the grid normal that best fits view ``v``'s collineations to its
+    neighbours (pairs ``x_b ~ Gn x_a``: ``Gn`` where v is a, ``Gn^-1`` where it is b)."""
+    out = np.concatenate([Gn[ia == v], np.linalg.inv(Gn[ib == v])])
+    p, q, _ = _best_normal(out, Kn)
+    return p, q
+
+
 def plane_frame(p, q):
     """Unit normal ``n ~ (p, q, 1)`` and orthonormal ``r1, r2`` with ``r1 x r2 = n``.
 
@@ -417,16 +437,14 @@ def estimate_intrinsics_planar(G_i_0: Sequence[np.ndarray], image_size, K_init=N
                if n_par == 6 else ""))
 
     Tinv = np.linalg.inv(T)
-    Gn = T @ G @ Tinv
-    Gn /= np.cbrt(np.linalg.det(Gn))[:, None, None]
+    Gn = _normalized_collineations(G, T)
     fun_all = _residual_fun(Gn, mdl)
 
     # --- starts
     starts: list[tuple[str, np.ndarray]] = []
     if K_init is not None:
         K0 = check_intrinsics(K_init, "K_init")
-        Kn0 = T @ K0
-        Kn0 = np.array([[Kn0[0, 0], 0.0, Kn0[0, 2]], [0.0, Kn0[1, 1], Kn0[1, 2]], [0.0, 0.0, 1.0]])
+        Kn0 = _normalized_K(K0, T)
         p0, q0, _ = _best_normal(Gn, Kn0)
         if pp_n is not None:
             Kn0[0, 2], Kn0[1, 2] = pp_n
@@ -639,21 +657,14 @@ def view_normals_from_pairs(G_pairs: Mapping[tuple, np.ndarray], image_size, K) 
     W, H = check_image_size(image_size)
     K = check_intrinsics(K, "K")
     T, _, _ = _pixel_normalization(W, H)
-    Tinv = np.linalg.inv(T)
-    Kn = T @ K
-    Kn = np.array([[Kn[0, 0], 0.0, Kn[0, 2]], [0.0, Kn[1, 1], Kn[1, 2]], [0.0, 0.0, 1.0]])
-    out_of: dict = {}
-    for (a, b), G in G_pairs.items():
-        Gc = check_collineations(G, name=f"G_pairs[{(a, b)!r}]")[0]
-        out_of.setdefault(a, []).append(Gc)  # x_b ~ G x_a: view a's circular points move by G
-        out_of.setdefault(b, []).append(np.linalg.inv(Gc))
-    normals = {}
-    for v, Gs in out_of.items():
-        Gn = T @ np.array(Gs) @ Tinv
-        Gn /= np.cbrt(np.linalg.det(Gn))[:, None, None]
-        p, q, _ = _best_normal(Gn, Kn)
-        normals[v] = plane_frame(p, q)[0]
-    return normals
+    keys = list(G_pairs)
+    views = sorted({v for k in keys for v in k}, key=lambda v: (str(type(v)), v))
+    col = {v: i for i, v in enumerate(views)}
+    ia = np.array([col[a] for a, _ in keys])
+    ib = np.array([col[b] for _, b in keys])
+    Gn = _normalized_collineations(check_collineations([G_pairs[k] for k in keys], name="G_pairs"), T)
+    Kn = _normalized_K(K, T)
+    return {v: plane_frame(*_grid_normal_of_view(Gn, ia, ib, i, Kn))[0] for i, v in enumerate(views)}
 
 
 def refine_intrinsics_all_pairs(G_pairs: Mapping[tuple, np.ndarray], image_size, K_init,
@@ -700,9 +711,7 @@ def refine_intrinsics_all_pairs(G_pairs: Mapping[tuple, np.ndarray], image_size,
     ib = np.array([col[b] for _, b in keys])
     T, s, _ = _pixel_normalization(W, H)
     Tinv = np.linalg.inv(T)
-    G = check_collineations([G_pairs[k] for k in keys], name="G_pairs")
-    Gn = T @ G @ Tinv
-    Gn /= np.cbrt(np.linalg.det(Gn))[:, None, None]
+    Gn = _normalized_collineations(check_collineations([G_pairs[k] for k in keys], name="G_pairs"), T)
     if weights is None:
         w = np.ones(len(keys))
     else:
@@ -714,7 +723,7 @@ def refine_intrinsics_all_pairs(G_pairs: Mapping[tuple, np.ndarray], image_size,
     N = np.array([np.asarray(normals_init[v], float) for v in views])
     if N.shape != (len(views), 3) or not np.all(N[:, 2] > 0):
         raise InputError("normals_init must be (3,) normals with a positive z component (plane in front)")
-    Kn0 = T @ K0
+    Kn0 = _normalized_K(K0, T)
     x0 = np.concatenate([[np.log(Kn0[0, 0]), np.log(Kn0[1, 1]), Kn0[0, 2], Kn0[1, 2]],
                          N[:, 0] / N[:, 2], N[:, 1] / N[:, 2]])
     V = len(views)
@@ -817,8 +826,7 @@ def _reseed_normals(x, Gn, ia, ib, V, sw, unpack):
         rows = np.flatnonzero((ia == v) | (ib == v))
         if not len(rows):
             continue
-        out = np.concatenate([Gn[rows[ia[rows] == v]], np.linalg.inv(Gn[rows[ib[rows] == v]])])
-        pg, qg, _ = _best_normal(out, Kn)
+        pg, qg = _grid_normal_of_view(Gn, ia, ib, v, Kn)
 
         def cost(pv, qv):
             pp, qq = p.copy(), q.copy()

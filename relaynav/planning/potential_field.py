@@ -188,13 +188,16 @@ class _Field:
         P = self.P + self.weight(Y) * self.Pres
         return (P - Y[:3]) @ R_gc, R_gc
 
-    def predict(self, Y):
-        """(n, 2) predicted pixels and (n,) scaled depths ``h_3`` at ``Υ``."""
-        p, _ = self.camera_frame_points(Y)
+    def project(self, p):
+        """(n, 2) pixels and (n,) scaled depths ``h_3`` of camera-frame points ``p`` (n, 3)."""
         h = p @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             x = h[:, :2] / h[:, 2:3]
         return x, h[:, 2]
+
+    def predict(self, Y):
+        """(n, 2) predicted pixels and (n,) scaled depths ``h_3`` at ``Υ``."""
+        return self.project(self.camera_frame_points(Y)[0])
 
     def border_distances(self, x, z):
         """(n, 4) distances to the borders [-0.5, W-0.5] x [-0.5, H-0.5]; -inf behind."""
@@ -209,10 +212,9 @@ class _Field:
             p, R_gc = self.camera_frame_points(Y)
         else:
             R_gc = matrix_from_rotvec(Y[3:])
-        h = p @ self.K.T
-        x = h[:, :2] / h[:, 2:3]
+        x, h3 = self.project(p)
         # dx/dp = (K[:2] - x e3^T) / h3
-        dxdp = (self.K[None, :2, :] - x[:, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]) / h[:, 2, None, None]
+        dxdp = (self.K[None, :2, :] - x[:, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]) / h3[:, None, None]
         Jr, _ = _so3_jacobians(Y[3:])
         dpdc = -R_gc.T
         Px = np.zeros((len(p), 3, 3))  # [p]x
@@ -225,10 +227,7 @@ class _Field:
     def visibility(self, Y):
         """(V_s, ∇V_s (6,), min border margin px, n points inside the influence zone)."""
         p, _ = self.camera_frame_points(Y)
-        h = p @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = h[:, :2] / h[:, 2:3]
-        d = self.border_distances(x, h[:, 2])
+        d = self.border_distances(*self.project(p))
         margin = float(np.min(d))
         if margin <= 0:
             return np.inf, np.zeros(6), margin, int(np.sum(np.min(d, axis=1) < self.rho_px))
@@ -465,34 +464,28 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
             raise InputError(f"border_influence_px must be positive, got {rho_px!r}")
     use_vis = visibility_weight > 0
     use_joint = joint_weight > 0 and kinematics is not None
-    field = _Field(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
-                   joint_influence, y0n)
-
-    q = None
+    q, rho_q = None, joint_influence
+    T_goal_start = make_pose(matrix_from_rotvec(Y0[3:]), d_goal * Y0[:3])
     if kinematics is not None:
         if q_start is not None:
-            q = np.asarray(q_start, dtype=float)
             # The robot's measured start anchors the plan: the planned displacements (from
-            # the images, with K̂ and d̂) are applied to the start pose the joints give,
-            # not to T_world_goal. With a wrong K̂ or d̂ the estimated start pose is off by
-            # up to metres from the true one and would be unreachable from q_start; with
-            # the right ones the two anchors agree (to the estimation noise).
-            T_goal_start = make_pose(matrix_from_rotvec(Y0[3:]), d_goal * Y0[:3])
-            field.T_world_goal = kinematics.fk(q) @ np.linalg.inv(T_goal_start)
-            r = field.ik(Y0, q)
-            if not r.reached:
-                raise PlanningError(f"q_start does not reach the start pose (residual {r.position_error_m * 1e3:.2f} mm,"
-                                    f" {r.angle_error_deg:.3f} deg)")
-            q = r.q
+            # the images, with K̂ and d̂) are applied to the start pose the joints give, not
+            # to T_world_goal. With a wrong K̂ or d̂ the estimated start pose is off by up
+            # to metres from the true one and would be unreachable from q_start; with the
+            # right ones the two anchors agree (to the estimation noise).
+            q = np.asarray(q_start, dtype=float)
+            T_world_goal = kinematics.fk(q) @ np.linalg.inv(T_goal_start)
         else:
-            q = kinematics.solve(field.T_world_cam(Y0))
+            q = kinematics.solve(T_world_goal @ T_goal_start)
         if joint_auto:
             # As for the border: a goal configuration inside the joint barrier would be a
             # spurious local minimum next to the goal. The goal joints are estimated by IK
             # from the start configuration (the branch the arm is on).
-            rg = kinematics.ik(field.T_world_goal, q, iterations=100)
+            rg = kinematics.ik(T_world_goal, q, iterations=100)
             if rg.reached and rg.within_limits:
-                field.rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
+                rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
+    field = _Field(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
+                   rho_q, y0n)
 
     Y = Y0.copy()
     path, qs, reached = [Y.copy()], [None if q is None else q.copy()], [True]
@@ -504,8 +497,9 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
 
     def diag(local_min=None, final=None):
         U = np.array(path)
-        xk = np.stack([field.predict(u)[0] for u in U])
-        zk = np.stack([field.predict(u)[1] for u in U])
+        pred = [field.predict(u) for u in U]
+        xk = np.stack([x for x, _ in pred])
+        zk = np.stack([z for _, z in pred])
         bm = field.border_distances(xk.reshape(-1, 2), zk.ravel())
         Qk = None if q is None else np.array(qs)
         jm = wj = None

@@ -65,10 +65,11 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     (``relaynav db calibrate``).
     """
     from relaynav.database import ImageDatabase
+    from relaynav.database.calibrate import read_calibrated_K
     from relaynav.planning.relay import plan_relay
     from relaynav.servo.relay import RelayController, RelayImageFeatures
     from relaynav.sim.scene import load_scene
-    from relaynav.sim.simulator import Simulator
+    from relaynav.sim.simulator import Simulator, renderer_with_intrinsics
 
     if cfg.controller != "planned":
         raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")
@@ -92,13 +93,22 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             raise SimulationError(f"the start pose (goal pose + displacement) is unreachable for the "
                                   f"{cfg.robot}: {exc}") from None
         start_rgb = sim.render().rgb
-        K_db = db.calibrated_K() if k_source in ("auto", "db") else None
+        cal = read_calibrated_K(db_dir) if k_source in ("auto", "db") else None
         if k_source == "auto":
-            k_source = "db" if K_db is not None else "user"
+            k_source = "db" if cal is not None else "user"
         if k_source == "db":
-            K_hat = K_db
-            if K_hat is None:
+            if cal is None:
                 raise SimulationError(f"{db_dir} holds no calibrated K: run `relaynav db calibrate {db_dir}`")
+            if not np.allclose(cal.K_nominal, K, rtol=0, atol=1e-6):
+                # The database's K describes the camera that took its images; the two
+                # renderers differ by half a pixel in the principal point, which alone
+                # moves the path off the straight line by ~0.3 % (tools/bench_servo.py).
+                other = renderer_with_intrinsics(scene, cal.K_nominal, W, H)
+                raise SimulationError(
+                    f"{db_dir} was taken with another camera (K {cal.K_nominal.round(2).tolist()}) than this "
+                    f"simulator's ({sim.renderer_name}: {K.round(2).tolist()}): its self-calibrated K does not "
+                    f"describe this camera" + (f"; run with --renderer {other}" if other else ""))
+            K_hat = cal.K
         else:
             K_hat = perturb_intrinsics(K, cfg.k_error, cfg.seed) if cfg.k_error else K.copy()
         d_hat = plane_distance_m(scene, T_world_goal) * cfg.depth_error

@@ -212,6 +212,22 @@ def _quat_xyzw(R: np.ndarray) -> list[float]:
     return [float(x) for x in q]
 
 
+def renderer_intrinsics(scene: Scene, renderer_name: str, width: int, height: int) -> np.ndarray:
+    """(3, 3) exact K of a renderer ("egl" or "tiny") for ``scene``'s field of view at
+    ``width`` x ``height`` (:data:`PRINCIPAL_POINT_OFFSET_PX`)."""
+    dx, dy = PRINCIPAL_POINT_OFFSET_PX[renderer_name]
+    return intrinsics_from_fov(width, height, scene.vfov_deg, width / 2 + dx, height / 2 + dy)
+
+
+def renderer_with_intrinsics(scene: Scene, K, width: int, height: int, atol: float = 1e-6) -> str | None:
+    """The renderer whose camera is ``K`` at ``width`` x ``height`` (e.g. a database's
+    stored camera), or None: the renderers differ by half a pixel in the principal point."""
+    for name in PRINCIPAL_POINT_OFFSET_PX:
+        if np.allclose(renderer_intrinsics(scene, name, width, height), K, rtol=0, atol=atol):
+            return name
+    return None
+
+
 def egl_plugin_path() -> str | None:
     """File of PyBullet's EGL renderer plugin, or None if this install has none."""
     loader = pkgutil.get_loader("eglRenderer")
@@ -273,9 +289,7 @@ class Simulator:
         except BaseException:
             self.close()
             raise
-        dx, dy = PRINCIPAL_POINT_OFFSET_PX[self.renderer_name]
-        self._K = intrinsics_from_fov(self.width, self.height, self.scene.vfov_deg,
-                                      self.width / 2 + dx, self.height / 2 + dy)
+        self._K = renderer_intrinsics(self.scene, self.renderer_name, self.width, self.height)
         self._K.setflags(write=False)
         self._projection = pb.computeProjectionMatrixFOV(
             self.scene.vfov_deg, self.width / self.height, self.scene.near_m, self.scene.far_m,
