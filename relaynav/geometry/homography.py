@@ -125,12 +125,46 @@ class CollineationEstimate:
         return int(self.inlier_mask.sum())
 
 
+#: the consensus refit's inlier bound in multiples of the residual scale: the 99 % quantile
+#: of the norm of a 2-D Gaussian error is 3.03 sigma.
+CONSENSUS_SIGMAS = 3.03
+
+#: the consensus refit's smallest inlier bound, px (double-precision floor of a DLT fit).
+CONSENSUS_FLOOR_PX = 1e-7
+
+
+def _refit_on_consensus(x_src: np.ndarray, x_dst: np.ndarray, mask: np.ndarray, threshold_px: float,
+                        max_rounds: int = 10):
+    """Exact DLT refits on the consensus, the inlier bound shrunk to the residuals' scale.
+
+    A fixed bound lets in off-plane points whose parallax is under it (on exact data with
+    a small translation their parallax is a fraction of a pixel) and they bend the plane
+    and its normal. Each round refits on the inliers, estimates the residual scale
+    (``sigma = median / 1.1774``, the median of a 2-D Gaussian error's norm) and keeps the
+    points within ``min(threshold_px, max(CONSENSUS_SIGMAS sigma, CONSENSUS_FLOOR_PX))``;
+    it stops when the set no longer changes. With noisy points the bound stays at
+    ``threshold_px``; with exact ones it falls to the data's precision.
+    """
+    G = fit_homography_dlt(x_src[mask], x_dst[mask])
+    for _ in range(max_rounds):
+        err = transfer_error_px(G, x_src, x_dst)
+        sigma = float(np.median(err[mask])) / 1.1774
+        bound = min(threshold_px, max(CONSENSUS_SIGMAS * sigma, CONSENSUS_FLOOR_PX))
+        new_mask = err < bound
+        if new_mask.sum() < 4 or np.array_equal(new_mask, mask):
+            break
+        mask = new_mask
+        G = fit_homography_dlt(x_src[mask], x_dst[mask])
+    return G, mask
+
+
 def estimate_collineation(x_src_px, x_dst_px, threshold_px: float = 1.0,
                           plane_mask=None, seed: int = 0) -> CollineationEstimate:
     """Robust collineation of the dominant plane (spec section 2, step 1).
 
     OpenCV's USAC (MAGSAC++) finds the inliers of the dominant plane; the final G is
-    the normalized DLT on those inliers, iterated once with the inlier set it gives.
+    the normalized DLT on the consensus, refitted with an inlier bound from the residuals'
+    own scale (:func:`_refit_on_consensus`), never above ``threshold_px``.
     If ``plane_mask`` ((n,) bool) is given the caller knows the plane points and the
     robust search is skipped.
     """
@@ -154,13 +188,7 @@ def estimate_collineation(x_src_px, x_dst_px, threshold_px: float = 1.0,
         mask = cv_mask.ravel().astype(bool)
         if mask.sum() < 4:
             raise DegenerateGeometryError(f"only {int(mask.sum())} points agree on a plane; at least 4 are needed")
-        G = fit_homography_dlt(x_src[mask], x_dst[mask])
-        # One re-selection with the exact refit: OpenCV's mask is computed with its own G.
-        err = transfer_error_px(G, x_src, x_dst)
-        new_mask = err < threshold_px
-        if new_mask.sum() >= 4 and not np.array_equal(new_mask, mask):
-            mask = new_mask
-            G = fit_homography_dlt(x_src[mask], x_dst[mask])
+        G, mask = _refit_on_consensus(x_src, x_dst, mask, threshold_px)
     err = transfer_error_px(G, x_src[mask], x_dst[mask])
     return CollineationEstimate(G_dst_src=G, inlier_mask=mask, rms_px=float(np.sqrt(np.mean(err ** 2))))
 
@@ -197,22 +225,65 @@ class HomographySolution:
     front_fraction: float
 
 
+#: relative gap of the largest and smallest singular values of a scaled ``H`` under which it
+#: is a rotation (no translation): the plane's normal is then undetermined.
+ROTATION_SV_GAP = 1e-10
+
+
+def _decomposition_candidates(H: np.ndarray):
+    """The four ``(R, b̄, n)`` of ``H = R + b̄ n^T`` from the SVD of ``H^T H``.
+
+    The closed form of Ma, Soatto, Košecká and Sastry (An Invitation to 3-D Vision, §5.3.3),
+    which, unlike OpenCV's ``decomposeHomographyMat``, involves no angle and no division
+    that vanishes at a half turn (OpenCV returns NaN for a 180° rotation with translation).
+    ``H`` must have middle singular value 1 and not be a rotation.
+    """
+    # The SVD of H itself (not of H^T H, whose condition is squared): H^T H = V diag(σ²) V^T.
+    _, sv, Vt = np.linalg.svd(H)
+    V = Vt.T
+    if np.linalg.det(V) < 0:
+        V = -V
+    s1, s3 = sv[0], sv[2]  # the middle one is 1
+    v1, v2, v3 = V[:, 0], V[:, 1], V[:, 2]
+    a = np.sqrt(max((1.0 - s3) * (1.0 + s3), 0.0))
+    c = np.sqrt(max((s1 - 1.0) * (s1 + 1.0), 0.0))
+    den = np.sqrt((s1 - s3) * (s1 + s3))
+    out = []
+    for u in ((a * v1 + c * v3) / den, (a * v1 - c * v3) / den):
+        U = np.column_stack([v2, u, np.cross(v2, u)])
+        Hv2, Hu = H @ v2, H @ u
+        W = np.column_stack([Hv2, Hu, np.cross(Hv2, Hu)])
+        R = nearest_rotation(W @ U.T)
+        n = np.cross(v2, u)
+        n = n / np.linalg.norm(n)
+        b = (H - R) @ n
+        out += [(R, b, n), (R, -b, -n)]
+    return out
+
+
 def decompose_homography(H: np.ndarray, m_src: np.ndarray | None = None,
                          m_dst: np.ndarray | None = None) -> list[HomographySolution]:
     """All physically admissible decompositions of a correctly scaled Euclidean homography.
 
-    OpenCV's Faugeras–Lustman decomposition (``decomposeHomographyMat`` with K = I)
-    gives up to four solutions. Given the plane's (n, 3) normalized points, each solution
-    is ranked by the fraction of points in front of both cameras (spec section 2: with a
-    wrong K a few border points can fail the test for the right solution, so rank rather
-    than demand all); those at the best fraction are returned, best first.
+    Up to four solutions of ``H = R + b̄ n^T`` (see :func:`_decomposition_candidates`).
+    Given the plane's (n, 3) normalized points, each solution is ranked by the fraction of
+    points in front of both cameras (spec section 2: with a wrong K a few border points can
+    fail the test for the right solution, so rank rather than demand all); those at the
+    best fraction are returned, best first. When ``H`` is a rotation (no translation) the
+    normal is undetermined: one solution ``(H, 0, n)`` is returned, ``n`` the normal that
+    puts the most points in front (the optical axis when no point is given).
+
+    Raises :class:`DegenerateGeometryError` for a matrix with non-finite entries.
     """
-    _, Rs, ts, ns = cv2.decomposeHomographyMat(np.asarray(H, dtype=float), np.eye(3))
+    H = np.asarray(H, dtype=float)
+    if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+        raise DegenerateGeometryError(f"cannot decompose a homography with shape {H.shape} or non-finite entries")
+    sv = np.linalg.svd(H, compute_uv=False)
+    if sv[0] - sv[2] < ROTATION_SV_GAP * sv[1]:
+        n = np.array([0.0, 0.0, 1.0])
+        return [HomographySolution(R=nearest_rotation(H / sv[1]), b_scaled=np.zeros(3), n=n, front_fraction=1.0)]
     sols = []
-    for R, t, nn in zip(Rs, ts, ns):
-        R = nearest_rotation(R)
-        t = t.ravel()
-        nn = nn.ravel() / np.linalg.norm(nn)
+    for R, t, nn in _decomposition_candidates(H / sv[1]):
         frac = 1.0
         if m_src is not None and m_dst is not None:
             # In front of the source camera: n^T m_src > 0 (zeta_src = 1 / n^T m_src).
@@ -223,15 +294,14 @@ def decompose_homography(H: np.ndarray, m_src: np.ndarray | None = None,
             in_dst = (m_dst @ (R @ nn)) * np.sign(d_ratio) > 0
             frac = float(np.mean(in_src & in_dst)) if d_ratio != 0 else 0.0
         sols.append(HomographySolution(R=R, b_scaled=t, n=nn, front_fraction=frac))
-    # Deduplicate (OpenCV repeats solutions in degenerate cases such as pure rotation).
+    # Deduplicate (the two pairs coincide when a singular value of H equals 1).
     unique: list[HomographySolution] = []
     for s in sols:
         if not any(np.allclose(s.R, u.R, atol=1e-9) and np.allclose(s.b_scaled, u.b_scaled, atol=1e-9)
                    and np.allclose(s.n, u.n, atol=1e-9) for u in unique):
             unique.append(s)
     best = max(s.front_fraction for s in unique)
-    kept = [s for s in unique if s.front_fraction >= best - 1e-12]
-    return kept
+    return [s for s in unique if s.front_fraction >= best - 1e-12]
 
 
 def decompose_with_normal(H: np.ndarray, n: np.ndarray):
@@ -279,16 +349,17 @@ def scaled_depths(A: np.ndarray, gamma: np.ndarray, x_dst_px: np.ndarray, x_src_
     """
     x = to_homogeneous(x_dst_px)
     y = to_homogeneous(x_src_px) @ A.T
-    # Columns [x, -y] of each 3x2 system; normal equations solved in closed form.
-    a11 = np.einsum("ij,ij->i", x, x)
-    a12 = -np.einsum("ij,ij->i", x, y)
-    a22 = np.einsum("ij,ij->i", y, y)
-    r1 = x @ gamma
-    r2 = -(y @ gamma)
-    det = a11 * a22 - a12 * a12
+    # Each point's 3x2 system [x, -y] z = gamma, solved through its SVD (batched pinv):
+    # the normal equations would square the condition number, which is large for points
+    # of little parallax (a small baseline), and lose half the digits of their depth.
+    M = np.stack([x, -y], axis=2)
+    s = np.linalg.svd(M, compute_uv=False)
+    solvable = s[:, 1] > 1e-12 * np.maximum(s[:, 0], 1e-300)
+    z = np.full((len(x), 2), np.nan)
+    if np.any(solvable):
+        z[solvable] = np.einsum("nij,j->ni", np.linalg.pinv(M[solvable]), gamma)
+    zeta_dst, zeta_src = z[:, 0], z[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        zeta_dst = (a22 * r1 - a12 * r2) / det
-        zeta_src = (a11 * r2 - a12 * r1) / det
         resid = zeta_dst[:, None] * x - zeta_src[:, None] * y - gamma
         resid_px = np.linalg.norm(resid[:, :2], axis=1) / np.abs(zeta_dst)
     return zeta_dst, zeta_src, resid_px

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from relaynav.errors import DegenerateGeometryError, InputError, PlanningError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, normalize_points, to_homogeneous
@@ -31,9 +30,10 @@ from relaynav.geometry.homography import (
     euclidean_homography,
     scaled_depths,
 )
+from relaynav.geometry.rotation_power import RotationLikePower, rotation_like_power
 from relaynav.geometry.rotations import nearest_rotation, rotvec_from_matrix, skew
 
-MOTIONS = ("auto", "general", "rotation", "translation")
+MOTIONS = ("auto", "general", "rotation", "translation", "none")
 
 #: the rejected decomposition's median parallax residual must exceed the kept one's by
 #: this factor for the parallax rule to decide.
@@ -41,6 +41,12 @@ PARALLAX_MARGIN = 5.0
 
 #: relative tolerance of the K-free motion tests on ``Ĝ0 - I`` (singular value ratios).
 MOTION_RANK_TOL = 2e-3
+
+#: on exact data: the motion tests' tolerance in multiples of the fit's residual (Hartley units).
+MOTION_NOISE_FACTOR = 10.0
+
+#: the motion tests' smallest tolerance (the double-precision floor of a DLT fit).
+MOTION_TOL_FLOOR = 1e-9
 
 
 @dataclass(frozen=True)
@@ -68,7 +74,8 @@ class TwoViewGeometry:
 
     Attributes
     ----------
-    motion : "general", "rotation" or "translation" (what the plan uses).
+    motion : "general", "rotation", "translation" or "none" (what the plan uses; "none":
+        start = goal, a constant plan).
     motion_detected : what the K-free test on G0 found.
     G0 : (3, 3) collineation ``x^0 ~ G0 x^f``, scaled so ``G0 = A0 + γ0 (K^-T n)^T``.
     A0 : (3, 3) collineation at infinity ``K̂ R0 K̂^-1`` (det 1).
@@ -82,6 +89,8 @@ class TwoViewGeometry:
     homography_rms_px : RMS transfer error of the plane points.
     depth_residual_px : (n,) residual of each point's depth solve, in px.
     choice : the decomposition choice.
+    power : for "rotation" and "none", the power ``A0^s`` the plan uses (K-free but at a
+        half turn; ``A0`` is its ``P(1)``), else None (``A0^s = exp(s L0)`` in closed form).
     """
 
     motion: str
@@ -99,6 +108,7 @@ class TwoViewGeometry:
     homography_rms_px: float
     depth_residual_px: np.ndarray
     choice: DecompositionChoice
+    power: RotationLikePower | None = None
 
     @property
     def c0_scaled(self) -> np.ndarray:
@@ -111,29 +121,50 @@ class TwoViewGeometry:
         return float(np.linalg.norm(rotvec_from_matrix(self.R0)))
 
 
-def detect_motion(G0: np.ndarray, x_ref_px: np.ndarray | None = None, tol: float = MOTION_RANK_TOL) -> str:
-    """Classify a collineation as "rotation", "translation" or "general" without K.
+def _hartley(x_px: np.ndarray) -> np.ndarray:
+    """3x3 similarity moving (n, 2) points to zero mean and mean distance sqrt(2)."""
+    mean = x_px.mean(axis=0)
+    sc = np.sqrt(2.0) / max(np.sqrt(((x_px - mean) ** 2).sum(axis=1)).mean(), 1e-12)
+    return np.array([[sc, 0.0, -sc * mean[0]], [0.0, sc, -sc * mean[1]], [0.0, 0.0, 1.0]])
 
-    With ``Ĝ = G0 / det(G0)^(1/3)``: a pure rotation gives ``Ĝ - I = K (R - I) K^-1`` of
-    rank 2 with eigenvalues of ``Ĝ`` on the unit circle; a pure translation gives
-    ``G0 / α0 = I + γ n'^T``, a double eigenvalue 1 and ``G0/α0 - I`` of rank 1. These
-    are similarity invariants: the answer does not depend on K. The rank tests are made
-    on ``T G0 T^-1`` with ``T`` the Hartley normalization of the points ``x_ref_px``
-    ((n, 2), optional), since in raw pixels the entries of G0 differ by 1e3-1e5 and a
-    rank test there is meaningless. Identical images count as a (null) translation.
+
+def motion_tolerance(x_ref_px: np.ndarray | None, rms_px: float | None, tol: float = MOTION_RANK_TOL) -> float:
+    """The K-free motion tests' tolerance for a collineation fitted to ``rms_px``.
+
+    :data:`MOTION_RANK_TOL` bounds it (noisy image points); on exact data the tests are
+    made at the data's own precision (``MOTION_NOISE_FACTOR`` times the residual in
+    Hartley-normalized coordinates, at least ``MOTION_TOL_FLOOR``), so that a small
+    translation beside a rotation is not taken for a pure rotation.
+    """
+    if rms_px is None or x_ref_px is None or len(x_ref_px) < 2:
+        return tol
+    sc = _hartley(np.asarray(x_ref_px, dtype=float))[0, 0]
+    return float(min(tol, max(MOTION_TOL_FLOOR, MOTION_NOISE_FACTOR * sc * rms_px)))
+
+
+def detect_motion(G0: np.ndarray, x_ref_px: np.ndarray | None = None, tol: float = MOTION_RANK_TOL) -> str:
+    """Classify a collineation as "none", "rotation", "translation" or "general" without K.
+
+    With ``Ĝ = G0 / det(G0)^(1/3)``: no motion gives ``Ĝ = I``; a pure rotation gives
+    ``Ĝ - I = K (R - I) K^-1`` of rank 2 with eigenvalues of ``Ĝ`` on the unit circle; a
+    pure translation gives ``G0 / α0 = I + γ n'^T``, a double eigenvalue 1, ``G0/α0 - I``
+    of rank 1 and ``det(G0 / α0) = d^0 / d^f > 0`` (the plane in front of both cameras: a
+    half turn ``G0 ∝ K diag(-1, -1, 1) K^-1`` is also "identity plus rank 1", with
+    determinant -1). These are similarity invariants: the answer does not depend on K.
+    The tests are made on ``T G0 T^-1`` with ``T`` the Hartley normalization of the points
+    ``x_ref_px`` ((n, 2), optional), since in raw pixels the entries of G0 differ by
+    1e3-1e5 and a rank test there is meaningless; ``tol`` is their relative tolerance
+    (see :func:`motion_tolerance`).
     """
     if x_ref_px is not None and len(x_ref_px) >= 2:
-        x = np.asarray(x_ref_px, dtype=float)
-        mean = x.mean(axis=0)
-        sc = np.sqrt(2.0) / max(np.sqrt(((x - mean) ** 2).sum(axis=1)).mean(), 1e-12)
-        T = np.array([[sc, 0.0, -sc * mean[0]], [0.0, sc, -sc * mean[1]], [0.0, 0.0, 1.0]])
+        T = _hartley(np.asarray(x_ref_px, dtype=float))
         G0 = T @ G0 @ np.linalg.inv(T)
     Gh = G0 / np.cbrt(np.linalg.det(G0))
     s = np.linalg.svd(Gh - np.eye(3), compute_uv=False)
-    if s[0] < 1e-12:
-        return "translation"
+    if s[0] < tol:
+        return "none"
     alpha = _translation_scale(G0)
-    if alpha is not None:
+    if alpha is not None and np.linalg.det(G0 / alpha) > 0:
         s_t = np.linalg.svd(G0 / alpha - np.eye(3), compute_uv=False)
         eig = np.sort(np.abs(np.linalg.eigvals(G0 / alpha) - 1.0))
         if s_t[1] < tol * max(s_t[0], 1e-12) and eig[1] < tol:
@@ -228,17 +259,27 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
     est: CollineationEstimate = estimate_collineation(xf, x0, threshold_px=threshold_px, plane_mask=plane_mask)
     inl = est.inlier_mask
     G = est.G_dst_src
-    detected = detect_motion(G, xf)
+    detected = detect_motion(G, xf, tol=motion_tolerance(xf[inl], est.rms_px))
     # A pure rotation maps every point, planar or not, with one collineation.
-    if detected == "rotation" and inl.mean() < 0.9:
+    if detected in ("rotation", "none") and inl.mean() < 0.9:
         detected = "general"
     use = detected if motion == "auto" else motion
     Kinv = np.linalg.inv(K)
     m0, mf = normalize_points(x0, K), normalize_points(xf, K)
+    power = None
+    if use == "general":
+        H = euclidean_homography(G, K, mf[inl], m0[inl])
+        sols = decompose_homography(H, mf[inl], m0[inl])
+        if not np.any(sols[0].b_scaled):
+            # H is a rotation: nothing to decompose, the start and goal centres coincide.
+            if motion == "general":
+                raise PlanningError("forced general motion, but the collineation is a pure rotation "
+                                    "(no translation): plan it as a rotation")
+            use = "rotation"
 
-    if use == "rotation":
-        A0 = G / np.cbrt(np.linalg.det(G))
-        L0 = np.real(scipy.linalg.logm(A0))
+    if use in ("rotation", "none"):
+        power = rotation_like_power(G, K)
+        A0, L0 = power.A, power.L
         gamma0 = np.zeros(3)
         R0 = nearest_rotation(Kinv @ A0 @ K)
         b0 = np.zeros(3)
@@ -251,7 +292,16 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
         y = to_homogeneous(xf) @ A0.T
         zeta_0 = zeta_f * np.einsum("ij,ij->i", to_homogeneous(x0), y) / np.einsum("ij,ij->i", to_homogeneous(x0), to_homogeneous(x0))
         resid = np.linalg.norm((zeta_0[:, None] * to_homogeneous(x0) - zeta_f[:, None] * y)[:, :2], axis=1) / zeta_f
-        choice = DecompositionChoice("not_needed", np.inf, 0, "pure rotation: A0 = G0 / det(G0)^(1/3), no K needed")
+        if use == "none":
+            message = "start = goal: a constant plan (no motion to plan)"
+        elif power.half_turn:
+            u = rotvec_from_matrix(R0) / np.pi
+            message = (f"pure rotation: A0 = G0 / det(G0)^(1/3); a half turn, both geodesics optimal: took "
+                       f"the axis u = ({u[0]:.4f}, {u[1]:.4f}, {u[2]:.4f}) whose largest component is positive "
+                       "(the sense of rotation from K)")
+        else:
+            message = "pure rotation: A0 = G0 / det(G0)^(1/3), no K needed"
+        choice = DecompositionChoice("not_needed", np.inf, 0, message)
         G0s = A0
     elif use == "translation":
         alpha = _translation_scale(G)
@@ -278,8 +328,6 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
         choice = DecompositionChoice("not_needed", np.inf, 0,
                                      "pure translation: G0 / alpha0 - I = gamma0 n'^T, no K needed for the image path")
     else:
-        H = euclidean_homography(G, K, mf[inl], m0[inl])
-        sols = decompose_homography(H, mf[inl], m0[inl])
         sol, choice = _choose_solution(sols, K, x0, xf, inl, normal_prior)
         R0, b0, n = sol.R, sol.b_scaled, sol.n
         A0 = K @ R0 @ Kinv
@@ -288,7 +336,7 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
         G0s = K @ H @ Kinv
         zeta_0, zeta_f, resid = scaled_depths(A0, gamma0, x0, xf)
 
-    if use != "rotation":
+    if use not in ("rotation", "none"):
         # Points with no parallax relative to A0 (on the baseline): their depth solve is
         # singular; plane points then take the plane's own depth (ζ^f = 1 / n^T m^f).
         bad = ~np.isfinite(zeta_0) | ~np.isfinite(zeta_f)
@@ -312,7 +360,7 @@ def estimate_two_view_geometry(x_start_px, x_goal_px, K, *, normal_prior=None, m
     return TwoViewGeometry(
         motion=use, motion_detected=detected, G0=G0s, A0=A0, L0=L0, gamma0=gamma0, R0=R0,
         b0_scaled=b0, n=n, zeta_start=zeta_0, zeta_goal=zeta_f, plane_inliers=inl,
-        homography_rms_px=est.rms_px, depth_residual_px=resid, choice=choice)
+        homography_rms_px=est.rms_px, depth_residual_px=resid, choice=choice, power=power)
 
 
 __all__ = ["DecompositionChoice", "TwoViewGeometry", "detect_motion", "estimate_two_view_geometry",

@@ -51,18 +51,6 @@ class PlanDiagnostics:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def _power_by_eigen(eigvals: np.ndarray, V: np.ndarray, Vinv: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """``A^s`` (m, 3, 3) for each scalar of ``s`` (m,), from ``A = V diag(λ) V^-1``.
-
-    Used for the pure-rotation plan, whose ``A0 = G0 / det(G0)^(1/3)`` comes from the
-    images alone: it is similar to a rotation only up to noise (or not at all when the
-    caller forces the case), so the closed Rodrigues form would break ``A0^-1 A0 = I``
-    and the exact end points. Principal branch of ``λ^s``.
-    """
-    lam_s = np.exp(np.asarray(s, dtype=float)[:, None] * np.log(eigvals.astype(complex))[None, :])
-    return np.real(np.einsum("ij,mj,jk->mik", V, lam_s, Vinv))
-
-
 @dataclass(frozen=True, eq=False)
 class TwoViewPlan:
     """Planned image trajectories between a start and a goal image.
@@ -82,12 +70,13 @@ class TwoViewPlan:
     _a: np.ndarray  # (n, 3) ζ^f A0 x^f
     _b: np.ndarray  # (n, 3) ζ^0 x^0
     _L: np.ndarray  # (3, 3) log A0, consistent with the power below
-    _eig: tuple | None  # (λ, V, V^-1) of A0 for the eigen form, None for the Rodrigues form
 
     def _A0_power(self, s: np.ndarray) -> np.ndarray:
-        if self._eig is None:
-            return exp_similar_to_skew(self._L, s)
-        return _power_by_eigen(*self._eig, s)
+        # Pure rotations: the power computed from A0 itself (geometry.rotation_power); else
+        # A0 = K̂ R0 K̂^-1 exactly and Rodrigues' closed form of exp(s L0) is exact.
+        if self.geometry.power is not None:
+            return self.geometry.power.power(s)
+        return exp_similar_to_skew(self._L, s)
 
     @property
     def n_points(self) -> int:
@@ -231,12 +220,5 @@ def plan_two_view(x_start, x_goal, K, d_goal: float = 1.0, criterion: str = "ene
         theta0_deg=float(np.degrees(g.theta0_rad)),
         translation_scaled=float(np.linalg.norm(g.c0_scaled)),
         n_dropped_behind=int(len(np.asarray(x_start)) - len(x0)))
-    if g.motion == "rotation":
-        lam, V = np.linalg.eig(g.A0)
-        Vinv = np.linalg.inv(V)
-        L = np.real(V @ np.diag(np.log(lam.astype(complex))) @ Vinv)
-        eig = (lam, V, Vinv)
-    else:
-        L, eig = g.L0, None
     return TwoViewPlan(geometry=g, K=K, d_goal=float(d_goal), criterion=criterion, x_start_px=x0,
-                       x_goal_px=xf, diagnostics=diag, kept_rows=kept, _a=a, _b=b, _L=L, _eig=eig)
+                       x_goal_px=xf, diagnostics=diag, kept_rows=kept, _a=a, _b=b, _L=g.L0)
