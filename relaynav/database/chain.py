@@ -16,7 +16,9 @@ What :func:`compose_relay_chain` computes, for the calibration ``K``:
    plane); ``det Ĥ_i = 1 - n^T c̄_i`` must be positive (``det_composed``);
 4. one plane, one normal: every composed ``Ĥ_i`` (i < N) is decomposed; the goal-frame
    normal is the candidate of ``Ĥ_0`` closest to a candidate of every other ``Ĥ_i``
-   (summed angle); ``(R_i, b̄_i)`` are solved with that normal fixed;
+   (summed angle); ``(R_i, b̄_i)`` are solved with that normal fixed. A camera that shares
+   the goal's centre (``Ĥ_i`` a rotation) constrains no normal and is left out of that
+   vote; a chain of pure rotations needs none (any normal gives ``b̄_i = 0``);
 5. chain error: each link's collineation rebuilt from the chain poses,
    ``K (R_{i-1} + b̄_{i-1} n^T)(R_i + b̄_i n^T)^-1 K^-1``, measured on the link's own points
    (``chain_rms_px`` per link, ``chain_error_px`` their maximum). This is the test that
@@ -155,14 +157,24 @@ def _choose_normal(H: np.ndarray, x_prev, x_next, K: np.ndarray) -> np.ndarray |
         m_i = normalize_points(x_prev[i], K)  # plane points seen in I_i (i < N)
         try:
             sols = decompose_homography(H[i])
-        except Exception:  # noqa: BLE001 - OpenCV raises cv2.error on a bad matrix
+        except DegenerateGeometryError:
             return None
+        if len(sols) == 1 and not np.any(sols[0].b_scaled):
+            # Camera i shares the goal's centre (a pure rotation): its Ĥ_i is a rotation
+            # for every normal, and says nothing about the plane.
+            cands.append(None)
+            continue
         # In front of the goal camera (n^T m_goal > 0) and of camera i ((R n)^T m_i over
         # the plane distance ratio 1 + n^T R^T b > 0): the points need not correspond.
         fr = [float(np.mean(m_goal @ s.n > 0)) * float(np.mean((m_i @ (s.R @ s.n)) * np.sign(1.0 + s.n @ s.R.T @ s.b_scaled) > 0))
               for s in sols]
         top = max(fr)
         cands.append([s.n for s, f in zip(sols, fr) if f >= top - 0.05])
+    cands = [c for c in cands if c is not None]
+    if not cands:
+        # Every camera of the chain shares the goal's centre: no normal is needed (spec
+        # section 3, pure rotation): any normal gives b̄_i = (Ĥ_i - R_i) n = 0.
+        return np.array([0.0, 0.0, 1.0])
     best, best_score = None, np.inf
     for n0 in cands[0]:
         score = sum(min(_angle(n0, n) for n in c) for c in cands[1:])

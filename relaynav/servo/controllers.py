@@ -167,8 +167,10 @@ class PBVSController:
         if self.normal_prior is None:
             # First step: the full two-view geometry decides the decomposition (parallax
             # or prior); the plane does not change, so later steps reuse its normal.
-            g = estimate_two_view_geometry(s_px[v], self.s_goal_px[v], self.K, motion="general")
-            self.normal_prior = g.n
+            # A pure rotation (or none) leaves the normal undetermined and b̄ = (H - R) n = 0
+            # for any n: the goal's optical axis serves.
+            g = estimate_two_view_geometry(s_px[v], self.s_goal_px[v], self.K)
+            self.normal_prior = g.n if g.n is not None else np.array([0.0, 0.0, 1.0])
         est = estimate_collineation(self.s_goal_px[v], s_px[v])
         inl = est.inlier_mask
         H = euclidean_homography(est.G_dst_src, self.K, normalize_points(self.s_goal_px[v][inl], self.K),

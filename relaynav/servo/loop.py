@@ -1,4 +1,4 @@
-"""The servo loop: measure, command, move, check; ends with a status (issue 3).
+"""The servo loop: measure, command, move, check; ends with a status.
 
 The loop knows the robot only through a small interface (``T_world_cam()``,
 ``apply_camera_twist(twist, dt_s)``, ``normalized_joints()``, ``at_joint_limit()``,
@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from relaynav.errors import RelaynavError
+from relaynav.servo.controllers import ControlOutput
 
-STATUSES = ("converged", "features_lost", "joint_limit", "diverged", "timeout", "no_plan")
+STATUSES = ("converged", "features_lost", "joint_limit", "diverged", "timeout", "no_plan", "control_failed")
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,15 @@ class ServoResult:
         return len(self.t_s)
 
 
+def _goal_error(controller, s_px: np.ndarray, valid: np.ndarray) -> float:
+    """Mean distance of the valid features to the controller's goal points (NaN if unknown)."""
+    goal = getattr(controller, "s_goal_px", None)
+    if goal is None or not np.any(valid):
+        return float("nan")
+    d = np.linalg.norm(np.asarray(s_px, dtype=float)[valid] - np.asarray(goal, dtype=float)[valid], axis=1)
+    return float(np.nanmean(d)) if np.any(np.isfinite(d)) else float("nan")
+
+
 def run_servo(robot, features, controller, config: ServoConfig = ServoConfig(), *, render=None,
               on_step=None, progress=None, T_world_goal: np.ndarray | None = None,
               plan_end_s: float = 0.0) -> ServoResult:
@@ -89,14 +99,19 @@ def run_servo(robot, features, controller, config: ServoConfig = ServoConfig(), 
         s, valid = features.measure(T, frame, t_s=t)
         c2 = time.perf_counter()
         n_valid = int(valid.sum())
+        stop = None
         if n_valid < config.min_features:
-            status, message = "features_lost", f"{n_valid} features left (< {config.min_features}) at t = {t:.2f} s"
-            break
-        try:
-            out = controller.command(t, s, valid)
-        except RelaynavError as exc:
-            status, message = "features_lost", f"control law failed at t = {t:.2f} s: {exc}"
-            break
+            stop = ("features_lost", f"{n_valid} features left (< {config.min_features}) at t = {t:.2f} s")
+        else:
+            try:
+                out = controller.command(t, s, valid)
+            except RelaynavError as exc:
+                stop = ("control_failed", f"control law failed at t = {t:.2f} s: {exc}")
+        if stop is not None:
+            # The step is recorded (the camera was there, the features were measured) with
+            # a zero command, so that a run stopped at its first step still has metrics.
+            out = ControlOutput(np.zeros(6), np.full_like(np.asarray(s, dtype=float), np.nan),
+                                np.nan, _goal_error(controller, s, valid), False)
         c3 = time.perf_counter()
         qn = robot.normalized_joints()
         q = robot.joint_positions() if hasattr(robot, "joint_positions") and qn is not None else None
@@ -108,6 +123,9 @@ def run_servo(robot, features, controller, config: ServoConfig = ServoConfig(), 
                                             "twist_cam": out.twist_cam, "q": q, "q_norm": qn, "frame": frame,
                                             "tracking_error_px": out.tracking_error_px,
                                             "goal_error_px": out.goal_error_px})
+        if stop is not None:
+            status, message = stop
+            break
         if t >= plan_end_s and out.goal_error_px < config.converge_px:
             hold += 1
             if hold >= config.converge_steps:

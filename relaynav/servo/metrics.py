@@ -43,7 +43,7 @@ class RunMetrics:
         Length of the polyline of camera centres.
     straight_line_deviation : float or None
         Max distance of the camera centre from the start-goal chord (segment), divided
-        by the chord length (None if start and goal centres coincide).
+        by the chord length (None if start and goal centres are closer than ``MIN_CHORD_M``).
     min_border_margin_px : float or None
         Min over steps and valid features of the distance to the image border
         (negative when a feature is outside the image).
@@ -71,6 +71,11 @@ class RunMetrics:
         """JSON-ready dict (the ``relaynav run --json`` object); NaN never appears."""
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                 for k, v in asdict(self).items()}
+
+
+#: a start-goal chord shorter than this (m) has no meaningful straight line: the deviation
+#: from it is then undefined (None), not a ratio of sub-millimetre noise.
+MIN_CHORD_M = 1e-4
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -174,7 +179,7 @@ def compute_run_metrics(
 
     chord = c_goal - c_world[0]
     chord_len = float(np.linalg.norm(chord))
-    if chord_len > 1e-12:
+    if chord_len > MIN_CHORD_M:
         lam = np.clip((c_world - c_world[0]) @ chord / chord_len**2, 0.0, 1.0)
         closest = c_world[0] + lam[:, None] * chord
         deviation = float(np.linalg.norm(c_world - closest, axis=1).max()) / chord_len
