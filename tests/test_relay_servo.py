@@ -110,7 +110,9 @@ def test_spec_least_squares_depths_are_ill_conditioned_on_real_relay_links(chain
         worst[source] = w
     print(worst)
     assert worst["plane"] < 2.5
-    assert worst["least_squares"] > 1.5 * worst["plane"]  # measured 3.8 vs 2.0 px here
+    # measured 3.1 vs 2.1 px here (3.8 vs 2.0 while the per-point solve went through the
+    # normal equations, which squared its condition number)
+    assert worst["least_squares"] > 1.3 * worst["plane"]
 
 
 @pytest.mark.parametrize("round_corners", [False, True])

@@ -139,13 +139,23 @@ def _refit_on_consensus(x_src: np.ndarray, x_dst: np.ndarray, mask: np.ndarray, 
 
     A fixed bound lets in off-plane points whose parallax is under it (on exact data with
     a small translation their parallax is a fraction of a pixel) and they bend the plane
-    and its normal. Each round refits on the inliers, estimates the residual scale
+    and its normal. The first fit is a least-median one; each round then refits on the inliers, estimates the residual scale
     (``sigma = median / 1.1774``, the median of a 2-D Gaussian error's norm) and keeps the
     points within ``min(threshold_px, max(CONSENSUS_SIGMAS sigma, CONSENSUS_FLOOR_PX))``;
     it stops when the set no longer changes. With noisy points the bound stays at
     ``threshold_px``; with exact ones it falls to the data's precision.
     """
     G = fit_homography_dlt(x_src[mask], x_dst[mask])
+    if mask.sum() > 4:
+        # Least median of squares on the consensus first: a least-squares fit spreads the
+        # parallax of the off-plane points over the plane points, and trimming from it can
+        # settle on a wrong set; the median fit is not moved by them (up to half the set).
+        G_lmeds, _ = cv2.findHomography(x_src[mask], x_dst[mask], cv2.LMEDS)
+        if G_lmeds is not None and np.all(np.isfinite(G_lmeds)):
+            err_l = transfer_error_px(G_lmeds, x_src[mask], x_dst[mask])
+            err_d = transfer_error_px(G, x_src[mask], x_dst[mask])
+            if np.median(err_l) < np.median(err_d):
+                G = G_lmeds / np.linalg.norm(G_lmeds)
     for _ in range(max_rounds):
         err = transfer_error_px(G, x_src, x_dst)
         sigma = float(np.median(err[mask])) / 1.1774

@@ -15,7 +15,8 @@ plan does not depend on ``K̂``, except where ``A0`` does not fix it:
 - near a half turn the eigenvectors of the complex pair ``e^{±iθ}`` are ill-conditioned
   (their separation is ``2 sin θ``): the same construction is used, with the angle read
   from ``A0`` by ``atan2`` (well conditioned everywhere);
-- near the identity the eigenvectors are ill-conditioned too: the real logarithm is used.
+- near the identity the eigenvectors are ill-conditioned too: the real logarithm (its
+  series) is used.
 
 The power returned is exact for the collineation ``A0' = P(1)`` it reports, which equals
 ``A0`` up to the data's noise; a plan built with ``A0'`` in both of its places
@@ -136,7 +137,12 @@ def rotation_like_power(A: np.ndarray, K_hat: np.ndarray) -> RotationLikePower:
     if np.pi - angle < NEAR_HALF_TURN_RAD:
         return _half_turn_structure(A, K_hat)
     if angle < NEAR_IDENTITY_RAD:
-        L = np.real(scipy.linalg.logm(A, disp=False)[0])
+        # log(I + E) = E - E^2/2 + E^3/3 - ...: |E| < 1e-3 here, 8 terms reach 1e-24.
+        E = A - np.eye(3)
+        L, P = np.zeros((3, 3)), np.eye(3)
+        for k in range(1, 9):
+            P = P @ E
+            L += ((-1) ** (k + 1) / k) * P
         return RotationLikePower(A=scipy.linalg.expm(L), L=L, angle_rad=angle, half_turn=False,
                                  method="logarithm", _eig=None)
     lam, V = np.linalg.eig(A)

@@ -75,8 +75,12 @@ def servo_reference(plan, t_s: float, duration_s: float):
     Returns ``(s_star_px (n, 2), ds_star_dt_px_per_s (n, 2), depth (n,))``; after the
     plan's end the reference holds at the goal with zero velocity (spec section 5).
     """
-    if duration_s <= 0:
-        raise InputError(f"duration_s must be positive, got {duration_s}")
+    if not duration_s >= 0:
+        raise InputError(f"duration_s must be non-negative, got {duration_s}")
+    if duration_s == 0.0:
+        # A plan without motion (start = goal): the reference holds at the goal.
+        s = plan.points(1.0)
+        return s, np.zeros_like(s), plan.depths(1.0)
     tau = min(max(t_s / duration_s, 0.0), 1.0)
     s = plan.points(tau)
     v = plan.velocities(tau) / duration_s if t_s < duration_s else np.zeros_like(s)

@@ -145,6 +145,8 @@ class TwoViewPlan:
             if not np.isfinite(val) or val <= 0:
                 raise InputError(f"{name} must be a positive finite speed, got {val!r}")
         g = self.geometry
+        if g.motion == "none":
+            return 0.0
         T = max(self.d_goal * float(np.linalg.norm(g.c0_scaled)) / v_max, g.theta0_rad / w_max)
         return timing_peak(self.criterion) * T
 
