@@ -15,7 +15,7 @@ from relaynav.errors import InputError, LogError
 from relaynav.geometry.camera import project_points
 from relaynav.logs import RunLogWriter, read_run_log, repair_log, review_log
 from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log
-from relaynav.servo.metrics import compute_run_metrics
+from relaynav.metrics import compute_run_metrics
 
 EXPECTED_SCHEMAS = {
     "/camera/image/compressed": "foxglove.CompressedImage",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relaynav.errors import InputError
-from relaynav.servo.metrics import RunMetrics, compute_run_metrics
+from relaynav.metrics import RunMetrics, compute_run_metrics
 
 NAN = np.nan
 

@@ -235,7 +235,7 @@ ZERO = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def free_task(displacement, controller="planned", **kw):
-    from relaynav.servo.task import TaskConfig, run_task
+    from relaynav.tasks import TaskConfig, run_task
 
     return run_task(TaskConfig(displacement=displacement, controller=controller, robot="free", features="ideal",
                                renderer="tiny", width_px=320, height_px=240, max_time_s=30.0, **kw))
@@ -268,7 +268,7 @@ def test_every_controller_ends_with_a_status(controller, case):
 
 def test_start_equal_to_goal_on_the_arm_with_image_features():
     """The default task (xArm6, Harris + KLT in rendered images) with start = goal."""
-    from relaynav.servo.task import TaskConfig, run_task
+    from relaynav.tasks import TaskConfig, run_task
 
     r = run_task(TaskConfig(displacement=ZERO, width_px=320, height_px=240, max_time_s=5.0))
     assert r.metrics.status == "converged", r.message

@@ -8,12 +8,12 @@ poses (never given to the online part).
 import numpy as np
 import pytest
 
-from relaynav.cli.demo import demo_poses
+from relaynav.tasks.demo import demo_poses
 from relaynav.database.build import BuildConfig, SweepSource, build_database
 from relaynav.database.calibrate import calibrate_database, read_calibrated_K
 from relaynav.geometry.synthetic import perturb_intrinsics
-from relaynav.servo.relay_task import run_relay_task
-from relaynav.servo.task import TaskConfig
+from relaynav.tasks.relay import run_relay_task
+from relaynav.tasks import TaskConfig
 from relaynav.sim.footprint import view_overlap
 from relaynav.sim.scene import load_scene, sweep_pose
 
@@ -34,7 +34,7 @@ def db(tmp_path_factory):
 
 
 def test_demo_start_and_goal_share_nothing():
-    from relaynav.cli.demo import DEMO_GOAL, DEMO_START
+    from relaynav.tasks.demo import DEMO_GOAL, DEMO_START
     from relaynav.geometry.camera import intrinsics_from_fov
 
     scene = load_scene("poster-wall")

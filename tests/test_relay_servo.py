@@ -15,8 +15,7 @@ from relaynav.geometry.camera import invert_pose
 from relaynav.planning.relay import RelayChainData, plan_relay
 from relaynav.servo import ServoConfig, ServoGains, run_servo
 from relaynav.servo.relay import RelayController, RelayImageFeatures
-from relaynav.servo.task import _FreeCam
-from relaynav.servo.metrics import compute_run_metrics
+from relaynav.tasks.episode import FreeCamera
 from relaynav.sim.footprint import view_overlap
 from relaynav.sim.scene import load_scene, sweep_pose
 from relaynav.sim.simulator import Simulator
@@ -47,7 +46,7 @@ def chain_run():
         ctrl = RelayController(plan, K, ServoGains(gain=5.0, v_max=0.1, w_max=0.6), dur, period_s=0.04)
         sim.set_camera_pose(poses[0])
         feats = RelayImageFeatures(plan, dur, imgs, imgs[0])
-        res = run_servo(_FreeCam(sim), feats, ctrl, ServoConfig(dt_s=0.04, max_time_s=dur + 15), render=sim.render,
+        res = run_servo(FreeCamera(sim), feats, ctrl, ServoConfig(dt_s=0.04, max_time_s=dur + 15), render=sim.render,
                         T_world_goal=poses[-1], plan_end_s=dur)
     chain = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
     return dict(scene=scene, poses=poses, K=K, plan=plan, res=res, ctrl=ctrl, feats=feats, overlap=overlap,

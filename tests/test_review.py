@@ -11,7 +11,7 @@ from relaynav.cli.main import main
 from relaynav.logs import RunLogWriter
 from relaynav.logs.plots import PLOT_FILES
 from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log
-from relaynav.servo.metrics import compute_run_metrics
+from relaynav.metrics import compute_run_metrics
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -11,7 +11,7 @@ import pytest
 
 from relaynav.cli.main import main
 from relaynav.errors import InputError, SimulationError
-from relaynav.servo.task import TaskConfig, run_task
+from relaynav.tasks import TaskConfig, run_task
 
 LARGE = (0.1, 0.05, -0.1, 0.0, 0.0, 90.0)  # 90 deg + 0.15 m at 0.45 m (a third of the distance)
 

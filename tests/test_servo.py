@@ -9,7 +9,7 @@ from relaynav.planning import plan_two_view
 from relaynav.servo import (IBVSController, PBVSController, PlannedController, ServoConfig, ServoGains,
                             interaction_matrix, limit_twist, run_servo)
 from relaynav.servo.kinematic import IdealFeatures, KinematicCamera, se3_exp
-from relaynav.servo.metrics import compute_run_metrics
+from relaynav.metrics import compute_run_metrics
 
 W, H = 640, 480
 

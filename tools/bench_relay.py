@@ -71,8 +71,8 @@ def main() -> None:
     ap.add_argument("--out", help="write the results as JSON")
     args = ap.parse_args()
     from relaynav.errors import RelaynavError
-    from relaynav.servo.relay_task import run_relay_task
-    from relaynav.servo.task import TaskConfig
+    from relaynav.tasks.relay import run_relay_task
+    from relaynav.tasks import TaskConfig
 
     pairs = draw_pairs(args.pairs, args.seed)
     print(f"{len(pairs)} start/goal pairs with no common footprint (seed {args.seed})")

@@ -42,7 +42,7 @@ def random_displacements(count: int, seed: int):
 
 def run_one(job):
     from relaynav.errors import RelaynavError
-    from relaynav.servo.task import TaskConfig, run_task
+    from relaynav.tasks import TaskConfig, run_task
 
     kw, log_dir = job
     t0 = time.perf_counter()
@@ -74,12 +74,12 @@ def table(rows, title):
     print(f"\n{title}")
     print(f"{'controller':13s} {'calib':>8s} {'runs':>5s} {'success':>8s} {'final px':>9s} {'track px':>9s} "
           f"{'line dev':>9s} {'statuses'}")
-    keys = sorted({(r["kw"]["controller"], r["kw"]["k_error"], r["kw"].get("K_db") is not None) for r in rows},
+    keys = sorted({(r["kw"]["controller"], r["kw"]["k_error"], r["kw"].get("k_source") == "db") for r in rows},
                   key=lambda k: (k[1], k[2], k[0]))
     summary = []
     for ctrl, ke, kdb in keys:
         rs = [r for r in rows if r["kw"]["controller"] == ctrl and r["kw"]["k_error"] == ke
-              and (r["kw"].get("K_db") is not None) == kdb]
+              and (r["kw"].get("k_source") == "db") == kdb]
         ms = [r["metrics"] for r in rs]
         ok = [m for m in ms if m["status"] == "converged"]
         statuses = {}
@@ -129,7 +129,7 @@ def main() -> None:
         table([r for r in rows if r["kw"]["features"] == "image"], "image features")
         return
     from relaynav.errors import SimulationError
-    from relaynav.servo.task import run_task, TaskConfig
+    from relaynav.tasks import run_task, TaskConfig
 
     # reachable starts only (the arm's workspace): probe with a zero-length run
     starts = []
@@ -183,10 +183,10 @@ def main() -> None:
         for i, d in enumerate(starts):
             # The database's K is meant to be a calibration: it runs with the calibrated gain.
             for c in [c for c in ctrls if c in ("planned", "potential")] or ["planned"]:
-                for ke, kdb, gain in ((0.0, None, 5.0), (0.5, None, 10.0), (0.5, Kd, 5.0)):
+                for ke, ks, gain in ((0.0, "user", 5.0), (0.5, "user", 10.0), (0.5, "db", 5.0)):
                     kw = dict(displacement=d, controller=c, k_error=ke, depth_error=1.0, seed=i,
                               max_time_s=args.max_time, gain=gain, features="ideal", renderer=renderer,
-                              width_px=im.width, height_px=im.height, K_db=kdb)
+                              width_px=im.width, height_px=im.height, k_source=ks, k_db=str(args.k_db))
                     jobs.append((kw, None))
     t0 = time.time()
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:

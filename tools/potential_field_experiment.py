@@ -44,7 +44,7 @@ from relaynav.errors import PlanningError, SimulationError
 from relaynav.geometry.camera import intrinsics_from_fov, project_points
 from relaynav.planning import plan_two_view
 from relaynav.planning.potential_field import LocalMinimumError, plan_potential_field
-from relaynav.servo.task import pose_from_6
+from relaynav.tasks import pose_from_6
 from relaynav.sim.kinematics import ArmKinematics
 from relaynav.sim.scene import load_scene, sample_visible_points, sweep_pose
 
@@ -172,32 +172,32 @@ def run_cases(task, kin, q_start=None, **kw):
 
 def servo_case(task, plan, kin, *, dt_s=0.04, v_max=0.1, w_max=0.6, gain=5.0, max_time_s=90.0):
     """Track a plan with PlannedController on the Simulator (ideal features); metrics."""
+    import contextlib
+
+    from relaynav.geometry.rotations import rotvec_from_matrix
     from relaynav.servo.controllers import PlannedController, ServoGains
     from relaynav.servo.kinematic import IdealFeatures
-    from relaynav.servo.loop import ServoConfig, run_servo
-    from relaynav.servo.metrics import compute_run_metrics
-    from relaynav.sim.simulator import Simulator
+    from relaynav.tasks import TaskConfig, open_episode, run_episode
 
-    with Simulator(task["scene"], robot="xarm6", renderer="egl") as sim:
-        if np.abs(np.asarray(sim.K) - task["K"]).max() > 1e-9:
+    Tg = task["T_world_goal"]
+    cfg = TaskConfig(scene=task["scene"].name, displacement=task["displacement"], robot="xarm6", renderer="egl",
+                     goal_pose=tuple(np.concatenate([Tg[:3, 3], np.rad2deg(rotvec_from_matrix(Tg[:3, :3]))])),
+                     features="ideal", dt_s=dt_s, v_max=v_max, w_max=w_max, gain=gain, max_time_s=max_time_s)
+    with contextlib.ExitStack() as stack:
+        ep = open_episode(cfg, stack)
+        if np.abs(ep.K_true - task["K"]).max() > 1e-9:
             raise SimulationError("the simulator's K differs from the planning K")
-        sim.set_camera_pose(task["T_world_goal"])
-        sim.set_camera_pose(task["T_world_start"])
-        gains = ServoGains(gain=gain, v_max=v_max, w_max=w_max)
-        duration = plan.duration(0.6 * v_max, 0.6 * w_max)
-        ctrl = PlannedController(plan, task["K"], gains, duration_s=duration, period_s=dt_s)
+        duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
+        ctrl = PlannedController(plan, task["K"], ServoGains(gain=gain, v_max=v_max, w_max=w_max),
+                                 duration_s=duration, period_s=dt_s)
         feats = IdealFeatures(task["p_world"][plan.kept_rows], task["K"], task["W"], task["H"])
-        res = run_servo(sim, feats, ctrl, ServoConfig(dt_s=dt_s, max_time_s=max(max_time_s, duration + 10)),
-                        T_world_goal=task["T_world_goal"], plan_end_s=duration)
-        T = res.T_world_cam
-        m = compute_run_metrics(res.t_s, T[:, :3, 3], T[:, :3, :3], res.s_px, res.s_star_px,
-                                task["x_goal"][plan.kept_rows], task["T_world_goal"], task["W"], task["H"],
-                                q_norm=res.q_norm, status=res.status, controller="planned", features="ideal")
-        jm = float(np.min(kin.margin(res.q))) if res.q is not None else None
-        lost = int(np.sum(np.any(np.isnan(res.s_px[..., 0]), axis=0)))
-        return dict(status=res.status, message=res.message, duration_s=duration, metrics=m.to_dict(),
-                    min_joint_margin_planner_limits=jm, n_features_lost=lost,
-                    q_start_sim=res.q[0].tolist() if res.q is not None else None)
+        res, m = run_episode(ep, feats, ctrl, s_goal_px=task["x_goal"][plan.kept_rows], controller_name="planned",
+                             plan_end_s=duration, max_time_s=max(max_time_s, duration + 10), render_frames=False)
+    jm = float(np.min(kin.margin(res.q))) if res.q is not None else None
+    lost = int(np.sum(np.any(np.isnan(res.s_px[..., 0]), axis=0)))
+    return dict(status=res.status, message=res.message, duration_s=duration, metrics=m.to_dict(),
+                min_joint_margin_planner_limits=jm, n_features_lost=lost,
+                q_start_sim=res.q[0].tolist() if res.q is not None else None)
 
 
 def summarize(name, r):

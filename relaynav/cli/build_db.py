@@ -21,17 +21,10 @@ without them. ``--resume`` works with either.
 
 from __future__ import annotations
 
-import numpy as np
 
+
+from relaynav.cli.common import parse_intrinsics
 from relaynav.errors import InputError
-
-
-def _parse_K(spec: str) -> np.ndarray:
-    try:
-        fx, fy, cx, cy = (float(v) for v in spec.split(","))
-    except ValueError:
-        raise InputError(f"--K must be fx,fy,cx,cy; got {spec!r}") from None
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def register(subparsers) -> None:
@@ -84,7 +77,7 @@ def run(args) -> int:
     if args.scene:
         source = SweepSource(args.scene, count=args.count, seed=args.seed, width=args.width, height=args.height)
     else:
-        source = FolderSource(args.images, K=None if args.K is None else _parse_K(args.K))
+        source = FolderSource(args.images, K=None if args.K is None else parse_intrinsics(args.K))
     if distributed:
         rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=not args.quiet,
                                          workers=args.workers, scheduler=args.scheduler,

@@ -13,18 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
-
-#: The demo task: goal view low over one end of the poster, start over the other end,
-#: rolled by 60 deg (sweep_pose parameters: offset u, offset v, distance, tilt, azimuth, roll).
-DEMO_GOAL = (0.0, -0.19, 0.3, 0.0, 0.0, 0.0)
-DEMO_START = (0.0, 0.2, 0.3, 0.0, 0.0, 0.0)
-
-
-def default_cache() -> Path:
-    return Path(os.environ.get("RELAYNAV_CACHE", Path.home() / ".cache" / "relaynav"))
 
 
 def register(sub) -> None:
@@ -39,59 +29,22 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def demo_poses():
-    """(T_world_goal, displacement (6,)) of the demo task."""
-    import numpy as np
-
-    from relaynav.geometry.camera import invert_pose
-    from relaynav.geometry.rotations import rotvec_from_matrix
-    from relaynav.sim.scene import load_scene, sweep_pose
-
-    scene = load_scene("poster-wall")
-    T_goal = sweep_pose(scene, *DEMO_GOAL)
-    T_start = sweep_pose(scene, *DEMO_START)
-    T_gs = invert_pose(T_goal) @ T_start
-    disp = np.concatenate([T_gs[:3, 3], np.rad2deg(rotvec_from_matrix(T_gs[:3, :3]))])
-    goal6 = np.concatenate([T_goal[:3, 3], np.rad2deg(rotvec_from_matrix(T_goal[:3, :3]))])
-    return tuple(float(v) for v in goal6), tuple(float(v) for v in disp)
-
-
 def run(args) -> int:
-    from relaynav.database.build import BuildConfig, SweepSource, build_database
-    from relaynav.database.store import DatabaseStore
-    from relaynav.errors import DatabaseError
     from relaynav.logs.plots import write_review_plots
     from relaynav.logs.reader import read_run_log
-    from relaynav.servo.relay_task import run_relay_task
-    from relaynav.servo.task import TaskConfig
+    from relaynav.tasks.demo import DEMO_SCENE, default_cache, demo_database, demo_task_config
+    from relaynav.tasks.relay import run_relay_task
 
     t0 = time.time()
     cache = Path(args.cache) if args.cache else default_cache()
-    db_dir = cache / f"db-poster-wall-{args.count}-seed{args.seed}"
-    complete = False
-    if (db_dir / "database.sqlite").exists():
-        try:
-            with DatabaseStore(db_dir) as st:
-                complete = st.get_meta("build_state") == "complete"
-        except DatabaseError:
-            complete = False
-    if complete:
-        print(f"[1/3] reusing the image database {db_dir}")
-    else:
-        print(f"[1/3] building an image database of {args.count} views of poster-wall in {db_dir} "
-              "(once; later runs reuse it)")
-        src = SweepSource("poster-wall", count=args.count, seed=args.seed)
-        try:
-            build_database(src, db_dir, BuildConfig(), resume=(db_dir / "database.sqlite").exists(), progress=True)
-        finally:
-            src.close()
+    print(f"[1/3] image database of {args.count} views of {DEMO_SCENE} in {cache} (built once, then reused)")
+    db_dir, reused = demo_database(cache, count=args.count, seed=args.seed)
+    print(f"      {'reused' if reused else 'built'} {db_dir}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "demo.mcap"
-    goal6, disp = demo_poses()
     print("[2/3] relay run on the xArm6: start and goal views share no feature; image features (Harris + KLT)")
-    cfg = TaskConfig(scene="poster-wall", displacement=disp, goal_pose=goal6, robot="xarm6", features="image",
-                     k_error=args.k_error, seed=args.seed, max_time_s=60.0)
+    cfg = demo_task_config(k_error=args.k_error, seed=args.seed)
     res = run_relay_task(cfg, db_dir, log_path=log, progress=True)
     m = res.metrics
     print(f"      status {m.status}: {res.message}")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from relaynav.cli.common import parse_intrinsics
 from relaynav.errors import InputError
 
 
@@ -47,34 +48,6 @@ def read_points(path: str | Path) -> np.ndarray:
     if x.ndim != 2 or x.shape[1] != 2:
         raise InputError(f"point file {path}: expected rows of two numbers u, v; got an array of shape {x.shape}")
     return x
-
-
-def read_K(spec: str) -> np.ndarray:
-    """K from ``fx,fy,cx,cy`` or a JSON file."""
-    p = Path(spec)
-    if p.suffix.lower() == ".json" or p.is_file():
-        if not p.is_file():
-            raise InputError(f"K file {p} does not exist")
-        try:
-            data = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise InputError(f"K file {p} is not JSON: {exc}") from None
-        if isinstance(data, dict):
-            try:
-                vals = [float(data[k]) for k in ("fx", "fy", "cx", "cy")]
-            except KeyError as exc:
-                raise InputError(f"K file {p} lacks key {exc}") from None
-        else:
-            return np.asarray(data, dtype=float)
-    else:
-        try:
-            vals = [float(v) for v in spec.split(",")]
-        except ValueError:
-            raise InputError(f"--K must be 'fx,fy,cx,cy' or a JSON file, got {spec!r}") from None
-        if len(vals) != 4:
-            raise InputError(f"--K must have 4 numbers fx,fy,cx,cy, got {len(vals)}")
-    fx, fy, cx, cy = vals
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def register(sub) -> None:
@@ -137,7 +110,7 @@ def run(args) -> int:
         raise InputError("missing " + ", ".join("--" + m for m in missing) + " (or use --demo)")
     if args.steps < 2:
         raise InputError(f"--steps must be at least 2, got {args.steps}")
-    plan = plan_two_view(read_points(args.start), read_points(args.goal), read_K(args.K), d_goal=args.d_goal,
+    plan = plan_two_view(read_points(args.start), read_points(args.goal), parse_intrinsics(args.K), d_goal=args.d_goal,
                          criterion=args.criterion, normal_prior=args.normal_prior, motion=args.motion)
     print_summary(plan)
     if args.out:

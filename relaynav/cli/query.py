@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from relaynav.cli.common import K_SOURCE_HELP
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("query", help="find a chain of relay images from a start image to a goal image")
@@ -12,9 +14,7 @@ def register(subparsers) -> None:
     p.add_argument("--goal", required=True, metavar="IMG", help="goal (desired) image, PNG/JPEG")
     p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image")
     p.add_argument("--json", action="store_true", help="print the chain as JSON")
-    p.add_argument("--k-source", choices=["auto", "db", "user"], default="auto",
-                   help="intrinsics for the chain's composition: db = self-calibrated (relaynav db calibrate), "
-                        "user = the database's stored camera K; auto (default): db when calibrated")
+    p.add_argument("--k-source", choices=["auto", "db", "user"], default="auto", help=K_SOURCE_HELP)
     p.set_defaults(func=run)
 
 
@@ -23,13 +23,10 @@ def run(args) -> int:
 
     start, goal = read_image(args.start, "start image"), read_image(args.goal, "goal image")
     with ImageDatabase.open(args.db) as db:
-        K = None
-        if args.k_source in ("auto", "db"):
-            K = db.calibrated_K()
-            if K is None and args.k_source == "db":
-                from relaynav.errors import DatabaseError
+        from relaynav.database.calibrate import resolve_intrinsics
 
-                raise DatabaseError(f"{args.db} holds no calibrated K: run `relaynav db calibrate {args.db}`")
+        # "user": the K stored with the database's camera for the start image's size.
+        K = resolve_intrinsics(args.k_source, db.default_K((start.shape[1], start.shape[0])), args.db).K
         chain = db.query(start, goal, n_candidates=args.candidates, K=K)
     if args.json:
         print(json.dumps(chain.to_dict(), indent=1))

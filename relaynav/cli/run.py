@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+from relaynav.cli.common import K_SOURCE_HELP
 from relaynav.errors import InputError
 
 
@@ -39,10 +40,7 @@ def register(sub) -> None:
                    help="potential controller: weight of the joint-limit repulsion (0 turns it off)")
     p.add_argument("--db", metavar="DB_DIR", help="servo through relay images of this image database "
                    "(start and goal may share nothing); without it: the two-image task")
-    p.add_argument("--k-source", choices=["auto", "user", "db"], default="auto",
-                   help="with --db: intrinsics self-calibrated from the database (db; relaynav db calibrate) "
-                        "or the user's (the simulator's, spoiled by --k-error); auto (default): db when "
-                        "the database is calibrated, else user")
+    p.add_argument("--k-source", choices=["auto", "user", "db"], default="auto", help=K_SOURCE_HELP)
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
     p.add_argument("--features", choices=["image", "ideal"], default="image")
     p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
@@ -63,7 +61,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from relaynav.servo.task import TaskConfig, run_task
+    from relaynav.tasks import TaskConfig, run_task
 
     if args.log and args.no_log:
         raise InputError("--log and --no-log exclude each other")
@@ -73,7 +71,9 @@ def run(args) -> int:
                      k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,
                      gain=args.gain, v_max=args.v_max, w_max=args.w_max, noise_px=args.noise_px,
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
-                     joint_weight=args.joint_weight)
+                     joint_weight=args.joint_weight,
+                     k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
+                     k_db=args.db)
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
@@ -82,12 +82,10 @@ def run(args) -> int:
         log.parent.mkdir(parents=True, exist_ok=True)
     show = not args.json and sys.stderr.isatty()
     if args.db:
-        from relaynav.servo.relay_task import run_relay_task
+        from relaynav.tasks.relay import run_relay_task
 
-        result = run_relay_task(cfg, args.db, log_path=log, progress=show, k_source=args.k_source)
+        result = run_relay_task(cfg, args.db, log_path=log, progress=show)
     else:
-        if args.k_source == "db":
-            raise InputError("--k-source db needs --db DB_DIR (the database whose self-calibrated K to use)")
         result = run_task(cfg, log_path=log, progress=show)
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))

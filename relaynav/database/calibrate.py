@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import networkx as nx
 import numpy as np
 
-from relaynav.errors import DatabaseError
+from relaynav.errors import DatabaseError, InputError
 
 META_KEY = "calibrated_K"
 
@@ -136,3 +135,42 @@ def read_calibrated_K(db_dir) -> DatabaseCalibration | None:
                                    K_nominal=np.array(d["K_nominal"], float), message=str(d["message"]))
     except (ValueError, KeyError, TypeError) as exc:
         raise DatabaseError(f"{db_dir}: the stored calibration is corrupt ({exc})") from None
+
+
+@dataclass(frozen=True)
+class ResolvedIntrinsics:
+    """The intrinsics a controller or a query is given, and where they came from.
+
+    K : (3, 3). source : "user" or "db" (what "auto" became). calibration : the
+    database's calibration when "db" was used, else None.
+    """
+
+    K: np.ndarray
+    source: str
+    calibration: DatabaseCalibration | None = None
+
+
+def resolve_intrinsics(k_source: str, K_user: np.ndarray, db_dir=None) -> ResolvedIntrinsics:
+    """One meaning of ``--k-source`` for every command.
+
+    - "user": ``K_user``, the camera's intrinsics as the user knows them (in simulation the
+      camera's nominal K, spoiled by ``--k-error``; for a query, the K stored with the
+      database's camera: given to ``build-db --K`` or its field-of-view guess);
+    - "db": the K self-calibrated from the database ``db_dir`` (``relaynav db calibrate``);
+      an error if there is none;
+    - "auto": "db" when ``db_dir`` holds a calibration, else "user".
+    """
+    if k_source not in ("user", "db", "auto"):
+        raise InputError(f"unknown K source {k_source!r}; expected user, db or auto")
+    if k_source == "user":
+        return ResolvedIntrinsics(np.asarray(K_user, dtype=float), "user")
+    if db_dir is None:
+        if k_source == "db":
+            raise InputError("the K source 'db' needs a database (--db DB_DIR, whose self-calibrated K to use)")
+        return ResolvedIntrinsics(np.asarray(K_user, dtype=float), "user")
+    cal = read_calibrated_K(db_dir)
+    if cal is None:
+        if k_source == "db":
+            raise DatabaseError(f"{db_dir} holds no calibrated K: run `relaynav db calibrate {db_dir}`")
+        return ResolvedIntrinsics(np.asarray(K_user, dtype=float), "user")
+    return ResolvedIntrinsics(cal.K, "db", cal)

@@ -10,7 +10,7 @@ normal of the reference plane in the source frame and ``b̄ = b / d_src``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np

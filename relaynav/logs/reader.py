@@ -16,7 +16,7 @@ import numpy as np
 
 from relaynav.errors import LogError
 from relaynav.logs import schemas as S
-from relaynav.servo.metrics import RunMetrics, compute_run_metrics
+from relaynav.metrics import RunMetrics, compute_run_metrics
 
 __all__ = ["TopicInfo", "RunLog", "RepairResult", "read_run_log", "repair_log"]
 

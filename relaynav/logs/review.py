@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from relaynav.errors import InputError
 from relaynav.logs.reader import RunLog, read_run_log
-from relaynav.servo.metrics import RunMetrics
+from relaynav.metrics import RunMetrics
 
 __all__ = ["RunReview", "review_log", "review_to_dict", "format_review"]
 

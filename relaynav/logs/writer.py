@@ -36,7 +36,7 @@ from relaynav.errors import InputError, LogError
 from relaynav.geometry.camera import invert_pose
 from relaynav.logs import schemas as S
 from relaynav.logs._transforms import T_CAMLINK_OPTICAL, pose_to_foxglove
-from relaynav.servo.metrics import RunMetrics, compute_run_metrics
+from relaynav.metrics import RunMetrics, compute_run_metrics
 
 __all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "collect_versions", "to_json_value"]
 

@@ -53,13 +53,15 @@ class ServoGains:
                 raise InputError(f"{name} must be positive, got {v!r}")
 
 
-def _mean_dist(a: np.ndarray, b: np.ndarray, valid: np.ndarray) -> float:
+def mean_distance_px(a: np.ndarray, b: np.ndarray, valid: np.ndarray) -> float:
+    """Mean distance of the (n, 2) points ``a`` and ``b`` over the rows ``valid`` (NaN if none)."""
     if not np.any(valid):
         return float("nan")
     return float(np.mean(np.linalg.norm(a[valid] - b[valid], axis=1)))
 
 
-def _solve(L: np.ndarray, e: np.ndarray) -> np.ndarray:
+def solve_least_squares(L: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """``L^+ e``: the least-squares twist (6,) of a (2n, 6) interaction matrix and a (2n,) error."""
     return np.linalg.lstsq(L, e, rcond=1e-10)[0]
 
 
@@ -98,9 +100,9 @@ class PlannedController:
             raise RelaynavError("fewer than 3 valid features: the control law is undetermined")
         L = interaction_matrix(s_star[v], z_star[v], self.K)
         e = (s_px[v] - s_star[v]).ravel()
-        twist = -self.gains.gain * _solve(L, e) + _solve(L, ds_star[v].ravel())
+        twist = -self.gains.gain * solve_least_squares(L, e) + solve_least_squares(L, ds_star[v].ravel())
         twist, sat = limit_twist(twist, self.gains.v_max, self.gains.w_max)
-        return ControlOutput(twist, s_star, _mean_dist(s_px, s_star, v), _mean_dist(s_px, self.s_goal_px, v), sat)
+        return ControlOutput(twist, s_star, mean_distance_px(s_px, s_star, v), mean_distance_px(s_px, self.s_goal_px, v), sat)
 
 
 class IBVSController:
@@ -128,9 +130,9 @@ class IBVSController:
             raise RelaynavError("fewer than 3 valid features: the control law is undetermined")
         x_L = self.s_goal_px[v] if self.at == "goal" else s_px[v]
         L = interaction_matrix(x_L, self.depth_goal[v], self.K)
-        twist = -self.gains.gain * _solve(L, (s_px[v] - self.s_goal_px[v]).ravel())
+        twist = -self.gains.gain * solve_least_squares(L, (s_px[v] - self.s_goal_px[v]).ravel())
         twist, sat = limit_twist(twist, self.gains.v_max, self.gains.w_max)
-        err = _mean_dist(s_px, self.s_goal_px, v)
+        err = mean_distance_px(s_px, self.s_goal_px, v)
         return ControlOutput(twist, self.s_goal_px, err, err, sat)
 
 
@@ -161,7 +163,7 @@ class PBVSController:
         v = valid & np.all(np.isfinite(s_px), axis=1)
         if v.sum() < 4:
             raise RelaynavError("fewer than 4 valid features: the pose cannot be decomposed")
-        err = _mean_dist(s_px, self.s_goal_px, v)
+        err = mean_distance_px(s_px, self.s_goal_px, v)
         if err < 1e-6:
             return ControlOutput(np.zeros(6), self.s_goal_px, err, err, False)
         if self.normal_prior is None:

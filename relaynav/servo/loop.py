@@ -1,8 +1,8 @@
 """The servo loop: measure, command, move, check; ends with a status.
 
-The loop knows the robot only through a small interface (``T_world_cam()``,
-``apply_camera_twist(twist, dt_s)``, ``normalized_joints()``, ``at_joint_limit()``,
-``in_self_collision()``) and the features through ``measure(T_world_cam, frame)``:
+The loop knows the robot, the features and the control law only through the protocols of
+:mod:`relaynav.servo.protocols` (:class:`~relaynav.servo.protocols.Robot`,
+:class:`~relaynav.servo.protocols.FeatureSource`, :class:`~relaynav.servo.protocols.ControlLaw`):
 the PyBullet arm, the PyBullet free camera and the kinematic camera all serve.
 """
 
@@ -15,6 +15,7 @@ import numpy as np
 
 from relaynav.errors import RelaynavError
 from relaynav.servo.controllers import ControlOutput
+from relaynav.servo.protocols import ControlLaw, FeatureSource, Robot
 
 STATUSES = ("converged", "features_lost", "joint_limit", "diverged", "timeout", "no_plan", "control_failed")
 
@@ -74,7 +75,8 @@ def _goal_error(controller, s_px: np.ndarray, valid: np.ndarray) -> float:
     return float(np.nanmean(d)) if np.any(np.isfinite(d)) else float("nan")
 
 
-def run_servo(robot, features, controller, config: ServoConfig = ServoConfig(), *, render=None,
+def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, config: ServoConfig = ServoConfig(), *,
+              render=None,
               on_step=None, progress=None, T_world_goal: np.ndarray | None = None,
               plan_end_s: float = 0.0) -> ServoResult:
     """Run the loop until a status is reached.

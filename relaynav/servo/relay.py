@@ -1,4 +1,4 @@
-"""Servo through a relay chain (issue 6, item 2; spec sections 4 and 5).
+"""Servo through a relay chain (spec sections 4 and 5).
 
 All the chain's feature sets live in one concatenated array, segment ``i`` (1..N) in
 ``slices[i - 1]``, so the servo loop is the same as for two images: the features source
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from relaynav.errors import RelaynavError
-from relaynav.servo.controllers import ControlOutput, ServoGains, _mean_dist, _solve
+from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_px, solve_least_squares
 from relaynav.servo.interaction import interaction_matrix, limit_twist
 
 
@@ -80,7 +80,7 @@ class RelayController:
                 continue
             L = interaction_matrix(s_star[v], z[v], self.K)
             e = (s_px[sl][v] - s_star[v]).ravel()
-            twists.append(-self.gains.gain * _solve(L, e) + _solve(L, ds[v].ravel()))
+            twists.append(-self.gains.gain * solve_least_squares(L, e) + solve_least_squares(L, ds[v].ravel()))
             weights.append(w)
         if not twists:
             raise RelaynavError(f"no segment has 4 valid features at t = {t_s:.2f} s")
@@ -92,8 +92,8 @@ class RelayController:
             self._last_primary = primary
         sl = self.slices[primary - 1]
         v = valid[sl] & np.all(np.isfinite(s_px[sl]), axis=1)
-        te = _mean_dist(s_px[sl], s_star_all[sl], v)
-        ge = _mean_dist(s_px[sl], self.s_goal_px[sl], v)
+        te = mean_distance_px(s_px[sl], s_star_all[sl], v)
+        ge = mean_distance_px(s_px[sl], self.s_goal_px[sl], v)
         return ControlOutput(twist, s_star_all, te, ge, sat)
 
 

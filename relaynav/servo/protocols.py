@@ -1,0 +1,82 @@
+"""What the servo loop needs from a robot, a feature source, a control law and a plan.
+
+:func:`relaynav.servo.loop.run_servo` knows its collaborators only through these
+protocols: the PyBullet arm (:class:`relaynav.sim.simulator.Simulator`), the free camera
+(:class:`relaynav.tasks.episode.FreeCamera`), the kinematic camera
+(:class:`relaynav.servo.kinematic.KinematicCamera`) all are a :class:`Robot`; ideal
+projections and the image trackers are a :class:`FeatureSource`. Another robot or camera
+plugs in by implementing them (no base class to inherit).
+
+Frames and units: ``T_world_cam`` (4, 4) is the camera's optical frame in the world
+(x right, y down, z forward); a twist ``(v, ω)`` (6,) is the camera's velocity in its own
+frame, m/s and rad/s; pixel coordinates follow OpenCV (centre of the top-left pixel at
+(0, 0)).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """A camera that can be moved by a twist and says where it is."""
+
+    def T_world_cam(self) -> np.ndarray:
+        """(4, 4) current pose of the camera's optical frame in the world."""
+
+    def apply_camera_twist(self, twist_cam: np.ndarray, dt_s: float):
+        """Move for ``dt_s`` seconds at the (6,) camera-frame twist ``(v, ω)``."""
+
+    def normalized_joints(self) -> np.ndarray | None:
+        """(k,) joints mapped to [-1, 1] by their limits, or None for a robot without joints."""
+
+    def at_joint_limit(self) -> bool:
+        """True when a joint is at its limit (the loop stops with ``joint_limit``)."""
+
+    def in_self_collision(self) -> bool:
+        """True when the robot touches itself (the loop stops with ``joint_limit``)."""
+
+
+@runtime_checkable
+class FeatureSource(Protocol):
+    """Measures the tracked features in the current view."""
+
+    def measure(self, T_world_cam: np.ndarray, frame=None, t_s: float | None = None):
+        """``(s_px (n, 2), valid (n,) bool)``; rows not measured are NaN and not valid.
+
+        ``T_world_cam`` is for sources that project known points (ground truth); ``frame``
+        the rendered image for image trackers; ``t_s`` the loop's time.
+        """
+
+
+@runtime_checkable
+class ControlLaw(Protocol):
+    """Turns measured features into a camera twist."""
+
+    name: str
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        """A :class:`relaynav.servo.controllers.ControlOutput` for the measured (n, 2) features."""
+
+
+@runtime_checkable
+class ServoPlan(Protocol):
+    """Planned image trajectories, on normalized time ``t`` in [0, 1]."""
+
+    def points(self, t):
+        """Planned pixel positions: (n, 2) for a scalar ``t``, (m, n, 2) for (m,) times."""
+
+    def velocities(self, t):
+        """d points / dt per unit normalized time, same shapes as :meth:`points`."""
+
+    def depths(self, t):
+        """Planned depths (n,) or (m, n), in the units of the plane distance given."""
+
+    def duration(self, v_max: float, w_max: float) -> float:
+        """Seconds for the whole motion within the speed limits (m/s, rad/s)."""
+
+
+__all__ = ["ControlLaw", "FeatureSource", "Robot", "ServoPlan"]

@@ -1,0 +1,198 @@
+"""One simulated episode: the setup and the servo run that every task shares.
+
+A task (two views, potential field, relays) differs only in how it plans and what it
+tracks. Everything else is here, written once:
+
+1. :func:`open_episode`: the scene, the simulator, the goal and start renders (with the
+   reachability errors a user can act on);
+2. :func:`run_episode`: the MCAP log, the progress bar, the servo loop, the metrics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from relaynav.errors import SimulationError
+from relaynav.metrics import RunMetrics, compute_run_metrics
+from relaynav.servo.loop import ServoConfig, ServoResult, run_servo
+from relaynav.tasks.config import TaskConfig, pose_from_6
+
+
+class FreeCamera:
+    """The simulator's free camera as a :class:`relaynav.servo.protocols.Robot` (no joints)."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def T_world_cam(self):
+        return self.sim.T_world_cam()
+
+    def apply_camera_twist(self, twist_cam, dt_s):
+        return self.sim.apply_camera_twist(twist_cam, dt_s)
+
+    def normalized_joints(self):
+        return None
+
+    def at_joint_limit(self):
+        return False
+
+    def in_self_collision(self):
+        return False
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """A scene in a running simulator, with the camera's goal and start views rendered.
+
+    sim : the open :class:`relaynav.sim.simulator.Simulator` (camera at the start pose).
+    K_true : (3, 3) the simulated camera's intrinsics. width_px, height_px : image size.
+    T_world_goal, T_world_start : (4, 4) camera poses. goal_frame, start_frame : renders.
+    d_true_m : distance from the goal camera to the scene's reference plane.
+    """
+
+    cfg: TaskConfig
+    scene: object
+    sim: object
+    K_true: np.ndarray
+    width_px: int
+    height_px: int
+    T_world_goal: np.ndarray
+    T_world_start: np.ndarray
+    goal_frame: object
+    start_frame: object
+    d_true_m: float
+
+    @property
+    def robot(self):
+        """The loop's robot: the arm itself, or the free camera."""
+        return self.sim if self.cfg.robot == "xarm6" else FreeCamera(self.sim)
+
+    @property
+    def has_arm(self) -> bool:
+        return self.cfg.robot == "xarm6"
+
+
+def plane_distance_m(scene, T_world_cam: np.ndarray) -> float:
+    """Distance from a camera centre to the scene's reference plane."""
+    return float(abs(scene.plane_normal_world @ (T_world_cam[:3, 3] - scene.plane_point_world)))
+
+
+def task_poses(cfg: TaskConfig, scene) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_world_goal, T_world_start)`` of a task: the goal pose (or the scene's home view)
+    and the start displaced from it."""
+    T_world_goal = scene.T_world_home_cam.copy() if cfg.goal_pose is None else pose_from_6(cfg.goal_pose, "goal pose")
+    return T_world_goal, T_world_goal @ pose_from_6(cfg.displacement, "displacement")
+
+
+def open_episode(cfg: TaskConfig, stack: contextlib.ExitStack, *, width_px: int | None = None,
+                 height_px: int | None = None) -> Episode:
+    """Open the simulator of ``cfg`` in ``stack`` and render the goal and start views.
+
+    The image size is ``width_px x height_px`` when given (a relay task renders at its
+    database's size), else the configuration's. Raises :class:`SimulationError` for an
+    unknown scene or a pose the robot cannot reach, naming which.
+    """
+    from relaynav.sim.scene import load_scene
+    from relaynav.sim.simulator import Simulator
+
+    scene = load_scene(cfg.scene)
+    T_world_goal, T_world_start = task_poses(cfg, scene)
+    sim = stack.enter_context(Simulator(scene, robot=cfg.robot, renderer=cfg.renderer,
+                                        width=width_px or cfg.width_px, height=height_px or cfg.height_px))
+    try:
+        sim.set_camera_pose(T_world_goal)
+    except SimulationError as exc:
+        raise SimulationError(f"the goal pose is unreachable for the {cfg.robot}: {exc}") from None
+    goal_frame = sim.render()
+    try:
+        sim.set_camera_pose(T_world_start)
+    except SimulationError as exc:
+        raise SimulationError(f"the start pose (goal pose + displacement) is unreachable for the "
+                              f"{cfg.robot}: {exc}") from None
+    start_frame = sim.render()
+    return Episode(cfg=cfg, scene=scene, sim=sim, K_true=np.array(sim.K), width_px=sim.width, height_px=sim.height,
+                   T_world_goal=T_world_goal, T_world_start=T_world_start, goal_frame=goal_frame,
+                   start_frame=start_frame, d_true_m=plane_distance_m(scene, T_world_goal))
+
+
+def no_run_metrics(cfg: TaskConfig, status: str, controller: str | None = None) -> RunMetrics:
+    """The metrics of a task that ended before its first step (e.g. ``no_plan``)."""
+    return RunMetrics(status=status, iterations=0, sim_time_s=0.0, final_error_px=None, max_tracking_error_px=None,
+                      final_position_error_m=None, final_rotation_error_deg=None, path_length_m=0.0,
+                      straight_line_deviation=None, min_border_margin_px=None, min_joint_margin=None,
+                      controller=controller or cfg.controller, features=cfg.features)
+
+
+@dataclass(frozen=True)
+class EpisodeLog:
+    """What the log of a run records besides its steps: the run's settings and its plan.
+
+    config : JSON-able settings. s_goal_px : (n, 2) goal features. controller : its name.
+    T_world_plan : (m, 4, 4) planned camera poses, x_plan_px : optional (m, n, 2) planned
+    features, t_plan_s : (m,) their times; plan_summary : JSON-able facts of the plan.
+    """
+
+    config: dict
+    s_goal_px: np.ndarray
+    controller: str
+    T_world_plan: np.ndarray | None = None
+    x_plan_px: np.ndarray | None = None
+    t_plan_s: np.ndarray | None = None
+    plan_summary: dict | None = None
+
+
+def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
+                plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
+                progress: bool = False, render_frames: bool = True) -> tuple[ServoResult, RunMetrics]:
+    """Servo from the start pose, logging and showing progress; return the record and metrics.
+
+    ``render_frames``: the features need the rendered image (image mode); in ideal mode
+    the simulator renders only for the log.
+    """
+    cfg, sim = ep.cfg, ep.sim
+    with contextlib.ExitStack() as stack:
+        writer = None
+        if log_path is not None and log is not None:
+            from relaynav.logs import RunLogWriter
+
+            writer = stack.enter_context(RunLogWriter(
+                log_path, config=log.config, K=ep.K_true, width=ep.width_px, height=ep.height_px,
+                T_world_goal=ep.T_world_goal, s_goal_px=log.s_goal_px, controller=log.controller,
+                features=cfg.features, robot=cfg.robot if ep.has_arm else None))
+            if log.T_world_plan is not None:
+                writer.log_plan(log.T_world_plan, log.x_plan_px, t_planned_s=log.t_plan_s,
+                                summary=log.plan_summary or {})
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = stack.enter_context(tqdm(total=max_time_s, unit="sim s", desc=f"{controller_name} run",
+                                           bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s [{elapsed}]"))
+
+        def on_step(k, t_s, rec):
+            if writer is None:
+                return
+            frame = rec["frame"] if rec["frame"] is not None else sim.render()  # ideal mode: for the log only
+            writer.log_step(t_s, T_world_cam=rec["T_world_cam"],
+                            T_world_link6=sim.T_world_link6() if ep.has_arm else None,
+                            s_px=rec["s_px"], s_star_px=rec["s_star_px"], v_cam=rec["twist_cam"][:3],
+                            w_cam=rec["twist_cam"][3:], q=rec["q"], q_norm=rec["q_norm"], image_rgb=frame.rgb)
+
+        sim.set_camera_pose(ep.T_world_start)
+        res = run_servo(ep.robot, features, controller, ServoConfig(dt_s=cfg.dt_s, max_time_s=max_time_s),
+                        render=sim.render if render_frames else None, on_step=on_step, progress=bar,
+                        T_world_goal=ep.T_world_goal, plan_end_s=plan_end_s)
+        T = res.T_world_cam
+        metrics = compute_run_metrics(res.t_s, T[:, :3, 3], T[:, :3, :3], res.s_px, res.s_star_px, s_goal_px,
+                                      ep.T_world_goal, ep.width_px, ep.height_px, q_norm=res.q_norm,
+                                      status=res.status, controller=controller_name, features=cfg.features)
+        if writer is not None:
+            writer.finish(res.status, metrics, detail=res.message)
+    return res, metrics
+
+
+__all__ = ["Episode", "EpisodeLog", "FreeCamera", "no_run_metrics", "open_episode", "plane_distance_m",
+           "run_episode", "task_poses"]

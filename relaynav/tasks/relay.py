@@ -1,0 +1,157 @@
+"""The relay positioning task: start and goal views that share nothing.
+
+The start image is acquired in the simulator, the goal image rendered at the goal pose;
+the image database gives the relay chain (``ImageDatabase.query``), the N-image planner
+the trajectories (``plan_relay``), and the servo goes through the chain with blended
+hand-overs (:mod:`relaynav.servo.relay`). The camera renders at the database's image
+size: the relays were taken by the same camera. Nothing here uses the database's
+ground-truth poses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from relaynav.errors import DegenerateGeometryError, PlanningError, SimulationError
+from relaynav.metrics import RunMetrics
+from relaynav.servo.controllers import ServoGains
+from relaynav.tasks.config import TaskConfig
+from relaynav.tasks.episode import EpisodeLog, no_run_metrics, open_episode, run_episode
+from relaynav.tasks.two_view import controller_intrinsics
+
+#: the relay controller's name in logs and metrics.
+RELAY_CONTROLLER = "planned-relay"
+
+
+@dataclass(frozen=True)
+class RelayTaskResult:
+    """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures."""
+
+    metrics: RunMetrics
+    message: str
+    relays: int
+    handovers: int
+    chain: dict
+    plan_diagnostics: dict | None
+    plan_duration_s: float | None
+    K_hat: np.ndarray
+    log_path: Path | None
+    servo: object = None
+    k_source: str = "user"
+
+    def to_dict(self) -> dict:
+        d = self.metrics.to_dict()
+        d.update(message=self.message, relays=self.relays, handovers=self.handovers, chain=self.chain,
+                 plan_duration_s=self.plan_duration_s, k_source=self.k_source,
+                 log=str(self.log_path) if self.log_path else None)
+        return d
+
+
+def _check_db_camera(cal, K: np.ndarray, scene, db_dir, sim, W: int, H: int) -> None:
+    """The database's K describes the camera that took its images: refuse another camera's."""
+    from relaynav.sim.simulator import renderer_with_intrinsics
+
+    if cal is None or np.allclose(cal.K_nominal, K, rtol=0, atol=1e-6):
+        return
+    # The two renderers differ by half a pixel in the principal point, which alone moves
+    # the path off the straight line by ~0.3 % (tools/bench_servo.py).
+    other = renderer_with_intrinsics(scene, cal.K_nominal, W, H)
+    raise SimulationError(
+        f"{db_dir} was taken with another camera (K {cal.K_nominal.round(2).tolist()}) than this "
+        f"simulator's ({sim.renderer_name}: {K.round(2).tolist()}): its self-calibrated K does not "
+        f"describe this camera" + (f"; run with --renderer {other}" if other else ""))
+
+
+def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
+                   k_source: str | None = None, max_chain_error_px: float = 3.0) -> RelayTaskResult:
+    """Run the relay task of ``cfg`` through the database ``db_dir`` (module doc).
+
+    Parameters
+    ----------
+    cfg : the task (``controller`` "planned", ``features`` "image").
+    db_dir : the image database of the scene.
+    log_path : optional MCAP file. progress : show a progress bar.
+    k_source : overrides ``cfg.k_source`` ("user", "db" or "auto", see
+        :func:`relaynav.database.calibrate.resolve_intrinsics`); the database read for
+        "db" and "auto" is ``cfg.k_db`` or else ``db_dir``.
+    max_chain_error_px : bound of the chain check (spec section 4).
+    """
+    from relaynav.database import ImageDatabase
+    from relaynav.features.tracking import match_start_goal
+    from relaynav.planning.relay import RelayChainData, plan_relay
+    from relaynav.servo.relay import RelayController, RelayImageFeatures
+
+    if cfg.controller != "planned":
+        raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")
+    if cfg.features != "image":
+        raise SimulationError("a relay run measures features in images (--features image)")
+    cfg = dataclasses.replace(cfg, k_source=k_source or cfg.k_source, k_db=cfg.k_db or str(db_dir))
+    with ImageDatabase.open(db_dir) as db, contextlib.ExitStack() as stack:
+        first = next(iter(db.images.values()))
+        ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height)
+        K_hat, used = controller_intrinsics(cfg, ep.K_true)
+        if used == "db":
+            from relaynav.database.calibrate import read_calibrated_K
+
+            _check_db_camera(read_calibrated_K(cfg.k_db), ep.K_true, ep.scene, cfg.k_db, ep.sim, ep.width_px,
+                             ep.height_px)
+        d_hat = ep.d_true_m * cfg.depth_error
+        start_rgb, goal_rgb = ep.start_frame.rgb, ep.goal_frame.rgb
+        # The database works on BGR images (OpenCV's convention); the simulator renders RGB.
+        chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat)
+        relays = chain.n_links - 1
+        chain_info = chain.to_dict()
+
+        def refused(message):
+            return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
+                                   K_hat, None, k_source=used)
+
+        relay_imgs = [start_rgb]
+        for p in chain.image_paths[1:-1]:
+            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
+            relay_imgs.append(bgr[..., ::-1])
+        relay_imgs.append(goal_rgb)
+        # The database chose the images; the servo's own front end (Harris corners matched
+        # through a SIFT homography, the corners its tracker snaps to) gives each link's
+        # points, so that tracked and planned points are the same corners.
+        try:
+            links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
+        except DegenerateGeometryError as exc:
+            return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
+        chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
+        try:
+            plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                              max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max, w_max=cfg.plan_w_max)
+        except PlanningError as exc:
+            return refused(f"no plan: {exc}")
+        duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
+        gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
+        ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
+        feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
+        tt = np.linspace(0, 1, 201)
+        log = EpisodeLog(config={**dataclasses.asdict(cfg), "db": str(db_dir), "k_source_used": used,
+                                 "relays": relays, "chain": chain_info},
+                         s_goal_px=ctrl.s_goal_px, controller=RELAY_CONTROLLER,
+                         T_world_plan=ep.T_world_goal @ plan.camera_pose(tt), t_plan_s=tt * duration,
+                         plan_summary={"relays": relays,
+                                       "segment_times_s": [t * duration for t in plan.segment_times]})
+        res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
+                                   plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
+                                   log_path=log_path, log=log, progress=progress)
+        for i, tr in feats.trackers.items():
+            feats.lost_per_segment[i] = dict(tr.lost)
+        chain_info = {**chain_info, "handover_found": feats.handover_found,
+                      "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
+        return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, plan.diagnostics.to_dict(),
+                               duration, K_hat, Path(log_path) if log_path else None, res, k_source=used)
+
+
+__all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "run_relay_task"]

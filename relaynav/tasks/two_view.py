@@ -1,0 +1,177 @@
+"""The two-image positioning task in simulation: the library behind ``relaynav run``.
+
+A camera on the xArm6 (or free-flying) in a PyBullet scene is put at a start pose given
+relative to the goal camera, sees the start image, is given the goal image, and servoes
+to the goal with one of the controllers (the optimal plan, the potential-field plan,
+classical IBVS or PBVS). Everything the task needs is in a frozen
+:class:`~relaynav.tasks.config.TaskConfig`; the outcome is a frozen :class:`TaskResult`
+with the metrics of ``relaynav run --json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from relaynav.errors import PlanningError, SimulationError
+from relaynav.geometry.camera import project_points
+from relaynav.geometry.synthetic import perturb_intrinsics
+from relaynav.metrics import RunMetrics
+from relaynav.servo.controllers import IBVSController, PBVSController, PlannedController, ServoGains
+from relaynav.servo.kinematic import IdealFeatures
+from relaynav.servo.loop import ServoResult
+from relaynav.tasks.config import TaskConfig
+from relaynav.tasks.episode import Episode, EpisodeLog, no_run_metrics, open_episode, run_episode
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """Outcome of a task: metrics, the servo record, and what the controller was given."""
+
+    metrics: RunMetrics
+    servo: ServoResult | None
+    message: str
+    K_true: np.ndarray
+    K_hat: np.ndarray
+    d_true_m: float
+    d_hat_m: float
+    T_world_goal: np.ndarray
+    T_world_start: np.ndarray
+    n_features: int
+    plan_diagnostics: dict | None
+    plan_duration_s: float | None
+    log_path: Path | None = None
+    cost_ms: dict = field(default_factory=dict)
+    k_source: str = "user"
+
+    def to_dict(self) -> dict:
+        d = self.metrics.to_dict()
+        d.update(message=self.message, n_features=self.n_features, plan_duration_s=self.plan_duration_s,
+                 k_source=self.k_source, log=str(self.log_path) if self.log_path else None,
+                 cost_ms_per_step={k: round(v, 3) for k, v in self.cost_ms.items()})
+        return d
+
+
+def ideal_points(ep: Episode, K: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """(n', 3) world points visible (in the image, not occluded) in both the goal and start views."""
+    from relaynav.sim.scene import sample_visible_points
+
+    p, _ = sample_visible_points(ep.scene, ep.T_world_goal, K, ep.width_px, ep.height_px, 4 * n, seed)
+    x, z = project_points(K, ep.T_world_start, p)
+    ok = (z > 0) & np.all(np.isfinite(x), axis=1)
+    ok &= (x[:, 0] > 8) & (x[:, 0] < ep.width_px - 8) & (x[:, 1] > 8) & (x[:, 1] < ep.height_px - 8)
+    # occlusion in the start view: the rendered depth must agree with the point's
+    u = np.clip(np.round(np.nan_to_num(x[:, 0])).astype(int), 0, ep.width_px - 1)
+    v = np.clip(np.round(np.nan_to_num(x[:, 1])).astype(int), 0, ep.height_px - 1)
+    ok &= np.abs(ep.start_frame.depth_m[v, u] - z) < 0.01
+    return p[ok][:n]
+
+
+def controller_intrinsics(cfg: TaskConfig, K_true: np.ndarray):
+    """``(K_hat, source)``: the intrinsics the controller is given (see ``TaskConfig.k_source``)."""
+    from relaynav.database.calibrate import resolve_intrinsics
+
+    K_user = perturb_intrinsics(K_true, cfg.k_error, cfg.seed) if cfg.k_error else K_true.copy()
+    r = resolve_intrinsics(cfg.k_source, K_user, cfg.k_db)
+    return r.K, r.source
+
+
+def _plan(cfg: TaskConfig, ep: Episode, x_start, x_goal, K_hat, d_hat):
+    """The plan of ``cfg.controller`` (the optimal one; for "potential" the field's)."""
+    from relaynav.planning import plan_two_view
+
+    plan = plan_two_view(x_start, x_goal, K_hat, d_goal=d_hat, criterion=cfg.criterion, on_behind="drop")
+    if cfg.controller != "potential":
+        return plan
+    from relaynav.planning.potential_field import plan_potential_field
+
+    with contextlib.ExitStack() as stack:
+        kin = None
+        if ep.has_arm and cfg.joint_weight > 0:
+            from relaynav.sim.kinematics import ArmKinematics
+
+            kin = stack.enter_context(contextlib.closing(ArmKinematics(joint_limits=ep.sim.joint_limits)))
+        return plan_potential_field(x_start, x_goal, K_hat, d_hat, T_world_goal=ep.T_world_goal, kinematics=kin,
+                                    q_start=ep.sim.joint_positions() if ep.has_arm else None,
+                                    visibility_weight=cfg.visibility_weight, joint_weight=cfg.joint_weight,
+                                    image_size=(ep.width_px, ep.height_px), criterion=cfg.criterion, base_plan=plan)
+
+
+def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False) -> TaskResult:
+    """Run one two-image positioning task end to end (see the module doc).
+
+    Parameters
+    ----------
+    cfg : the task.
+    log_path : optional MCAP file to write the run to.
+    progress : show a progress bar on stderr.
+
+    Returns
+    -------
+    TaskResult : a run that fails ends with a status (``no_plan``, ``features_lost``...),
+    never an exception.
+
+    Raises
+    ------
+    SimulationError, InputError : a setup that cannot run (unknown scene, unreachable pose,
+    fewer than 4 features seen in both views).
+    """
+    with contextlib.ExitStack() as stack:
+        ep = open_episode(cfg, stack)
+        K = ep.K_true
+        K_hat, k_source = controller_intrinsics(cfg, K)
+        d_hat = ep.d_true_m * cfg.depth_error
+        if cfg.features == "ideal":
+            p_world = ideal_points(ep, K, cfg.n_ideal_points, cfg.seed)
+            x_goal = project_points(K, ep.T_world_goal, p_world)[0]
+            x_start = project_points(K, ep.T_world_start, p_world)[0]
+            make_features = lambda rows: IdealFeatures(p_world[rows], K, ep.width_px, ep.height_px,  # noqa: E731
+                                                       cfg.noise_px, cfg.seed)
+        else:
+            from relaynav.features.tracking import ImageFeatureTracker, match_start_goal
+
+            match = match_start_goal(ep.start_frame.rgb, ep.goal_frame.rgb)
+            x_start, x_goal = match.x_start_px, match.x_goal_px
+            make_features = lambda rows: ImageFeatureTracker(ep.start_frame.rgb, x_start[rows],  # noqa: E731
+                                                             x_goal[rows], goal_image=ep.goal_frame.rgb)
+        if len(x_start) < 4:
+            raise SimulationError(f"only {len(x_start)} features are visible in both the start and goal views")
+
+        def result(metrics, servo, message, n, diag, duration, log=None, cost=None):
+            return TaskResult(metrics, servo, message, K, K_hat, ep.d_true_m, d_hat, ep.T_world_goal,
+                              ep.T_world_start, n, diag, duration, log, cost or {}, k_source)
+
+        try:
+            plan = _plan(cfg, ep, x_start, x_goal, K_hat, d_hat)
+        except PlanningError as exc:
+            return result(no_run_metrics(cfg, "no_plan"), None, f"no plan: {exc}", len(x_start), None, None)
+        rows = plan.kept_rows
+        diag = plan.diagnostics.to_dict()
+        duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
+        xg = x_goal[rows]
+        gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
+        if cfg.controller in ("planned", "potential"):
+            ctrl = PlannedController(plan, K_hat, gains, duration_s=duration, period_s=cfg.dt_s)
+            ctrl.name = cfg.controller
+        elif cfg.controller in ("ibvs", "ibvs-current"):
+            ctrl = IBVSController(xg, plan.depths(1.0), K_hat, gains, at="goal" if cfg.controller == "ibvs" else "current")
+        else:
+            ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
+        tt = np.linspace(0, 1, 101)
+        log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source}, s_goal_px=xg,
+                         controller=cfg.controller, T_world_plan=ep.T_world_goal @ plan.camera_pose(tt),
+                         x_plan_px=plan.points(tt), t_plan_s=tt * duration,
+                         plan_summary={"criterion": cfg.criterion, "duration_s": duration, **diag})
+        res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
+                                   plan_end_s=duration if cfg.controller in ("planned", "potential") else 0.0,
+                                   max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
+                                   render_frames=cfg.features == "image")
+        return result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
+                      {k: 1e3 * v for k, v in res.cost_s.items()})
+
+
+__all__ = ["TaskResult", "controller_intrinsics", "ideal_points", "run_task"]
