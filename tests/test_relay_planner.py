@@ -23,6 +23,7 @@ from relaynav.geometry.homography import fit_homography_dlt
 from relaynav.geometry.synthetic import perturb_intrinsics
 from relaynav.geometry.two_view import estimate_two_view_geometry
 from relaynav.planning import plan_two_view
+from relaynav.geometry.relay_chain import link_collineation, link_homography
 from relaynav.planning import relay as rl
 from relaynav.planning.relay import (ChainInconsistentError, ChainSignError, RelayChainData, compose_chain,
                                      plan_relay)
@@ -486,8 +487,8 @@ def test_given_correct_collineations_are_used(chain4):
 
 
 def test_det_sign_flip_detected(chain4, monkeypatch):
-    links = [rl._link_collineation(chain4.data(), i, chain4.K, 1.0) for i in range(1, 5)]
-    Hp = [rl._sign_and_scale(lk["G"], chain4.K, lk["x_prev"], lk["x_next"], lk["inl"]) for lk in links]
+    links = [link_collineation(i, *chain4.data().link(i), threshold_px=1.0) for i in range(1, 5)]
+    Hp = [link_homography(lk, chain4.K) for lk in links]
     H, det = compose_chain(Hp)
     assert np.all(det > 0)
     Hp[2] = -Hp[2]
@@ -495,15 +496,15 @@ def test_det_sign_flip_detected(chain4, monkeypatch):
         compose_chain(Hp)
     assert exc.value.links == (3,)
     # through the planner: a sign step that gets link 2 wrong is caught, not planned
-    orig = rl._sign_and_scale
+    orig = rl.link_homography
     calls = {"n": 0}
 
-    def flipped(G, K, xp, xn, inl):
+    def flipped(lk, K):
         calls["n"] += 1
-        H = orig(G, K, xp, xn, inl)
+        H = orig(lk, K)
         return -H if calls["n"] == 2 else H
 
-    monkeypatch.setattr(rl, "_sign_and_scale", flipped)
+    monkeypatch.setattr(rl, "link_homography", flipped)
     with pytest.raises(ChainSignError, match=r"link\(s\) \[2\]"):
         plan_relay(chain4.data(), chain4.K, d_goal=chain4.d)
 

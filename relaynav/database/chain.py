@@ -14,18 +14,18 @@ What :func:`compose_relay_chain` computes, for the calibration ``K``:
 3. ``Ĥ_i = Ĥ_{i,i+1} ... Ĥ_{N-1,N}`` renormalized by positive factors only;
    ``G_start_goal = K Ĥ_0 K^-1`` (``x_start ~ G_start_goal x_goal`` for points of the
    plane); ``det Ĥ_i = 1 - n^T c̄_i`` must be positive (``det_composed``);
-4. one plane, one normal: every composed ``Ĥ_i`` (i < N) is decomposed; the goal-frame
-   normal is the candidate of ``Ĥ_0`` closest to a candidate of every other ``Ĥ_i``
-   (summed angle); ``(R_i, b̄_i)`` are solved with that normal fixed. A camera that shares
-   the goal's centre (``Ĥ_i`` a rotation) constrains no normal and is left out of that
-   vote; a chain of pure rotations needs none (any normal gives ``b̄_i = 0``);
+4. one plane, one normal (:func:`relaynav.geometry.relay_chain.choose_normal`: the
+   candidates of the most translated camera, decided by their consistency along the
+   chain); ``(R_i, b̄_i)`` are solved with that normal fixed. A camera that shares the
+   goal's centre constrains no normal; a chain of pure rotations needs none (any normal
+   gives ``b̄_i = 0``);
 5. chain error: each link's collineation rebuilt from the chain poses,
    ``K (R_{i-1} + b̄_{i-1} n^T)(R_i + b̄_i n^T)^-1 K^-1``, measured on the link's own points
    (``chain_rms_px`` per link, ``chain_error_px`` their maximum). This is the test that
    means something: the composed product shares no points with the goal image.
 
-The full planner (:mod:`relaynav.planning.relay`) redoes steps 2-5 with more care (normal
-by parallax, prior); :meth:`RelayChain.to_chain_data` hands the points and collineations
+The relay planner (:mod:`relaynav.planning.relay`) runs the same chain geometry on the
+servo's own features; :meth:`RelayChain.to_chain_data` hands the points and collineations
 over to it.
 """
 
@@ -35,11 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import DegenerateGeometryError
-from relaynav.geometry.camera import normalize_points
-from relaynav.geometry.homography import (
-    decompose_homography, decompose_with_normal, euclidean_homography, fit_homography_dlt, transfer_error_px,
-)
+from relaynav.errors import DegenerateGeometryError, PlanningError
+from relaynav.geometry.homography import fit_homography_dlt, transfer_error_px
+from relaynav.geometry.relay_chain import (ChainLink, chain_errors, choose_normal, compose_homographies,
+                                           link_homography)
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,47 +143,13 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(e)))) if len(e) else float("nan")
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0)))
-
-
-def _choose_normal(H: np.ndarray, x_prev, x_next, K: np.ndarray) -> np.ndarray | None:
-    """Goal-frame normal common to the decompositions of every composed ``Ĥ_i`` (i < N)."""
-    N = len(x_prev)
-    m_goal = normalize_points(x_next[N - 1], K)
-    cands = []
-    for i in range(N):
-        m_i = normalize_points(x_prev[i], K)  # plane points seen in I_i (i < N)
-        try:
-            sols = decompose_homography(H[i])
-        except DegenerateGeometryError:
-            return None
-        if len(sols) == 1 and not np.any(sols[0].b_scaled):
-            # Camera i shares the goal's centre (a pure rotation): its Ĥ_i is a rotation
-            # for every normal, and says nothing about the plane.
-            cands.append(None)
-            continue
-        # In front of the goal camera (n^T m_goal > 0) and of camera i ((R n)^T m_i over
-        # the plane distance ratio 1 + n^T R^T b > 0): the points need not correspond.
-        fr = [float(np.mean(m_goal @ s.n > 0)) * float(np.mean((m_i @ (s.R @ s.n)) * np.sign(1.0 + s.n @ s.R.T @ s.b_scaled) > 0))
-              for s in sols]
-        top = max(fr)
-        cands.append([s.n for s, f in zip(sols, fr) if f >= top - 0.05])
-    cands = [c for c in cands if c is not None]
-    if not cands:
-        # Every camera of the chain shares the goal's centre: no normal is needed (spec
-        # section 3, pure rotation): any normal gives b̄_i = (Ĥ_i - R_i) n = 0.
-        return np.array([0.0, 0.0, 1.0])
-    best, best_score = None, np.inf
-    for n0 in cands[0]:
-        score = sum(min(_angle(n0, n) for n in c) for c in cands[1:])
-        if score < best_score - 1e-12:
-            best, best_score = n0, score
-    return best
-
-
 def compose_relay_chain(x_prev, x_next, K: np.ndarray) -> dict:
-    """Steps 1-5 of the module doc for the links' points (tuples of (n_i, 2) arrays).
+    """Steps 1-5 of the module doc for the links' points (tuples of (n_i, 2) inlier arrays).
+
+    The chain geometry is :mod:`relaynav.geometry.relay_chain`'s (the relay planner's):
+    composition, the normal (parallax, consistency along the chain; a chain whose cameras
+    all share the goal's centre needs none), the poses with the normal fixed, the chain
+    error of each link on its own points.
 
     Returns a dict with the :class:`RelayChain` fields ``G_prev_next``, ``link_rms_px``,
     ``H_prev_next``, ``H_composed``, ``det_composed``, ``G_start_goal``, ``normal_goal``,
@@ -193,37 +158,25 @@ def compose_relay_chain(x_prev, x_next, K: np.ndarray) -> dict:
     Raises :class:`DegenerateGeometryError` if a link's points do not fix a homography.
     """
     K = np.asarray(K, dtype=float)
-    N = len(x_prev)
-    G, link_rms, Hp = [], [], []
-    for i in range(N):
-        g = fit_homography_dlt(x_next[i], x_prev[i])
-        G.append(g)
-        link_rms.append(_rms(transfer_error_px(g, x_next[i], x_prev[i])))
-        Hp.append(euclidean_homography(g, K, normalize_points(x_next[i], K), normalize_points(x_prev[i], K)))
-    H = np.zeros((N + 1, 3, 3))
-    H[N] = np.eye(3)
-    for k in range(N - 1, -1, -1):
-        P = Hp[k] @ H[k + 1]
-        H[k] = P / np.linalg.svd(P, compute_uv=False)[1]
-    det = np.linalg.det(H)
-    G_sg = K @ H[0] @ np.linalg.inv(K)
-    G_sg = G_sg / np.linalg.norm(G_sg)
-    n = _choose_normal(H, x_prev, x_next, K)
-    chain_rms = [float("inf")] * N
-    if n is not None:
-        poses = [decompose_with_normal(H[k], n) for k in range(N)] + [(np.eye(3), np.zeros(3))]
-        Kinv = np.linalg.inv(K)
-        for i in range(1, N + 1):
-            (Ra, ba), (Rb, bb) = poses[i - 1], poses[i]
-            Ha = Ra + np.outer(ba, n)
-            Hb = Rb + np.outer(bb, n)
-            try:
-                Gr = K @ Ha @ np.linalg.inv(Hb) @ Kinv
-            except np.linalg.LinAlgError:
-                continue
-            chain_rms[i - 1] = _rms(transfer_error_px(Gr, x_next[i - 1], x_prev[i - 1]))
     if any(len(x) < 4 for x in x_prev):
         raise DegenerateGeometryError("a link has fewer than 4 matches")
-    return {"G_prev_next": tuple(G), "link_rms_px": tuple(link_rms), "H_prev_next": tuple(Hp),
-            "H_composed": H, "det_composed": det, "G_start_goal": G_sg, "normal_goal": n,
-            "chain_rms_px": tuple(chain_rms), "chain_error_px": float(max(chain_rms))}
+    links = []
+    for i, (xp, xn) in enumerate(zip(x_prev, x_next), start=1):
+        g = fit_homography_dlt(xn, xp)
+        links.append(ChainLink(np.asarray(xp, float), np.asarray(xn, float), g, np.ones(len(xp), bool),
+                               _rms(transfer_error_px(g, xn, xp))))
+    Hp = [link_homography(lk, K) for lk in links]
+    H, det = compose_homographies(Hp)
+    G_sg = K @ H[0] @ np.linalg.inv(K)
+    G_sg = G_sg / np.linalg.norm(G_sg)
+    try:
+        n = choose_normal(H, links, K, None).n
+    except PlanningError:
+        # Every camera shares the goal's centre (pure rotations): no normal is needed, any
+        # normal gives b̄_i = (Ĥ_i - R_i) n = 0 (spec section 3).
+        n = np.array([0.0, 0.0, 1.0])
+    chain_rms = chain_errors(H, n, links, K)[1] if np.all(det[:-1] > 0) else np.full(len(links), np.inf)
+    return {"G_prev_next": tuple(lk.G_prev_next for lk in links), "link_rms_px": tuple(lk.rms_px for lk in links),
+            "H_prev_next": tuple(Hp), "H_composed": H, "det_composed": det, "G_start_goal": G_sg,
+            "normal_goal": n, "chain_rms_px": tuple(float(v) for v in chain_rms),
+            "chain_error_px": float(np.max(chain_rms))}

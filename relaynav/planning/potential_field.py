@@ -423,18 +423,8 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     the errors of :func:`plan_two_view` for bad data.
     """
     criterion = check_criterion(criterion)
-    for name, v in (("visibility_weight", visibility_weight), ("joint_weight", joint_weight)):
-        if not np.isfinite(v) or v < 0:
-            raise InputError(f"{name} must be a finite weight >= 0, got {v!r}")
-    if not (np.isfinite(step) and step > 0 and np.isfinite(tol) and tol > 0):
-        raise InputError(f"step and tol must be positive, got {step!r}, {tol!r}")
-    if len(image_size) != 2 or min(image_size) < 8:
-        raise InputError(f"image_size must be (W, H) in px, got {image_size!r}")
-    joint_auto = joint_influence is None
-    joint_influence = DEFAULT_JOINT_INFLUENCE if joint_auto else float(joint_influence)
-    if not 0 < joint_influence <= 1:
-        raise InputError(f"joint_influence must be in (0, 1], got {joint_influence!r}")
-    W, H = int(image_size[0]), int(image_size[1])
+    W, H, joint_influence, joint_auto = _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size,
+                                                            joint_influence)
     K = check_intrinsics(K)
     if kinematics is not None:
         if T_world_goal is None:
@@ -447,13 +437,12 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
         x_start, x_goal, K, d_goal=d_goal, criterion=criterion, normal_prior=normal_prior,
         plane_mask=plane_mask, threshold_px=threshold_px, on_behind=on_behind)
     g = base.geometry
-    xs, xg = base.x_start_px, base.x_goal_px
+    xg = base.x_goal_px
     d_goal = base.d_goal
     # residual of the depth solve, in h-space of the start camera
-    resid_h = g.zeta_start[:, None] * to_homogeneous(xs) - (base._a + g.gamma0[None, :])
+    resid_h = g.zeta_start[:, None] * to_homogeneous(base.x_start_px) - (base._a + g.gamma0[None, :])
     Y0 = np.concatenate([g.c0_scaled, rotvec_from_matrix(g.R0.T)])
     y0n = float(np.linalg.norm(Y0))
-
     goal_margin = float(np.min(np.column_stack([xg[:, 0] + 0.5, W - 0.5 - xg[:, 0], xg[:, 1] + 0.5,
                                                 H - 0.5 - xg[:, 1]])))
     if border_influence_px is None:
@@ -462,8 +451,6 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
         rho_px = float(border_influence_px)
         if not rho_px > 0:
             raise InputError(f"border_influence_px must be positive, got {rho_px!r}")
-    use_vis = visibility_weight > 0
-    use_joint = joint_weight > 0 and kinematics is not None
     q, rho_q = None, joint_influence
     T_goal_start = make_pose(matrix_from_rotvec(Y0[3:]), d_goal * Y0[:3])
     if kinematics is not None:
@@ -486,145 +473,203 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
                 rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
     field = _Field(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
                    rho_q, y0n)
+    descent = _Descent(field, base, Y0, q, kinematics=kinematics, visibility_weight=visibility_weight,
+                       joint_weight=joint_weight, step=step, tol=tol, max_iterations=max_iterations,
+                       patience=patience)
+    descent.run()
+    return _plan_from_path(descent, base, K, criterion)
 
-    Y = Y0.copy()
-    path, qs, reached = [Y.copy()], [None if q is None else q.copy()], [True]
-    n_vis = n_joint = n_halve = 0
-    best, since_best, it = y0n, 0, 0
-    recent = []  # (visibility active, joint active) of the last steps
-    converged = y0n < tol
-    worst_state = {"vis_margin": np.inf, "joint": None}
 
-    def diag(local_min=None, final=None):
-        U = np.array(path)
+def _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size, joint_influence):
+    """``(W, H, joint_influence, joint_auto)`` after checking the field's settings."""
+    for name, v in (("visibility_weight", visibility_weight), ("joint_weight", joint_weight)):
+        if not np.isfinite(v) or v < 0:
+            raise InputError(f"{name} must be a finite weight >= 0, got {v!r}")
+    if not (np.isfinite(step) and step > 0 and np.isfinite(tol) and tol > 0):
+        raise InputError(f"step and tol must be positive, got {step!r}, {tol!r}")
+    if len(image_size) != 2 or min(image_size) < 8:
+        raise InputError(f"image_size must be (W, H) in px, got {image_size!r}")
+    joint_auto = joint_influence is None
+    joint_influence = DEFAULT_JOINT_INFLUENCE if joint_auto else float(joint_influence)
+    if not 0 < joint_influence <= 1:
+        raise InputError(f"joint_influence must be in (0, 1], got {joint_influence!r}")
+    return int(image_size[0]), int(image_size[1]), joint_influence, joint_auto
+
+
+def _name_active(window) -> str:
+    """Which repulsions were active over a window of (visibility, joint) flags."""
+    v = any(a for a, _ in window)
+    j = any(b for _, b in window)
+    return ("visibility and joint limits" if v and j else "visibility" if v else "joint limits" if j
+            else "none (attraction only)")
+
+
+class _Descent:
+    """The gradient descent of eq. 40 on ``Υ``, with its path, joints and counters."""
+
+    def __init__(self, field, base, Y0, q, *, kinematics, visibility_weight, joint_weight, step, tol,
+                 max_iterations, patience):
+        self.field, self.base, self.kinematics = field, base, kinematics
+        self.visibility_weight, self.joint_weight = float(visibility_weight), float(joint_weight)
+        self.step, self.tol, self.max_iterations, self.patience = step, tol, max_iterations, patience
+        self.use_vis = visibility_weight > 0
+        self.use_joint = joint_weight > 0 and kinematics is not None
+        self.Y, self.q = Y0.copy(), q
+        self.y0n = float(np.linalg.norm(Y0))
+        self.path, self.qs, self.reached = [self.Y.copy()], [None if q is None else q.copy()], [True]
+        self.n_vis = self.n_joint = self.n_halve = 0
+        self.best, self.since_best, self.it = self.y0n, 0, 0
+        self.recent = []  # (visibility active, joint active) of the last steps
+        self.converged = self.y0n < tol
+
+    def diagnostics(self, local_min=None, final=None):
+        """``(PotentialFieldDiagnostics, Υ path (m, 6), predicted px (m, n, 2), depths (m, n), joints)``."""
+        field, base = self.field, self.base
+        U = np.array(self.path)
         pred = [field.predict(u) for u in U]
         xk = np.stack([x for x, _ in pred])
         zk = np.stack([z for _, z in pred])
         bm = field.border_distances(xk.reshape(-1, 2), zk.ravel())
-        Qk = None if q is None else np.array(qs)
+        Qk = None if self.q is None else np.array(self.qs)
         jm = wj = None
         if Qk is not None:
-            m = 1 - np.abs(kinematics.normalized(Qk))
+            m = 1 - np.abs(self.kinematics.normalized(Qk))
             jm, wj = float(m.min()), int(np.unravel_index(np.argmin(m), m.shape)[1]) + 1
-        return PotentialFieldDiagnostics(
-            iterations=it, converged=bool(converged), start_distance=y0n,
+        d = PotentialFieldDiagnostics(
+            iterations=self.it, converged=bool(self.converged), start_distance=self.y0n,
             final_distance=float(np.linalg.norm(U[-1])) if final is None else final,
             path_length=float(np.linalg.norm(np.diff(U, axis=0), axis=1).sum()),
-            visibility_weight=float(visibility_weight), joint_weight=float(joint_weight),
-            border_influence_px=rho_px, joint_influence=float(field.rho_q), step=float(step),
-            n_visibility_active=n_vis, n_joint_active=n_joint, n_step_halvings=n_halve,
+            visibility_weight=self.visibility_weight, joint_weight=self.joint_weight,
+            border_influence_px=field.rho_px, joint_influence=float(field.rho_q), step=float(self.step),
+            n_visibility_active=self.n_vis, n_joint_active=self.n_joint, n_step_halvings=self.n_halve,
             min_border_margin_px=float(np.min(bm)), min_joint_margin=jm, worst_joint=wj,
-            n_unreachable=int(np.sum(~np.array(reached))), local_minimum=local_min,
-            decomposition_rule=base.diagnostics.decomposition_rule, n_points=len(xg),
+            n_unreachable=int(np.sum(~np.array(self.reached))), local_minimum=local_min,
+            decomposition_rule=base.diagnostics.decomposition_rule, n_points=len(base.x_goal_px),
             n_dropped_behind=base.diagnostics.n_dropped_behind, theta0_deg=base.diagnostics.theta0_deg,
-            translation_scaled=base.diagnostics.translation_scaled), U, xk, zk, Qk
+            translation_scaled=base.diagnostics.translation_scaled)
+        return d, U, xk, zk, Qk
 
-    def fail(reason, constraint):
-        d, U, *_ = diag(local_min=reason)
-        raise LocalMinimumError(reason, constraint=constraint, iteration=it, distance=float(np.linalg.norm(Y)),
-                                best_distance=best, upsilon=U, diagnostics=d)
+    def fail(self, reason, constraint):
+        d, U, *_ = self.diagnostics(local_min=reason)
+        raise LocalMinimumError(reason, constraint=constraint, iteration=self.it,
+                                distance=float(np.linalg.norm(self.Y)), best_distance=self.best, upsilon=U,
+                                diagnostics=d)
 
-    def name_active(window):
-        v = any(a for a, _ in window)
-        j = any(b for _, b in window)
-        return ("visibility and joint limits" if v and j else "visibility" if v else "joint limits" if j
-                else "none (attraction only)")
-
-    while not converged:
-        dist = float(np.linalg.norm(Y))
-        if dist < tol:
-            converged = True
-            break
-        if it >= max_iterations:
-            fail(f"no convergence after {it} steps (|Υ - Υ*| = {dist:.4g}, start {y0n:.4g}); active "
-                 f"constraint: {name_active(recent[-patience:])}", name_active(recent[-patience:]))
-        F = -Y
+    def _force(self, dist):
+        """``(F, vis_active, joint_active, vis_info, joint_info)`` at the current ``Υ`` (eq. 41)."""
+        F = -self.Y
         vis_active = joint_active = False
         vis_info = joint_info = ""
-        if use_vis:
-            _, gs, margin, n_near = field.visibility(Y)
+        if self.use_vis:
+            _, gs, margin, n_near = self.field.visibility(self.Y)
             if n_near:
                 vis_active = True
-                F = F - visibility_weight * gs
-                vis_info = f"{n_near} points within {rho_px:.0f} px of the border (min {margin:.1f} px)"
-        if use_joint:
-            _, gq, jmargin, wj = field.joints(Y, q)
+                F = F - self.visibility_weight * gs
+                vis_info = f"{n_near} points within {self.field.rho_px:.0f} px of the border (min {margin:.1f} px)"
+        if self.use_joint:
+            _, gq, jmargin, wj = self.field.joints(self.Y, self.q)
             if np.any(gq != 0):
                 joint_active = True
-                F = F - joint_weight * gq
+                F = F - self.joint_weight * gq
                 joint_info = f"joint {wj + 1} at margin {jmargin:.3f}"
-        n_vis += vis_active
-        n_joint += joint_active
-        recent.append((vis_active, joint_active))
-        recent = recent[-max(patience, 1):]
-        nF = float(np.linalg.norm(F))
-        if nF < 1e-12:
-            fail(f"local minimum at step {it}: the forces cancel (|Υ - Υ*| = {dist:.4g}); active constraint: "
-                 f"{name_active([(vis_active, joint_active)])} ({vis_info or joint_info})",
-                 name_active([(vis_active, joint_active)]))
-        eps = min(step, dist) if not (vis_active or joint_active) else step
-        accepted = False
+        return F, vis_active, joint_active, vis_info, joint_info
+
+    def _try_step(self, F, nF, eps):
+        """``(accepted, Y_new, ik result or None, why)``: the step halved until it keeps the constraints."""
+        field, kin = self.field, self.kinematics
         why = ""
         for _ in range(13):
-            Yn = Y + eps * F / nF
+            Yn = self.Y + eps * F / nF
             ok = True
-            if use_vis:
+            if self.use_vis:
                 x, z = field.predict(Yn)
                 dmin = float(np.min(field.border_distances(x, z)))
                 if not dmin > 0:
                     ok, why = False, f"visibility (a point would leave the image, margin {dmin:.1f} px)"
-            qn_ = None
-            if ok and kinematics is not None:
-                r = field.ik(Yn, q)
-                qn_ = r
-                if use_joint and not r.reached:
+            r = None
+            if ok and kin is not None:
+                r = field.ik(Yn, self.q)
+                if self.use_joint and not r.reached:
                     ok, why = False, (f"reachability (the arm cannot reach the pose: residual "
                                       f"{r.position_error_m * 1e3:.1f} mm)")
-                elif use_joint and kinematics.margin(r.q) <= 0:
+                elif self.use_joint and kin.margin(r.q) <= 0:
                     ok, why = False, "joint limits (a joint would pass its limit)"
             if ok:
-                accepted = True
-                break
+                return True, Yn, r, why
             eps *= 0.5
-            n_halve += 1
-        if not accepted:
-            constraint = why.split(" (")[0]
-            fail(f"blocked at step {it} (|Υ - Υ*| = {dist:.4g}, start {y0n:.4g}): every step along the force "
-                 f"violates {why}; active: {vis_info or '-'}; {joint_info or '-'}", constraint)
-        Y = Yn
-        if qn_ is not None:
-            q = qn_.q
-        path.append(Y.copy())
-        qs.append(None if q is None else q.copy())
-        reached.append(True if qn_ is None else bool(qn_.reached))
-        it += 1
-        dist = float(np.linalg.norm(Y))
-        if dist < best - 0.05 * step:
-            best, since_best = dist, 0
-        else:
-            since_best += 1
-            if since_best >= patience:
-                c = name_active(recent)
-                fail(f"local minimum: no progress for {patience} steps at step {it} (|Υ - Υ*| = {dist:.4g}, best "
-                     f"{best:.4g}, start {y0n:.4g}); active constraint: {c} "
-                     f"({'; '.join(s for s in (vis_info, joint_info) if s) or 'no repulsion at the last step'})", c)
+            self.n_halve += 1
+        return False, None, None, why
 
-    # snap to the goal exactly
-    if np.linalg.norm(path[-1]) > 0:
-        if np.linalg.norm(path[-1]) < 1e-9 and len(path) > 1:
-            path[-1] = np.zeros(6)
-        else:
-            path.append(np.zeros(6))
-            if q is not None:
-                r = field.ik(np.zeros(6), q)
-                q = r.q
-                qs.append(q.copy())
-                reached.append(bool(r.reached))
+    def run(self):
+        """Descend until ``|Υ| < tol``; raise :class:`LocalMinimumError` where it cannot."""
+        patience = self.patience
+        while not self.converged:
+            dist = float(np.linalg.norm(self.Y))
+            if dist < self.tol:
+                self.converged = True
+                break
+            if self.it >= self.max_iterations:
+                c = _name_active(self.recent[-patience:])
+                self.fail(f"no convergence after {self.it} steps (|Υ - Υ*| = {dist:.4g}, start {self.y0n:.4g}); "
+                          f"active constraint: {c}", c)
+            F, vis_active, joint_active, vis_info, joint_info = self._force(dist)
+            self.n_vis += vis_active
+            self.n_joint += joint_active
+            self.recent = (self.recent + [(vis_active, joint_active)])[-max(patience, 1):]
+            nF = float(np.linalg.norm(F))
+            if nF < 1e-12:
+                c = _name_active([(vis_active, joint_active)])
+                self.fail(f"local minimum at step {self.it}: the forces cancel (|Υ - Υ*| = {dist:.4g}); active "
+                          f"constraint: {c} ({vis_info or joint_info})", c)
+            eps = min(self.step, dist) if not (vis_active or joint_active) else self.step
+            accepted, Yn, r, why = self._try_step(F, nF, eps)
+            if not accepted:
+                self.fail(f"blocked at step {self.it} (|Υ - Υ*| = {dist:.4g}, start {self.y0n:.4g}): every step "
+                          f"along the force violates {why}; active: {vis_info or '-'}; {joint_info or '-'}",
+                          why.split(" (")[0])
+            self.Y = Yn
+            if r is not None:
+                self.q = r.q
+            self.path.append(self.Y.copy())
+            self.qs.append(None if self.q is None else self.q.copy())
+            self.reached.append(True if r is None else bool(r.reached))
+            self.it += 1
+            dist = float(np.linalg.norm(self.Y))
+            if dist < self.best - 0.05 * self.step:
+                self.best, self.since_best = dist, 0
             else:
-                qs.append(None)
-                reached.append(True)
-    Y = path[-1]
-    d, U, xk, zk, Qk = diag(final=0.0)
+                self.since_best += 1
+                if self.since_best >= patience:
+                    c = _name_active(self.recent)
+                    self.fail(f"local minimum: no progress for {patience} steps at step {self.it} (|Υ - Υ*| = "
+                              f"{dist:.4g}, best {self.best:.4g}, start {self.y0n:.4g}); active constraint: {c} "
+                              f"({'; '.join(s for s in (vis_info, joint_info) if s) or 'no repulsion at the last step'})",
+                              c)
+        self._snap_to_goal()
+
+    def _snap_to_goal(self):
+        """End the path exactly at ``Υ = 0``."""
+        path = self.path
+        if np.linalg.norm(path[-1]) > 0:
+            if np.linalg.norm(path[-1]) < 1e-9 and len(path) > 1:
+                path[-1] = np.zeros(6)
+            else:
+                path.append(np.zeros(6))
+                if self.q is not None:
+                    r = self.field.ik(np.zeros(6), self.q)
+                    self.q = r.q
+                    self.qs.append(self.q.copy())
+                    self.reached.append(bool(r.reached))
+                else:
+                    self.qs.append(None)
+                    self.reached.append(True)
+        self.Y = path[-1]
+
+
+def _plan_from_path(descent: _Descent, base, K, criterion) -> PotentialFieldPlan:
+    """The discrete path's images, interpolated by cubic splines on its arc length (spec section 6)."""
+    g, xs, xg, d_goal = base.geometry, base.x_start_px, base.x_goal_px, base.d_goal
+    d, U, xk, zk, Qk = descent.diagnostics(final=0.0)
     # knots: normalized arc length in Υ
     seg = np.linalg.norm(np.diff(U, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-12])
@@ -656,7 +701,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
         geometry=g, K=K, d_goal=d_goal, criterion=criterion, x_start_px=xs, x_goal_px=xg, diagnostics=d,
         kept_rows=base.kept_rows, sigma=sigma, upsilon=U, predicted_px=xk.reshape(len(sigma), n, 2),
         predicted_depth=d_goal * zk, joint_path=Qk, _x_spline=xsp, _dx_spline=dxsp, _z_spline=zsp,
-        _y_spline=ysp, _dy_spline=dysp, _field=field)
+        _y_spline=ysp, _dy_spline=dysp, _field=descent.field)
 
 
 __all__ = ["DEFAULT_BORDER_INFLUENCE_PX", "DEFAULT_JOINT_INFLUENCE", "LocalMinimumError", "PotentialFieldDiagnostics",
