@@ -16,7 +16,8 @@ from relaynav.geometry.camera import make_pose
 from relaynav.geometry.rotations import matrix_from_rotvec
 from relaynav.geometry.synthetic import make_scene, perturb_intrinsics
 from relaynav.planning import plan_two_view
-from relaynav.planning.potential_field import LocalMinimumError, _Field, plan_potential_field
+from relaynav.planning.potential_field import LocalMinimumError, plan_potential_field
+from relaynav.planning.potential_terms import PotentialField
 
 W, H = 640, 480
 TT = np.linspace(0.0, 1.0, 401)
@@ -62,7 +63,7 @@ def test_pixel_jacobian_matches_finite_differences():
     scene = make_scene(4, rotation_deg=90, translation_m=0.3)
     b = plan_two_view(scene.x_start_px, scene.x_goal_px, scene.K, scene.d_goal_m)
     g = b.geometry
-    f = _Field(scene.K, b.x_goal_px, g.zeta_goal, g.R0, np.zeros((b.n_points, 3)), W, H, 50.0, 1.0, None, None,
+    f = PotentialField(scene.K, b.x_goal_px, g.zeta_goal, g.R0, np.zeros((b.n_points, 3)), W, H, 50.0, 1.0, None, None,
                0.2, 1.0)
     rng = np.random.default_rng(0)
     for _ in range(5):

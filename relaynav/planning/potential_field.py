@@ -45,8 +45,9 @@ from scipy.interpolate import make_interp_spline
 
 from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, make_pose, to_homogeneous
-from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix, skew
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.planning.timing import check_criterion, check_normalized_time, servo_reference, timing_dq, timing_peak, timing_q
+from relaynav.planning.potential_terms import PotentialField
 from relaynav.planning.two_view import TwoViewPlan, plan_two_view
 
 #: Default influence distance of the border barrier [px] (clipped below the goal margin).
@@ -118,160 +119,6 @@ class PotentialFieldDiagnostics:
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-# ---------------------------------------------------------------------- SO(3) helpers
-
-
-def _so3_jacobians(phi: np.ndarray):
-    """Right and left Jacobians of SO(3) at the rotation vector ``phi`` (3,).
-
-    ``exp(φ + δ) ≈ exp(φ) exp(J_r δ) ≈ exp(J_l δ) exp(φ)``.
-    """
-    th = float(np.linalg.norm(phi))
-    S = skew(phi)
-    if th < 1e-6:
-        a, b = 0.5, 1.0 / 6.0
-    else:
-        a = (1.0 - np.cos(th)) / th ** 2
-        b = (th - np.sin(th)) / th ** 3
-    S2 = S @ S
-    return np.eye(3) - a * S + b * S2, np.eye(3) + a * S + b * S2
-
-
-def _barrier(delta: np.ndarray, rho: float):
-    """``V = ½ (ρ/δ - 1)^2`` for ``0 < δ < ρ``, 0 for ``δ >= ρ``; and ``dV/dδ``.
-
-    Non-positive ``δ`` gives ``inf`` (the caller treats it as a violation).
-    """
-    delta = np.asarray(delta, dtype=float)
-    V = np.zeros_like(delta)
-    dV = np.zeros_like(delta)
-    near = (delta > 0) & (delta < rho)
-    r = rho / delta[near]
-    V[near] = 0.5 * (r - 1.0) ** 2
-    dV[near] = -(r - 1.0) * r / delta[near]
-    V[delta <= 0] = np.inf
-    return V, dV
-
-
-# ---------------------------------------------------------------------- the field
-
-
-class _Field:
-    """The potentials of spec §6 for one task: prediction, barrier forces, kinematics."""
-
-    def __init__(self, K, x_goal, zeta_goal, R0, resid_h, width, height, rho_px, d_goal,
-                 kinematics, T_world_goal, rho_q, y0_norm):
-        self.K = K
-        self.Kinv = np.linalg.inv(K)
-        self.P = zeta_goal[:, None] * (to_homogeneous(x_goal) @ self.Kinv.T)  # ζ^f K̂^-1 x^f
-        self.Pres = resid_h @ self.Kinv.T @ R0  # rows: R0^T K̂^-1 r_i
-        self.W, self.H = float(width), float(height)
-        self.rho_px = rho_px
-        self.d_goal = d_goal
-        self.kin = kinematics
-        self.T_world_goal = T_world_goal
-        self.rho_q = rho_q
-        self.y0_norm = y0_norm
-        if kinematics is not None:
-            lim = kinematics.joint_limits
-            self.lo, self.hi = lim[:, 0], lim[:, 1]
-
-    # -- image prediction
-    def weight(self, Y):
-        return 0.0 if self.y0_norm <= 0 else min(1.0, float(np.linalg.norm(Y)) / self.y0_norm)
-
-    def camera_frame_points(self, Y):
-        """(n, 3) scaled points in the camera at ``Υ``: ``R_gc^T (P + w P_res - c̄)``; and R_gc."""
-        R_gc = matrix_from_rotvec(Y[3:])
-        P = self.P + self.weight(Y) * self.Pres
-        return (P - Y[:3]) @ R_gc, R_gc
-
-    def project(self, p):
-        """(n, 2) pixels and (n,) scaled depths ``h_3`` of camera-frame points ``p`` (n, 3)."""
-        h = p @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = h[:, :2] / h[:, 2:3]
-        return x, h[:, 2]
-
-    def predict(self, Y):
-        """(n, 2) predicted pixels and (n,) scaled depths ``h_3`` at ``Υ``."""
-        return self.project(self.camera_frame_points(Y)[0])
-
-    def border_distances(self, x, z):
-        """(n, 4) distances to the borders [-0.5, W-0.5] x [-0.5, H-0.5]; -inf behind."""
-        u, v = x[:, 0], x[:, 1]
-        d = np.column_stack([u + 0.5, self.W - 0.5 - u, v + 0.5, self.H - 0.5 - v])
-        d[~(z > 1e-9)] = -np.inf
-        return d
-
-    def pixel_jacobian(self, Y, p=None):
-        """(n, 2, 6) ``dx_i / dΥ`` (px per unit of ``c̄`` and of ``θu``; ``w`` held fixed)."""
-        if p is None:
-            p, R_gc = self.camera_frame_points(Y)
-        else:
-            R_gc = matrix_from_rotvec(Y[3:])
-        x, h3 = self.project(p)
-        # dx/dp = (K[:2] - x e3^T) / h3
-        dxdp = (self.K[None, :2, :] - x[:, :, None] * np.array([0.0, 0.0, 1.0])[None, None, :]) / h3[:, None, None]
-        Jr, _ = _so3_jacobians(Y[3:])
-        dpdc = -R_gc.T
-        Px = np.zeros((len(p), 3, 3))  # [p]x
-        Px[:, 0, 1], Px[:, 0, 2] = -p[:, 2], p[:, 1]
-        Px[:, 1, 0], Px[:, 1, 2] = p[:, 2], -p[:, 0]
-        Px[:, 2, 0], Px[:, 2, 1] = -p[:, 1], p[:, 0]
-        dpdphi = Px @ Jr
-        return np.concatenate([dxdp @ dpdc, dxdp @ dpdphi], axis=2)
-
-    def visibility(self, Y):
-        """(V_s, ∇V_s (6,), min border margin px, n points inside the influence zone)."""
-        p, _ = self.camera_frame_points(Y)
-        d = self.border_distances(*self.project(p))
-        margin = float(np.min(d))
-        if margin <= 0:
-            return np.inf, np.zeros(6), margin, int(np.sum(np.min(d, axis=1) < self.rho_px))
-        V, dV = _barrier(d, self.rho_px)
-        near = np.any(dV != 0, axis=1)
-        if not np.any(near):
-            return 0.0, np.zeros(6), margin, 0
-        sides = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-        dVdx = dV[near] @ sides  # (k, 2)
-        Jx = self.pixel_jacobian(Y, p[near])
-        grad = np.einsum("ka,kab->b", dVdx, Jx)
-        return float(V.sum()), grad, margin, int(near.sum())
-
-    # -- kinematics
-    def T_world_cam(self, Y):
-        return self.T_world_goal @ make_pose(matrix_from_rotvec(Y[3:]), self.d_goal * Y[:3])
-
-    def ik(self, Y, q_seed):
-        return self.kin.ik(self.T_world_cam(Y), q_seed, iterations=30)
-
-    def joints(self, Y, q):
-        """(V_q, ∇_Υ V_q (6,), margin, worst joint index) at the joints ``q`` reaching ``Υ``."""
-        qn = 2 * (q - self.lo) / (self.hi - self.lo) - 1
-        delta = 1.0 - np.abs(qn)
-        margin = float(np.min(delta))
-        worst = int(np.argmin(delta))
-        if margin <= 0:
-            return np.inf, np.zeros(6), margin, worst
-        V, dV = _barrier(delta / self.rho_q, 1.0)
-        if not np.any(dV != 0):
-            return 0.0, np.zeros(6), margin, worst
-        # dδ/dq_j = -sign(qn_j) 2 / (hi - lo); the chain rule through δ/ρ_q
-        grad_q = dV / self.rho_q * (-np.sign(qn)) * 2.0 / (self.hi - self.lo)
-        J = self.kin.jacobian(q)
-        _, Jl = _so3_jacobians(Y[3:])
-        R_wg = self.T_world_goal[:3, :3]
-        M = np.zeros((6, 6))
-        M[:3, :3] = self.d_goal * R_wg
-        M[3:, 3:] = R_wg @ Jl
-        dq_dY = np.linalg.lstsq(J, M, rcond=1e-8)[0]
-        return float(V.sum()), dq_dY.T @ grad_q, margin, worst
-
-
-# ---------------------------------------------------------------------- the plan
 
 
 @dataclass(frozen=True, eq=False)
@@ -471,7 +318,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
             rg = kinematics.ik(T_world_goal, q, iterations=100)
             if rg.reached and rg.within_limits:
                 rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
-    field = _Field(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
+    field = PotentialField(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
                    rho_q, y0n)
     descent = _Descent(field, base, Y0, q, kinematics=kinematics, visibility_weight=visibility_weight,
                        joint_weight=joint_weight, step=step, tol=tol, max_iterations=max_iterations,
