@@ -154,3 +154,23 @@ def test_sampled_points_are_on_textured_surfaces_in_view(name):
 def test_texture_licence_is_stated():
     text = (TEXTURES_DIR / "LICENSE.md").read_text()
     assert "CC0" in text
+
+
+def test_builtin_scenes_are_package_data():
+    # Found through the package (so a wheel install has them), not through the clone.
+    import relaynav
+
+    pkg = Path(relaynav.__file__).parent
+    assert SCENES_DIR == pkg / "datasets" / "scenes" and TEXTURES_DIR == pkg / "datasets" / "textures"
+    assert load_scene("poster-wall").plane_texture_path.parent == TEXTURES_DIR
+
+
+def test_a_user_scene_finds_its_texture_next_to_it(tmp_path):
+    import shutil
+
+    shutil.copy(TEXTURES_DIR / "poster.png", tmp_path / "my-poster.png")
+    path = _write_variant(tmp_path, "mine", 'texture = "poster.png"', 'texture = "my-poster.png"')
+    assert load_scene(path).plane_texture_path == tmp_path / "my-poster.png"
+    # A built-in texture name still resolves for a scene file outside the package.
+    assert load_scene(_write_variant(tmp_path, "builtin", "vfov_deg = 60.0", "vfov_deg = 55.0")
+                      ).plane_texture_path == TEXTURES_DIR / "poster.png"

@@ -1,6 +1,6 @@
 """Generate the procedural textures of the simulated scenes (fixed seeds, CC0).
 
-Usage: ``python tools/make_textures.py [--out datasets/textures]``
+Usage: ``python tools/make_textures.py [--out relaynav/datasets/textures]``
 
 Why procedural "dead leaves": overlapping random shapes with a power-law size
 distribution (density ~ r^-3) look alike at every scale, so the camera finds Harris
@@ -87,7 +87,7 @@ def make_dead_leaves(seed: int, shapes: str, hue_range: tuple[float, float],
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path,
-                        default=Path(__file__).resolve().parents[1] / "datasets" / "textures")
+                        default=Path(__file__).resolve().parents[1] / "relaynav" / "datasets" / "textures")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     textures = {

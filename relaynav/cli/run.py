@@ -21,7 +21,7 @@ from relaynav.errors import InputError
 def register(sub) -> None:
     p = sub.add_parser("run", help="servo a simulated eye-in-hand camera from a start view to a goal view",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scene", default="poster-wall", help="scene name (datasets/scenes) or TOML path")
+    p.add_argument("--scene", default="poster-wall", help="built-in scene name (poster-wall, relief-blocks) or the path of a scene TOML file")
     p.add_argument("--displacement", type=float, nargs=6, metavar=("TX", "TY", "TZ", "RX", "RY", "RZ"),
                    default=[0.1, 0.05, -0.1, 0.0, 0.0, 90.0],
                    help="start pose in the goal camera frame: m and rotation vector in deg "

@@ -1,4 +1,9 @@
-"""Scene descriptions: TOML files in ``datasets/scenes`` parsed into frozen dataclasses.
+"""Scene descriptions: TOML files parsed into frozen dataclasses.
+
+The built-in scenes and their textures ship with the package (``relaynav/datasets/scenes``,
+``relaynav/datasets/textures``, found through :mod:`importlib.resources`, so they work
+from a wheel as from a clone); a scene file elsewhere is loaded by its path, its textures
+looked up next to it first, then among the built-in ones.
 
 A scene is pure data (no PyBullet here): a textured reference plane, optional plain
 table and textured upright blocks, lighting, the camera, the home (goal) camera view
@@ -13,8 +18,11 @@ optical frame (z forward, x right, y down), ``p_world = T_world_cam @ p_cam``.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import tomllib
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +31,21 @@ import numpy as np
 from relaynav.errors import SimulationError
 from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
 
-#: Repository data directories (the package is installed editable from the repo).
-DATASETS_DIR = Path(__file__).resolve().parents[2] / "datasets"
+
+
+def _package_data_dir() -> Path:
+    """The package's ``datasets`` folder as a file-system path (PyBullet loads textures by
+    path): the folder itself for a normal install, a temporary copy for a zipped one."""
+    data = resources.files("relaynav") / "datasets"
+    if isinstance(data, Path):
+        return data
+    stack = contextlib.ExitStack()  # pragma: no cover - zipped installs only
+    atexit.register(stack.close)
+    return Path(stack.enter_context(resources.as_file(data)))
+
+
+#: The built-in scenes and textures (package data).
+DATASETS_DIR = _package_data_dir()
 SCENES_DIR = DATASETS_DIR / "scenes"
 TEXTURES_DIR = DATASETS_DIR / "textures"
 
@@ -213,12 +234,16 @@ class _Reader:
             raise SimulationError(f"{self.where}: unknown key(s) {unknown}")
 
 
-def _texture(r: _Reader, key: str) -> Path:
+def _texture(r: _Reader, key: str, scene_dir: Path) -> Path:
+    """A texture named in a scene file: next to the file (or relative to it, for a user's
+    scene), else among the built-in textures."""
     name = r.string(key)
-    path = TEXTURES_DIR / name
-    if not path.is_file():
-        raise SimulationError(f"{r.where}: texture '{name}' not found in {TEXTURES_DIR}")
-    return path
+    for folder in dict.fromkeys((scene_dir, TEXTURES_DIR)):
+        path = folder / name
+        if path.is_file():
+            return path
+    raise SimulationError(f"{r.where}: texture '{name}' not found next to the scene file "
+                          f"({scene_dir}) nor among the built-in textures ({TEXTURES_DIR})")
 
 
 def _rotation_from_forward_right(forward: np.ndarray, right: np.ndarray, where: str) -> np.ndarray:
@@ -231,12 +256,12 @@ def _rotation_from_forward_right(forward: np.ndarray, right: np.ndarray, where: 
 
 
 def list_scenes() -> list[str]:
-    """Names (file stems) of the scenes in ``datasets/scenes``, sorted."""
+    """Names (file stems) of the built-in scenes, sorted."""
     return sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
 
 
 def load_scene(name_or_path: str | Path) -> Scene:
-    """Load and validate a scene by name (a file stem in ``datasets/scenes``) or path.
+    """Load and validate a built-in scene by name (see :func:`list_scenes`) or a scene file by path.
 
     Raises
     ------
@@ -284,7 +309,7 @@ def _parse_scene(data: dict, path: Path) -> Scene:
     size = pl.vector("size_m", 2)
     if np.any(size <= 0):
         raise SimulationError(f"{pl.where}: 'size_m' must be positive, got {size.tolist()}")
-    plane_texture = _texture(pl, "texture")
+    plane_texture = _texture(pl, "texture", path.parent)
     pl.finish()
 
     tb = top.table_("table", optional=True)
@@ -341,7 +366,7 @@ def _parse_scene(data: dict, path: Path) -> Scene:
         T = make_pose(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
                       [xy[0], xy[1], center[2] + bsize[2] / 2])
         blocks.append(Block(_frozen_array(T, (4, 4)), _frozen_array(bsize, (3,)),
-                            _texture(bk, "texture"), bk.number("texture_extent_m", 1e-3)))
+                            _texture(bk, "texture", path.parent), bk.number("texture_extent_m", 1e-3)))
         bk.finish()
     if blocks and abs(normal[2]) < 1 - 1e-9:
         raise SimulationError(f"{path}: blocks stand on a horizontal plane; this plane's normal "
