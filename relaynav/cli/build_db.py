@@ -21,6 +21,8 @@ without them. ``--resume`` works with either.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from relaynav.errors import InputError
@@ -51,7 +53,8 @@ def register(subparsers) -> None:
     p.add_argument("--semi-local", action="store_true", help="semi-local constraints in retrieval votes")
     p.add_argument("--K", help="fx,fy,cx,cy of the --images camera")
     p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bars (they are shown only when standard error is a terminal)")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--workers", type=int, metavar="N",
                       help="compute the stages on a local Dask cluster of N processes (needs relaynav[dask])")
@@ -69,6 +72,7 @@ def run(args) -> int:
 
     if args.count < 1 or args.top_k < 1:
         raise InputError(f"--count and --top-k must be >= 1, got {args.count}, {args.top_k}")
+    progress = not args.quiet and sys.stderr.isatty()
     distributed = args.workers is not None or args.scheduler is not None
     if distributed:
         from relaynav.database.distributed import build_database_distributed, import_distributed
@@ -86,13 +90,13 @@ def run(args) -> int:
     else:
         source = FolderSource(args.images, K=None if args.K is None else _parse_K(args.K))
     if distributed:
-        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=not args.quiet,
+        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=progress,
                                          workers=args.workers, scheduler=args.scheduler,
                                          image_transport=args.image_transport)
         print(f"dask: {rep.n_workers} workers; worker compute: images {rep.image_task_s:.1f} s, "
               f"retrieval {rep.retrieval_task_s:.1f} s, pairs {rep.pair_task_s:.1f} s")
     else:
-        rep = build_database(source, args.out, config, resume=args.resume, progress=not args.quiet)
+        rep = build_database(source, args.out, config, resume=args.resume, progress=progress)
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -66,6 +67,7 @@ def run(args) -> int:
     from relaynav.servo.task import TaskConfig
 
     t0 = time.time()
+    progress = sys.stderr.isatty()  # progress bars on a terminal only
     cache = Path(args.cache) if args.cache else default_cache()
     db_dir = cache / f"db-poster-wall-{args.count}-seed{args.seed}"
     complete = False
@@ -82,7 +84,7 @@ def run(args) -> int:
               "(once; later runs reuse it)")
         src = SweepSource("poster-wall", count=args.count, seed=args.seed)
         try:
-            build_database(src, db_dir, BuildConfig(), resume=(db_dir / "database.sqlite").exists(), progress=True)
+            build_database(src, db_dir, BuildConfig(), resume=(db_dir / "database.sqlite").exists(), progress=progress)
         finally:
             src.close()
     out = Path(args.out)
@@ -92,7 +94,7 @@ def run(args) -> int:
     print("[2/3] relay run on the xArm6: start and goal views share no feature; image features (Harris + KLT)")
     cfg = TaskConfig(scene="poster-wall", displacement=disp, goal_pose=goal6, robot="xarm6", features="image",
                      k_error=args.k_error, seed=args.seed, max_time_s=60.0)
-    res = run_relay_task(cfg, db_dir, log_path=log, progress=True)
+    res = run_relay_task(cfg, db_dir, log_path=log, progress=progress)
     m = res.metrics
     print(f"      status {m.status}: {res.message}")
     print(f"      {res.relays} relay images, {res.handovers} hand-overs; max tracking error "

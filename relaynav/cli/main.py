@@ -4,13 +4,19 @@ Each command module ``relaynav.cli.<name>`` exposes ``register(subparsers)``, wh
 its parser and sets ``func`` (a callable taking the parsed namespace and returning an
 exit code). The library's own errors (:class:`relaynav.errors.RelaynavError`) are printed
 without a traceback and give exit status 2.
+
+Quiet by default: a command that succeeds prints nothing on standard error (no native
+library banners, no OpenCV log lines, no Python warnings); ``--verbose`` shows them.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+import warnings
 
 from relaynav import __version__
 from relaynav.errors import RelaynavError
@@ -26,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "(Mezouar & Chaumette, IJRR 2003).",
     )
     parser.add_argument("--version", action="version", version=f"relaynav {__version__}")
+    parser.add_argument("--verbose", action="store_true",
+                        help="show the libraries' messages on standard error: PyBullet's banner and "
+                             "EGL lines, OpenCV's log, Python warnings (hidden by default)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -45,13 +54,43 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     try:
-        return int(args.func(args) or 0)
+        with _library_messages(args.verbose):
+            return int(args.func(args) or 0)
     except RelaynavError as exc:
         print(f"relaynav {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"relaynav {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+@contextlib.contextmanager
+def _library_messages(verbose: bool):
+    """Show (verbose) or hide the libraries' own messages for the duration of a command."""
+    if verbose:
+        before = os.environ.get("RELAYNAV_VERBOSE")
+        os.environ["RELAYNAV_VERBOSE"] = "1"  # PyBullet's native output: relaynav.sim._native
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop("RELAYNAV_VERBOSE", None)
+            else:
+                os.environ["RELAYNAV_VERBOSE"] = before
+        return
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # read when cv2 is first imported
+    cv2 = sys.modules.get("cv2")  # already imported when main is called in-process
+    level = None
+    if cv2 is not None:
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        if level is not None:
+            cv2.utils.logging.setLogLevel(level)
 
 
 if __name__ == "__main__":  # pragma: no cover

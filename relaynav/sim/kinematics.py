@@ -21,11 +21,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 import pybullet_data
 
 from relaynav.errors import InputError, SimulationError
 from relaynav.geometry.camera import invert_pose
+from relaynav.sim._native import pybullet as pb
 from relaynav.sim.simulator import (CAMERA_OFFSET_LINK6_M, IK_MAX_ANGLE_ERROR_DEG, IK_MAX_POSITION_ERROR_M,
                                     T_LINK6_CAM, XARM6_FLANGE_LINK, XARM6_JOINTS, XARM6_SEED_Q_RAD, XARM6_URDF,
                                     _check_pose, _quat_xyzw, _rotation_log, pose_error)

@@ -18,10 +18,6 @@ loads, else PyBullet's TinyRenderer. Their principal points differ (measured, se
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
-
 import pkgutil
 import shutil
 import tempfile
@@ -30,11 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 import pybullet_data
 
 from relaynav.errors import InputError, SimulationError
 from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
+from relaynav.sim._native import native_output_quiet
+from relaynav.sim._native import pybullet as pb
 from relaynav.sim.meshes import write_block_obj, write_plane_obj
 from relaynav.sim.scene import Scene, load_scene, sample_visible_points
 
@@ -98,46 +95,6 @@ class TwistResult:
     clipped: bool
     saturated: bool
     jacobian_min_singular_value: float
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence what PyBullet's C code prints on file descriptor 1 (EGL banner lines).
-
-    Without it ``relaynav run --json`` would not print clean JSON.
-    """
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError):
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)  # os.open: also works at interpreter exit
-    try:
-        os.dup2(devnull, 1)
-        try:
-            yield
-        finally:
-            _flush_c_stdio()  # C's stdout buffer would otherwise land after the restore
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
-def _flush_c_stdio() -> None:
-    try:
-        _LIBC.fflush(None)
-    except (OSError, AttributeError, TypeError):
-        pass
-
-
-try:  # resolved once at import: at interpreter exit imports are no longer possible
-    import ctypes as _ctypes
-
-    _LIBC = _ctypes.CDLL(None)
-except OSError:  # pragma: no cover
-    _LIBC = None
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -313,7 +270,7 @@ class Simulator:
             return "tiny"
         path = egl_plugin_path()
         # The plugin must be loaded before any body exists, else EGL images come out empty.
-        with _quiet_stdout():
+        with native_output_quiet():
             plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
                       if path else -1)
         if plugin >= 0:
@@ -372,7 +329,7 @@ class Simulator:
             if _EGL_OWNER == self._client:
                 _EGL_OWNER = None
             try:
-                with _quiet_stdout():
+                with native_output_quiet():
                     pb.disconnect(physicsClientId=self._client)
             except pb.error:
                 pass
@@ -439,8 +396,8 @@ class Simulator:
                                     physicsClientId=self._client)
         light = self.scene.lighting
         flags = 0 if with_segmentation else pb.ER_NO_SEGMENTATION_MASK
-        # EGL renders print a banner on stdout (the first ones): silence them (~10 us).
-        with _quiet_stdout():
+        # EGL renders print a banner (the first ones): silence it (~10 us).
+        with native_output_quiet():
             _, _, rgba, depth_buffer, seg = pb.getCameraImage(
                 self.width, self.height, view, self._projection,
                 renderer=pb.ER_BULLET_HARDWARE_OPENGL if self.renderer_name == "egl"
