@@ -36,11 +36,40 @@ def _parse_K(spec: str) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+DESCRIPTION = """\
+Build (or resume) an image database. Two image sources:
+
+  --scene NAME   render a sweep of the scene's sweep region with a free camera: --count
+                 views spread over aim offsets, distance, tilt, tilt azimuth and roll
+                 (a scrambled Halton sequence seeded by --seed), at --width x --height
+  --images DIR   the PNG/JPEG images of a folder, any size (--K fx,fy,cx,cy for their
+                 intrinsics, else a 60 degree vertical field of view is assumed)
+
+Then: the features of each image, a retrieval index, the verification of each image
+with its --top-k retrieved images (a collineation with at least --min-inliers
+inliers), and the graph of verified pairs. --resume continues an interrupted build.
+
+--workers N computes the stages on a local Dask cluster of N single-threaded processes,
+--scheduler ADDRESS on an existing one (pip install "relaynav[dask]"); this process
+still renders the sweep and alone writes the database, which comes out the same."""
+
+EPILOG = """\
+examples:
+  relaynav build-db --scene poster-wall --out db/poster          # 300 views
+  relaynav build-db --scene poster-wall --count 50 --out db/small --quiet
+  relaynav build-db --images my_photos/ --K 1000,1000,640,360 --out db/photos
+  relaynav build-db --scene poster-wall --out db/poster --resume  # after an interruption
+  relaynav build-db --scene relief-blocks --out db/blocks --workers 2"""
+
+
 def register(subparsers) -> None:
+    import argparse
+
     p = subparsers.add_parser("build-db", help="build an image database (sweep of a scene or a folder of images)",
-                              description=__doc__.split("\n\n")[0])
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--scene", help="render a sweep of this scene (e.g. poster-wall)")
+    src.add_argument("--scene", help="render a sweep of this scene: a built-in name (poster-wall, relief-blocks) or a scene file")
     src.add_argument("--images", metavar="DIR", help="index the PNG/JPEG images of DIR instead")
     p.add_argument("--out", required=True, metavar="DB_DIR", help="database directory to create")
     p.add_argument("--count", type=int, default=300, help="sweep views to render (default 300)")
@@ -51,7 +80,7 @@ def register(subparsers) -> None:
     p.add_argument("--min-inliers", type=int, default=30, help="inliers for a graph edge (default 30)")
     p.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
     p.add_argument("--semi-local", action="store_true", help="semi-local constraints in retrieval votes")
-    p.add_argument("--K", help="fx,fy,cx,cy of the --images camera")
+    p.add_argument("--K", metavar="FX,FY,CX,CY", help="intrinsics of the --images camera, px")
     p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
     p.add_argument("--quiet", action="store_true",
                    help="no progress bars (they are shown only when standard error is a terminal)")

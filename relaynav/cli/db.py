@@ -4,19 +4,56 @@ self-calibration) and store it for ``relaynav run --db`` and ``relaynav query``.
 
 from __future__ import annotations
 
+import argparse
 import sys
+
+DESCRIPTION = """\
+Inspect an image database (made by relaynav build-db): its summary and an integrity
+check (db info), or the self-calibration of its camera (db calibrate)."""
+
+EPILOG = """\
+examples:
+  relaynav db info DB_DIR
+  relaynav db info DB_DIR --check
+  relaynav db calibrate DB_DIR"""
+
+INFO_DESCRIPTION = """\
+Summary of an image database: numbers of images, verified pairs and graph edges, the
+graph's connected components, the cameras and the build settings. With --check, also
+decode and checksum every stored blob and check every image file (exit status 1 and a
+line per problem on standard error if any)."""
+
+INFO_EPILOG = """\
+examples:
+  relaynav db info DB_DIR
+  relaynav db info DB_DIR --check"""
+
+CALIBRATE_DESCRIPTION = """\
+Estimate the camera's intrinsics K from the database alone: planar self-calibration
+from the verified collineations between views of the scene's plane, around a few
+reference views, averaged. The estimate is stored in the database, where relaynav run
+--db and relaynav query use it (--k-source)."""
+
+CALIBRATE_EPILOG = """\
+examples:
+  relaynav db calibrate DB_DIR
+  relaynav db calibrate DB_DIR --references 8 --max-hops 3 --json"""
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("db", help="inspect an image database")
+    p = subparsers.add_parser("db", help="inspect an image database", description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="db_command", metavar="SUBCOMMAND", required=True)
-    info = sub.add_parser("info", help="counts, graph components, settings")
-    info.add_argument("db_dir", metavar="DB_DIR")
+    info = sub.add_parser("info", help="counts, graph components, settings", description=INFO_DESCRIPTION,
+                          epilog=INFO_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    info.add_argument("db_dir", metavar="DB_DIR", help="the image database directory")
     info.add_argument("--check", action="store_true",
                       help="decode and checksum every blob, check every image file (exit 1 on a problem)")
     info.set_defaults(func=run_info)
-    cal = sub.add_parser("calibrate", help="estimate K from the verified collineations and store it")
-    cal.add_argument("db_dir", metavar="DB_DIR")
+    cal = sub.add_parser("calibrate", help="estimate K from the verified collineations and store it",
+                         description=CALIBRATE_DESCRIPTION, epilog=CALIBRATE_EPILOG,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    cal.add_argument("db_dir", metavar="DB_DIR", help="the image database directory")
     cal.add_argument("--references", type=int, default=5,
                      help="reference views, each calibrated with its neighbourhood, then averaged (default 5)")
     cal.add_argument("--max-hops", type=int, default=2,

@@ -28,14 +28,36 @@ def default_cache() -> Path:
     return Path(os.environ.get("RELAYNAV_CACHE", Path.home() / ".cache" / "relaynav"))
 
 
+DESCRIPTION = """\
+The main job on the default scene, in one command:
+
+1. build (or reuse from the cache directory) an image database of a sweep of the
+   default scene poster-wall;
+2. run a relay positioning task on the simulated xArm6 whose start and goal views share
+   no feature (their footprints on the poster do not overlap), with image features
+   (Harris corners tracked with KLT);
+3. write the MCAP log and the review figures, and print where they are.
+
+The cache directory is $RELAYNAV_CACHE, else ~/.cache/relaynav (or --cache). Exit
+status 0 when the run converges."""
+
+EPILOG = """\
+examples:
+  relaynav demo                          # log and figures in relaynav-demo/
+  relaynav demo --out /tmp/demo --json   # also print the run's metrics as JSON
+  relaynav demo --k-error 0.3            # the controller given intrinsics 30 % off"""
+
+
 def register(sub) -> None:
     p = sub.add_parser("demo", help="the main job: database of the default scene, a relay run, log and figures",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="relaynav-demo", help="where the log and figures go (default relaynav-demo)")
     p.add_argument("--cache", help="cache directory for the database (default $RELAYNAV_CACHE or ~/.cache/relaynav)")
     p.add_argument("--count", type=int, default=150, help="sweep size of the database (default 150)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--k-error", type=float, default=0.0, help="intrinsics error given to the controller")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the database sweep and of the run's random choices (default 0)")
+    p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
+                   help="intrinsics given to the controller: fx, fy, cx, cy times 1 +- FRACTION (default 0)")
     p.add_argument("--json", action="store_true", help="print the run's metrics as JSON at the end")
     p.set_defaults(func=run)
 

@@ -21,6 +21,13 @@ import warnings
 from relaynav import __version__
 from relaynav.errors import RelaynavError
 
+EPILOG = """\
+examples:
+  relaynav demo                      # the main job on the default scene
+  relaynav plan --demo               # the planner alone, on a synthetic scene
+  relaynav run --robot free --features ideal --displacement 0.05 0 0 0 0 10 --no-log
+  relaynav run --help                # a command's options and examples (each has them)"""
+
 # Order is the order in `relaynav --help`.
 COMMANDS = ("demo", "plan", "run", "review", "match", "build_db", "query", "db")
 
@@ -28,8 +35,10 @@ COMMANDS = ("demo", "plan", "run", "review", "match", "build_db", "query", "db")
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="relaynav",
-        description="Bring an eye-in-hand camera to a goal view through relay images "
-                    "(Mezouar & Chaumette, IJRR 2003).",
+        description="Bring an eye-in-hand camera to a goal view through relay images:\n"
+                    "plan the image trajectories of the optimal camera path and track them with\n"
+                    "image-based visual servoing (Mezouar & Chaumette, IJRR 2003).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"relaynav {__version__}")
     parser.add_argument("--verbose", action="store_true",

@@ -2,16 +2,34 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+
+DESCRIPTION = """\
+Match two images: Harris corners described by local invariants, candidate matches,
+then the matches verified by a collineation (homography) fitted robustly. Prints the
+number of features of each image, candidate matches, inliers, their RMS transfer error
+and the collineation H with x_B ~ H x_A (pixels, OpenCV convention). Fewer inliers than
+--min-inliers is an error (exit status 2)."""
+
+EPILOG = """\
+examples:
+  relaynav match a.png b.png
+  relaynav match a.png b.jpg --json              # H as a 3x3 list, counts, RMS
+  relaynav match a.png b.png --max-keypoints 800 # faster on small images"""
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("match", help="match two images; print inliers and H (x_B ~ H x_A)")
-    p.add_argument("image_a", metavar="IMG_A")
-    p.add_argument("image_b", metavar="IMG_B")
+    p = subparsers.add_parser("match", help="match two images; print inliers and H (x_B ~ H x_A)",
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("image_a", metavar="IMG_A", help="first image, PNG or JPEG")
+    p.add_argument("image_b", metavar="IMG_B", help="second image, PNG or JPEG")
     p.add_argument("--max-keypoints", type=int, default=3000, help="Harris budget per image (default 3000)")
-    p.add_argument("--min-inliers", type=int, default=20, help="fewer verified matches is an error")
-    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--min-inliers", type=int, default=20,
+                   help="fewer verified matches is an error (default 20)")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object: inliers, H, n_features_a/b, n_candidates, rms_px")
     p.set_defaults(func=run)
 
 

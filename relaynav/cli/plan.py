@@ -77,25 +77,52 @@ def read_K(spec: str) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+DESCRIPTION = """\
+Plan the image trajectories of the optimal camera path between two views, from the
+matched points of the two images and the intrinsics: the camera's rotation follows the
+geodesic and its centre a straight line, and the points' pixel trajectories are what the
+camera sees along that path. Prints a summary (motion, decomposition, duration);
+--out writes the trajectories, --plot draws them.
+
+Point files, one per image, rows in matching order (at least 4 points):
+  CSV   two columns u,v in pixels (OpenCV convention: the centre of the top-left pixel
+        is (0, 0)); an optional header line; lines starting with # are comments
+  JSON  [[u, v], ...] or {"points": [[u, v], ...]}
+K: --K fx,fy,cx,cy, or --K FILE with a JSON 3x3 list or {"fx":..,"fy":..,"cx":..,"cy":..}."""
+
+EPILOG = """\
+examples:
+  relaynav plan --demo                   # a synthetic scene, plots in relaynav-demo/
+  relaynav plan --start a.csv --goal b.csv --K 800,800,320,240
+  relaynav plan --start a.json --goal b.json --K K.json --d-goal 0.6 \\
+      --criterion acceleration --out traj.csv --plot plan.png"""
+
+
 def register(sub) -> None:
+    import argparse
+
     p = sub.add_parser("plan", help="plan the image trajectories of the optimal camera path between two views",
-                       description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+                       description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--start", help="point file of the start image (CSV or JSON)")
     p.add_argument("--goal", help="point file of the goal image (CSV or JSON), rows matching --start")
     p.add_argument("--K", help="intrinsics: 'fx,fy,cx,cy' or a JSON file")
-    p.add_argument("--d-goal", type=float, default=1.0, help="estimated goal-to-plane distance (m); default 1")
-    p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
-    p.add_argument("--motion", choices=["auto", "general", "rotation", "translation"], default="auto")
+    p.add_argument("--d-goal", type=float, default=1.0, help="estimated distance from the goal camera to the points' reference plane, m (default 1); "
+                        "it scales the translation and depths")
+    p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
+                   help="timing along the path: minimum energy or minimum acceleration (default energy)")
+    p.add_argument("--motion", choices=["auto", "general", "rotation", "translation"], default="auto",
+                   help="the kind of camera motion between the views: detected from the points (auto, "
+                        "default), or imposed: general, pure rotation, pure translation")
     p.add_argument("--normal-prior", type=float, nargs=3, metavar=("NX", "NY", "NZ"),
                    help="plane normal in the goal camera frame, to break the planar ambiguity")
     p.add_argument("--steps", type=int, default=51, help="number of time samples written (default 51)")
     p.add_argument("--out", help="write the trajectories to this .csv or .json file (default: print a summary)")
-    p.add_argument("--plot", help="write a PNG of the trajectories and the camera path")
+    p.add_argument("--plot", metavar="PNG", help="write a PNG of the trajectories and the camera path")
     p.add_argument("--image-size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
                    help="image size for the plot's border (default 640 480)")
     p.add_argument("--demo", action="store_true",
                    help="run on a built-in synthetic scene and write plots to --out-dir")
-    p.add_argument("--out-dir", default="relaynav-demo", help="where --demo writes its files")
+    p.add_argument("--out-dir", default="relaynav-demo", help="where --demo writes its files (default relaynav-demo)")
     p.set_defaults(func=run)
 
 
@@ -124,7 +151,8 @@ def print_summary(plan, out=None) -> None:
     print(f"motion: {d.motion} (detected: {d.motion_detected}); rotation {d.theta0_deg:.1f} deg, "
           f"translation {d.translation_scaled * plan.d_goal:.3f} m", file=out)
     print(f"decomposition: {d.decomposition_rule} - {d.decomposition_message}", file=out)
-    print(f"criterion: {plan.criterion}; duration at 0.1 m/s, 0.5 rad/s: {plan.duration(0.1, 0.5):.1f} s", file=out)
+    print(f"criterion: {plan.criterion}; duration at 0.1 m/s, 30 deg/s: {plan.duration(0.1, np.radians(30.0)):.1f} s",
+          file=out)
 
 
 def run(args) -> int:

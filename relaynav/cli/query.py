@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+
+DESCRIPTION = """\
+Find a chain of relay images of an image database from a start image to a goal image:
+each image is matched with the database images it retrieves, the shortest path of
+verified pairs joins them, and the collineations along it are composed. Prints each
+link (inliers, RMS errors) and the composed chain's error."""
+
+EPILOG = """\
+examples:
+  relaynav query --db DB_DIR --start now.png --goal wanted.png
+  relaynav query --db DB_DIR --start now.png --goal wanted.png --json
+  relaynav query --db DB_DIR --start now.png --goal wanted.png --k-source user"""
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("query", help="find a chain of relay images from a start image to a goal image")
-    p.add_argument("--db", required=True, metavar="DB_DIR")
+    p = subparsers.add_parser("query", help="find a chain of relay images from a start image to a goal image",
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--db", required=True, metavar="DB_DIR", help="the image database (relaynav build-db)")
     p.add_argument("--start", required=True, metavar="IMG", help="start (current) image, PNG/JPEG")
     p.add_argument("--goal", required=True, metavar="IMG", help="goal (desired) image, PNG/JPEG")
-    p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image")
+    p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image (default 10)")
     p.add_argument("--json", action="store_true", help="print the chain as JSON")
     p.add_argument("--k-source", choices=["auto", "db", "user"], default="auto",
                    help="intrinsics for the chain's composition: db = self-calibrated (relaynav db calibrate), "

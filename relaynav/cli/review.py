@@ -7,15 +7,26 @@ import json
 
 from relaynav.errors import InputError
 
+DESCRIPTION = """\
+Summarize a relaynav run log (MCAP): topics, message counts, duration, configuration,
+final status, and the run metrics recomputed from the log alone. --plots draws the
+figures (image trajectories, errors, velocities, the camera path). A truncated log (a
+killed run) is read up to its last complete chunk; --repair rewrites it as a normal
+indexed file."""
+
+EPILOG = """\
+examples:
+  relaynav review runs/run-20250101-120000.mcap
+  relaynav review run.mcap --json
+  relaynav review run.mcap --plots figures/
+  relaynav review --repair killed.mcap repaired.mcap"""
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "review",
         help="summarize a run log (MCAP), recompute its metrics, plot it, repair it",
-        description="Summarize a relaynav run log: topics, message counts, duration, "
-                    "configuration, final status, and the run metrics recomputed from the "
-                    "log alone. A truncated log (killed run) is recovered up to its last "
-                    "complete chunk.",
+        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("log", nargs="?", metavar="LOG.mcap", help="run log to review")
     parser.add_argument("--json", action="store_true",

@@ -1,4 +1,4 @@
-"""``relaynav run``: the two-image positioning task in simulation (issue 3).
+"""``relaynav run``: the two-image positioning task in simulation.
 
 The start camera pose is given relative to the goal camera frame (--displacement: metres,
 and the rotation vector theta*u in degrees, as in the paper's tables); the goal pose
@@ -11,16 +11,60 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
 from relaynav.errors import InputError
 
+DESCRIPTION = """\
+Servo a simulated eye-in-hand camera (on the xArm6, or free-flying) from a start view to
+a goal view of a scene, and log the run.
+
+The start camera pose is given relative to the goal camera (--displacement: metres, then
+a rotation vector theta*u in degrees, as in the paper's tables); the goal pose defaults
+to the scene's home view. With --db the camera goes through relay images of an image
+database, so start and goal views may share nothing. The run is logged to MCAP (--log,
+default a timestamped file under runs/) and ends with a status: converged,
+features_lost, joint_limit, diverged, timeout or no_plan. Exit status 0 only for
+converged, 1 for another status, 2 for bad input."""
+
+EPILOG = """\
+examples:
+  # a quick run: free camera, ideal (projected) points, 5 cm and 10 deg
+  relaynav run --robot free --features ideal --displacement 0.05 0 0 0 0 10 --no-log
+  # the default task on the xArm6 with image features and 20 % wrong intrinsics, as JSON
+  relaynav run --k-error 0.2 --json --log runs/k20.mcap
+  # a classical baseline, slower: at most 0.05 m/s and 15 deg/s
+  relaynav run --controller ibvs --v-max 0.05 --w-max-deg 15
+  # through relay images of a database (relaynav build-db), its self-calibrated K if any
+  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30"""
+
+#: The library's default angular speed limit, 0.6 rad/s, in the CLI's unit.
+W_MAX_DEG_DEFAULT = math.degrees(0.6)
+
+
+class _RenamedWMax(argparse.Action):
+    """``--w-max`` was in rad/s: refuse it rather than read 0.6 as 0.6 deg/s."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} (rad/s) is now --w-max-deg, in deg/s: e.g. --w-max-deg "
+                     f"{math.degrees(float(values)):.1f} for {values} rad/s" if values and _is_number(values) else
+                     f"{option_string} (rad/s) is now --w-max-deg, in deg/s")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="servo a simulated eye-in-hand camera from a start view to a goal view",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default="poster-wall", help="built-in scene name (poster-wall, relief-blocks) or the path of a scene TOML file")
     p.add_argument("--displacement", type=float, nargs=6, metavar=("TX", "TY", "TZ", "RX", "RY", "RZ"),
                    default=[0.1, 0.05, -0.1, 0.0, 0.0, 90.0],
@@ -28,34 +72,46 @@ def register(sub) -> None:
                         "(default 0.1 0.05 -0.1 0 0 90)")
     p.add_argument("--goal-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
                    help="goal camera pose in the world (m, rotation vector deg); default: the scene's home view")
-    p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6")
+    p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6",
+                   help="xarm6: the camera on the arm's flange (joint limits, inverse kinematics); "
+                        "free: a free-flying camera (default xarm6)")
     p.add_argument("--controller", choices=["planned", "potential", "ibvs", "ibvs-current", "pbvs"],
                    default="planned",
-                   help="planned: optimal path (spec section 3); potential: potential-field plan keeping "
-                        "features in view and joints in their limits (spec section 6); classical baselines")
+                   help="planned (default): image trajectories of the optimal camera path (rotation on the "
+                        "geodesic, centre on a straight line); potential: a plan pushed away from the image "
+                        "border and the joint limits; ibvs, ibvs-current, pbvs: classical baselines without a plan")
     p.add_argument("--visibility-weight", type=float, default=1.0,
-                   help="potential controller: weight of the image-border repulsion (0 turns it off)")
+                   help="potential controller: weight of the image-border repulsion (0 turns it off; default 1)")
     p.add_argument("--joint-weight", type=float, default=1.0,
-                   help="potential controller: weight of the joint-limit repulsion (0 turns it off)")
+                   help="potential controller: weight of the joint-limit repulsion (0 turns it off; default 1)")
     p.add_argument("--db", metavar="DB_DIR", help="servo through relay images of this image database "
                    "(start and goal may share nothing); without it: the two-image task")
     p.add_argument("--k-source", choices=["auto", "user", "db"], default="auto",
                    help="with --db: intrinsics self-calibrated from the database (db; relaynav db calibrate) "
                         "or the user's (the simulator's, spoiled by --k-error); auto (default): db when "
                         "the database is calibrated, else user")
-    p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy")
-    p.add_argument("--features", choices=["image", "ideal"], default="image")
+    p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
+                   help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
+    p.add_argument("--features", choices=["image", "ideal"], default="image",
+                   help="image: Harris corners matched and tracked (KLT) in the rendered images; ideal: "
+                        "scene points projected exactly, no rendering of features (fast) (default image)")
     p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
-                   help="intrinsics given to the planner/controller: fx, fy, cx, cy times 1 +- FRACTION")
+                   help="intrinsics given to the planner/controller: fx, fy, cx, cy times 1 +- FRACTION (default 0)")
     p.add_argument("--depth-error", type=float, default=1.0, metavar="FACTOR",
-                   help="factor on the plane distance given to the planner/controller")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-time", type=float, default=40.0, metavar="S", help="timeout in simulated seconds")
-    p.add_argument("--gain", type=float, default=5.0, help="control gain lambda (1/s)")
-    p.add_argument("--v-max", type=float, default=0.1, help="camera speed limit (m/s)")
-    p.add_argument("--w-max", type=float, default=0.6, help="camera angular speed limit (rad/s)")
-    p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise in ideal mode")
-    p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto")
+                   help="factor on the plane distance given to the planner/controller (default 1)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the random choices: ideal points, the signs of the --k-error, pixel noise (default 0)")
+    p.add_argument("--max-time", type=float, default=40.0, metavar="S", help="timeout in simulated seconds (default 40)")
+    p.add_argument("--gain", type=float, default=5.0, help="control gain lambda, 1/s (default 5)")
+    p.add_argument("--v-max", type=float, default=0.1, metavar="M_PER_S",
+                   help="camera speed limit, m/s (default 0.1)")
+    p.add_argument("--w-max-deg", type=float, default=W_MAX_DEG_DEFAULT, metavar="DEG_PER_S",
+                   help=f"camera angular speed limit, deg/s (default {W_MAX_DEG_DEFAULT:.1f}, i.e. 0.6 rad/s)")
+    p.add_argument("--w-max", nargs="?", action=_RenamedWMax, help=argparse.SUPPRESS)
+    p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise in ideal mode, px (default 0)")
+    p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto",
+                   help="egl: PyBullet's hardware OpenGL renderer; tiny: its software TinyRenderer; "
+                        "auto (default): egl when it loads, else tiny")
     p.add_argument("--log", metavar="PATH.mcap", help="MCAP log (default: runs/run-YYYYmmdd-HHMMSS.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
     p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
@@ -71,7 +127,7 @@ def run(args) -> int:
                      goal_pose=tuple(args.goal_pose) if args.goal_pose else None, robot=args.robot,
                      controller=args.controller, criterion=args.criterion, features=args.features,
                      k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,
-                     gain=args.gain, v_max=args.v_max, w_max=args.w_max, noise_px=args.noise_px,
+                     gain=args.gain, v_max=args.v_max, w_max=math.radians(args.w_max_deg), noise_px=args.noise_px,
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight)
     log = None
