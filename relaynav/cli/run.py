@@ -157,7 +157,9 @@ def run(args) -> int:
         else:
             print(f"iterations {m.iterations}, sim time {m.sim_time_s:.2f} s, {result.n_features} features "
                   f"({m.features})")
-        print(f"final error {fmt(m.final_error_px, '.3f')} px, max tracking error {fmt(m.max_tracking_error_px, '.2f')} px")
+        tracking = (f"{fmt(m.max_tracking_error_px, '.2f')} px" if args.controller in ("planned", "potential")
+                    else "n/a (no plan: the reference is the goal)")
+        print(f"final error {fmt(m.final_error_px, '.3f')} px, max tracking error {tracking}")
         print(f"final pose error {fmt(m.final_position_error_m, '.4f')} m, {fmt(m.final_rotation_error_deg, '.3f')} deg; "
               f"path {m.path_length_m:.3f} m, straight-line deviation {fmt(m.straight_line_deviation, '.3f')}")
         print(f"min border margin {fmt(m.min_border_margin_px, '.1f')} px, min joint margin {fmt(m.min_joint_margin, '.2f')}")

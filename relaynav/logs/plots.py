@@ -4,6 +4,12 @@
 (d) error to the goal per image coordinate, (e) tracking error, (f) camera velocity;
 and the joint positions normalized to [-1, 1] (figures 19-21) for a robot run. Velocities
 are drawn in cm/s and deg/s, as in the paper. Matplotlib with the Agg backend only.
+
+A relay run's planned trajectories are drawn one colour per segment (the points of the
+pair of images that segment tracks); planned positions outside the image are marked;
+the 3D path shows camera frames (optical axis in blue) on equal axes; the tracking error
+is drawn only for a run with a plan (a classical controller regulates to the goal: its
+error is panel (d)).
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ __all__ = ["write_review_plots", "PLOT_FILES"]
 
 C_PLANNED, C_CURRENT, C_GOAL = "#1a73ff", "#00a000", "#e02020"
 C_U, C_V = "tab:blue", "tab:orange"
+C_OUTSIDE = "black"
+#: Segment colours of a relay plan (no red: the goal's colour; no green: the executed path's).
+C_SEGMENTS = ("#1a73ff", "#ff8c00", "#9b30ff", "#00a5a5", "#c71585", "#8b5a2b", "#708090")
 
 PLOT_FILES = {
     "overview": "overview.png",
@@ -46,6 +55,30 @@ def _planned_image_trajectory(log: RunLog):
     return None
 
 
+def has_plan(log: RunLog) -> bool:
+    """Whether the run tracked a planned trajectory (else its reference was the goal)."""
+    return _planned_image_trajectory(log) is not None
+
+
+def point_segments(log: RunLog, t: np.ndarray, s: np.ndarray) -> np.ndarray | None:
+    """(n,) 0-based relay segment of each planned point (by the middle of the time its
+    planned position is defined), or None for a run without relays."""
+    ho = handover_times_s(log)
+    if not ho:
+        return None
+    fin = np.isfinite(s[..., 0])
+    mid = np.array([np.median(t[fin[:, i]]) if fin[:, i].any() else np.nan for i in range(s.shape[1])])
+    seg = np.searchsorted(np.asarray(ho), mid, side="right")
+    return np.where(np.isfinite(mid), seg, -1)
+
+
+def outside_image(log: RunLog, s: np.ndarray) -> np.ndarray:
+    """Mask of the positions of ``s`` (..., 2) outside the image (NaN ones excluded)."""
+    u, v = s[..., 0], s[..., 1]
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(u) & ((u < -0.5) | (u > log.width - 0.5) | (v < -0.5) | (v > log.height - 0.5))
+
+
 def _draw_image_frame(ax, log: RunLog, title: str) -> None:
     W, H = log.width, log.height
     ax.plot([-0.5, W - 0.5, W - 0.5, -0.5, -0.5], [-0.5, -0.5, H - 0.5, H - 0.5, -0.5],
@@ -58,14 +91,21 @@ def _draw_image_frame(ax, log: RunLog, title: str) -> None:
     ax.grid(alpha=0.3)
 
 
-def _draw_trajectories(ax, s: np.ndarray, color: str, label: str) -> None:
+def _draw_trajectories(ax, s: np.ndarray, color, label: str, segments: np.ndarray | None = None) -> None:
+    """Trajectories of ``s`` (m, n, 2); with ``segments`` (n,), one colour per relay segment."""
+    colors = ([color] * s.shape[1] if segments is None else
+              [C_SEGMENTS[k % len(C_SEGMENTS)] if k >= 0 else "0.5" for k in segments])
+    labelled = set()
     for i in range(s.shape[1]):
-        ax.plot(s[:, i, 0], s[:, i, 1], color=color, lw=1.0,
-                label=label if i == 0 else None)
+        key = None if segments is None else int(segments[i])
+        name = label if segments is None else f"{label}: segment {key + 1} (I{key} to I{key + 1})"
+        ax.plot(s[:, i, 0], s[:, i, 1], color=colors[i], lw=1.0,
+                label=name if key not in labelled else None)
+        labelled.add(key)
     first = np.array([s[np.isfinite(s[:, i, 0]), i][0] if np.isfinite(s[:, i, 0]).any()
                       else [np.nan, np.nan] for i in range(s.shape[1])])
-    ax.plot(first[:, 0], first[:, 1], "o", color=color, mfc="none", ms=5,
-            label=f"{label}: start")
+    ax.scatter(first[:, 0], first[:, 1], marker="o", facecolors="none", edgecolors=colors, s=25,
+               label=f"{label}: start")
 
 
 def _draw_goal_points(ax, log: RunLog) -> None:
@@ -78,7 +118,13 @@ def panel_planned(ax, log: RunLog) -> None:
     if plan is None:
         _draw_image_frame(ax, log, f"(a) no planned trajectory ({log.controller}): goal only")
     else:
-        _draw_trajectories(ax, plan[1], C_PLANNED, "planned")
+        t, sp = plan
+        _draw_trajectories(ax, sp, C_PLANNED, "planned", point_segments(log, t, sp))
+        out = outside_image(log, sp)
+        if out.any():
+            n_points = int(out.any(axis=0).sum())
+            ax.plot(sp[..., 0][out], sp[..., 1][out], ".", color=C_OUTSIDE, ms=2.5,
+                    label=f"planned outside the image ({n_points} point{'s' if n_points > 1 else ''})")
         _draw_image_frame(ax, log, "(a) planned image trajectories")
     _draw_goal_points(ax, log)
     ax.legend(fontsize=7, loc="best")
@@ -86,7 +132,11 @@ def panel_planned(ax, log: RunLog) -> None:
 
 def panel_followed(ax, log: RunLog) -> None:
     if log.steps:
-        _draw_trajectories(ax, log.s_px, C_CURRENT, "followed")
+        plan = _planned_image_trajectory(log)
+        segments = None
+        if plan is not None and plan[1].shape[1] == log.s_px.shape[1]:
+            segments = point_segments(log, *plan)
+        _draw_trajectories(ax, log.s_px, C_CURRENT, "followed", segments)
     _draw_image_frame(ax, log, "(b) followed image trajectories")
     _draw_goal_points(ax, log)
     ax.legend(fontsize=7, loc="best")
@@ -130,14 +180,33 @@ def panel_path3d(ax, log: RunLog) -> None:
     allp = allp[np.isfinite(allp).all(axis=1)]
     centre = (allp.max(0) + allp.min(0)) / 2
     half = max(float((allp.max(0) - allp.min(0)).max()) / 2, 1e-3) * 1.1
+    frames = [log.T_world_goal]
+    if log.steps:
+        frames += [log.T_world_cam[k] for k in np.linspace(0, log.steps - 1, 6).round().astype(int)]
+    _draw_camera_frames(ax, frames, 0.25 * half)
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))  # equal axes: a straight line and its angles look as they are
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.set_title("(c) camera trajectory (world)")
     ax.legend(fontsize=7, loc="upper left")
+
+
+def _draw_camera_frames(ax, frames, length: float) -> None:
+    """Axes of camera frames (x red, y green, z = optical axis blue), ``length`` m long."""
+    labelled = False
+    for T in frames:
+        if not np.all(np.isfinite(T)):
+            continue
+        o = T[:3, 3]
+        for k, color in enumerate(("tab:red", "tab:green", "tab:blue")):
+            e = o + length * T[:3, k]
+            ax.plot([o[0], e[0]], [o[1], e[1]], [o[2], e[2]], color=color, lw=1.0,
+                    label="camera frames (x, y, optical axis)" if (k == 2 and not labelled) else None)
+        labelled = True
 
 
 def _coords_vs_time(ax, t, d, title, ylabel) -> None:
@@ -172,6 +241,13 @@ def panel_tracking_error(ax, log: RunLog) -> None:
     title = "(e) tracking error s(t) - s*(t)"
     if not log.steps:
         return _empty(ax, title)
+    if not has_plan(log):
+        ax.set_title(title)
+        ax.text(0.5, 0.5, f"no planned trajectory (controller {log.controller}):\n"
+                "the reference is the goal, see the error to the goal",
+                ha="center", va="center", transform=ax.transAxes)
+        ax.set_xlabel("time (s)")
+        return
     d = log.s_px - log.s_star_px
     if not np.isfinite(d).any():
         return _empty(ax, title + ": no planned positions")

@@ -115,6 +115,13 @@ def format_review(review: RunReview) -> str:
         lines.append(f"  metrics     unavailable: {review.metrics_error}")
     else:
         lines.append("  metrics (recomputed from the log)")
+        from relaynav.logs.plots import has_plan
+
+        planned = has_plan(log)
         for key, value in review.metrics.to_dict().items():
+            if key == "max_tracking_error_px" and not planned:
+                # without a plan the reference is the goal: that is the error to the goal
+                lines.append(f"    {key:<26}- (no planned trajectory)")
+                continue
             lines.append(f"    {key:<26}{_fmt(value)}")
     return "\n".join(lines)
