@@ -44,7 +44,7 @@ status 0 when the run converges."""
 EPILOG = """\
 examples:
   relaynav demo                          # log and figures in relaynav-demo/
-  relaynav demo --out /tmp/demo --json   # also print the run's metrics as JSON
+  relaynav demo --out my-demo --json     # also print the run's metrics as JSON
   relaynav demo --k-error 0.3            # the controller given intrinsics 30 % off"""
 
 
