@@ -32,7 +32,6 @@ from relaynav.errors import SimulationError
 from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
 
 
-
 def _package_data_dir() -> Path:
     """The package's ``datasets`` folder as a file-system path (PyBullet loads textures by
     path): the folder itself for a normal install, a temporary copy for a zipped one."""
