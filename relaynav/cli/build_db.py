@@ -21,17 +21,46 @@ without them. ``--resume`` works with either.
 
 from __future__ import annotations
 
-
+import sys
 
 from relaynav.cli.common import parse_intrinsics
 from relaynav.errors import InputError
 
 
+DESCRIPTION = """\
+Build (or resume) an image database. Two image sources:
+
+  --scene NAME   render a sweep of the scene's sweep region with a free camera: --count
+                 views spread over aim offsets, distance, tilt, tilt azimuth and roll
+                 (a scrambled Halton sequence seeded by --seed), at --width x --height
+  --images DIR   the PNG/JPEG images of a folder, any size (--K fx,fy,cx,cy for their
+                 intrinsics, else a 60 degree vertical field of view is assumed)
+
+Then: the features of each image, a retrieval index, the verification of each image
+with its --top-k retrieved images (a collineation with at least --min-inliers
+inliers), and the graph of verified pairs. --resume continues an interrupted build.
+
+--workers N computes the stages on a local Dask cluster of N single-threaded processes,
+--scheduler ADDRESS on an existing one (pip install "relaynav[dask]"); this process
+still renders the sweep and alone writes the database, which comes out the same."""
+
+EPILOG = """\
+examples:
+  relaynav build-db --scene poster-wall --out db/poster          # 300 views
+  relaynav build-db --scene poster-wall --count 50 --out db/small --quiet
+  relaynav build-db --images my_photos/ --K 1000,1000,640,360 --out db/photos
+  relaynav build-db --scene poster-wall --out db/poster --resume  # after an interruption
+  relaynav build-db --scene relief-blocks --out db/blocks --workers 2"""
+
+
 def register(subparsers) -> None:
+    import argparse
+
     p = subparsers.add_parser("build-db", help="build an image database (sweep of a scene or a folder of images)",
-                              description=__doc__.split("\n\n")[0])
+                              description=DESCRIPTION, epilog=EPILOG,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--scene", help="render a sweep of this scene (e.g. poster-wall)")
+    src.add_argument("--scene", help="render a sweep of this scene: a built-in name (poster-wall, relief-blocks) or a scene file")
     src.add_argument("--images", metavar="DIR", help="index the PNG/JPEG images of DIR instead")
     p.add_argument("--out", required=True, metavar="DB_DIR", help="database directory to create")
     p.add_argument("--count", type=int, default=300, help="sweep views to render (default 300)")
@@ -42,9 +71,10 @@ def register(subparsers) -> None:
     p.add_argument("--min-inliers", type=int, default=30, help="inliers for a graph edge (default 30)")
     p.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
     p.add_argument("--semi-local", action="store_true", help="semi-local constraints in retrieval votes")
-    p.add_argument("--K", help="fx,fy,cx,cy of the --images camera")
+    p.add_argument("--K", metavar="FX,FY,CX,CY", help="intrinsics of the --images camera, px")
     p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bars (they are shown only when standard error is a terminal)")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--workers", type=int, metavar="N",
                       help="compute the stages on a local Dask cluster of N processes (needs relaynav[dask])")
@@ -62,6 +92,7 @@ def run(args) -> int:
 
     if args.count < 1 or args.top_k < 1:
         raise InputError(f"--count and --top-k must be >= 1, got {args.count}, {args.top_k}")
+    progress = not args.quiet and sys.stderr.isatty()
     distributed = args.workers is not None or args.scheduler is not None
     if distributed:
         from relaynav.database.distributed import build_database_distributed, import_distributed
@@ -79,13 +110,13 @@ def run(args) -> int:
     else:
         source = FolderSource(args.images, K=None if args.K is None else parse_intrinsics(args.K))
     if distributed:
-        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=not args.quiet,
+        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=progress,
                                          workers=args.workers, scheduler=args.scheduler,
                                          image_transport=args.image_transport)
         print(f"dask: {rep.n_workers} workers; worker compute: images {rep.image_task_s:.1f} s, "
               f"retrieval {rep.retrieval_task_s:.1f} s, pairs {rep.pair_task_s:.1f} s")
     else:
-        rep = build_database(source, args.out, config, resume=args.resume, progress=not args.quiet)
+        rep = build_database(source, args.out, config, resume=args.resume, progress=progress)
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")
