@@ -46,13 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "EGL lines, OpenCV's log, Python warnings (hidden by default)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"relaynav.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"relaynav.cli.{name}":
-                continue  # command not part of this build yet
-            raise
-        module.register(sub)
+        importlib.import_module(f"relaynav.cli.{name}").register(sub)
     return parser
 
 

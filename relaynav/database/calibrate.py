@@ -1,4 +1,4 @@
-"""Self-calibration of the database camera from its verified collineations (issue 9, item 2).
+"""Self-calibration of the database camera from its verified collineations.
 
 The database's verified pairs are collineations of one plane between views of one
 camera: chained to a reference view (the best-connected image, shortest paths) they feed

@@ -1,4 +1,4 @@
-"""Feature measurement in rendered or real images for the servo (issue 3, item 4).
+"""Feature measurement in rendered or real images for the servo.
 
 1. :func:`match_start_goal`: Harris points of the start image matched to Harris points of
    the goal image. OpenCV SIFT matches (ratio test, USAC homography) give the collineation
@@ -35,6 +35,7 @@ class TrackerConfig:
     min_distance_px: float = 8.0
     border_px: int = 12
     match_radius_px: float = 2.0
+    ransac_threshold_px: float = 2.0  # the SIFT collineation's inlier bound
     klt_window_px: int = 21
     klt_levels: int = 3
     fb_max_px: float = 1.0
@@ -95,7 +96,8 @@ def match_start_goal(img_start, img_goal, cfg: TrackerConfig = TrackerConfig()) 
             f"only {len(good)} SIFT matches between the start and goal images: they share too little")
     pf = np.array([kf[m.queryIdx].pt for m in good])
     p0 = np.array([k0[m.trainIdx].pt for m in good])
-    G, mask = cv2.findHomography(pf, p0, cv2.USAC_MAGSAC, 2.0, maxIters=5000, confidence=0.9999)
+    G, mask = cv2.findHomography(pf, p0, cv2.USAC_MAGSAC, cfg.ransac_threshold_px, maxIters=5000,
+                                 confidence=0.9999)
     if G is None or mask.sum() < cfg.min_matches:
         raise DegenerateGeometryError("no consistent homography between the start and goal images")
     n_sift = int(mask.sum())
@@ -246,7 +248,7 @@ class ImageFeatureTracker:
         if len(v) < 8:
             return
         try:
-            G, mask = cv2.findHomography(self.x_goal_px[v], self.pts[v], cv2.USAC_MAGSAC, 2.0)
+            G, mask = cv2.findHomography(self.x_goal_px[v], self.pts[v], cv2.USAC_MAGSAC, self.cfg.outlier_px)
         except cv2.error:
             return
         if G is None:
