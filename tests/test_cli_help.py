@@ -83,13 +83,14 @@ def test_help_speaks_user_words(name, parser):
 
 
 def test_w_max_is_in_degrees_per_second(monkeypatch):
-    import relaynav.servo.task as task
+    import relaynav.tasks as task
+    from relaynav.errors import InputError
 
     seen = {}
 
     def fake_run_task(cfg, **kw):
         seen["cfg"] = cfg
-        raise task.InputError("stop here")
+        raise InputError("stop here")
 
     monkeypatch.setattr(task, "run_task", fake_run_task)
     assert main(["run", "--w-max-deg", "30", "--no-log"]) == 2

@@ -164,8 +164,8 @@ class RelayChainData:
 # --------------------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
-class _ChainPoses:
-    """Steps 1-3: the links, the composed homographies, the normal and the relay poses."""
+class ChainPoses:
+    """Steps 1-3: the links, the composed homographies, the normal and every chain image's pose."""
 
     links: tuple  # ChainLink per link
     det: np.ndarray  # (N+1,) det Ĥ_i
@@ -182,7 +182,13 @@ class _ChainPoses:
         return self.choice.n
 
 
-def _chain_poses(chain: RelayChainData, K, threshold_px, normal_prior, max_transfer_error_px) -> _ChainPoses:
+def localize_chain(chain: RelayChainData, K, *, threshold_px: float = 1.0, normal_prior=None,
+                   max_transfer_error_px: float = 2.0) -> ChainPoses:
+    """The pose of every chain image in the goal frame (spec section 4, steps 1-3).
+
+    Raises :class:`ChainSignError` or :class:`ChainInconsistentError` (naming the link)
+    when the chain is inconsistent.
+    """
     N = chain.n_links
     links = tuple(link_collineation(i, *chain.link(i), threshold_px=threshold_px) for i in range(1, N + 1))
     H_pairs = [link_homography(lk, K) for lk in links]
@@ -199,7 +205,7 @@ def _chain_poses(chain: RelayChainData, K, threshold_px, normal_prior, max_trans
     tr_max, tr_rms = chain_errors(H, n, links, K)
     if np.any(tr_max > max_transfer_error_px):
         _refuse_chain(H_pairs, links, K, normal_prior, tr_max, max_transfer_error_px)
-    return _ChainPoses(links, det, choice, R, b, c, d_ratio, tr_max, tr_rms)
+    return ChainPoses(links, det, choice, R, b, c, d_ratio, tr_max, tr_rms)
 
 
 def _refuse_chain(H_pairs, links, K, normal_prior, tr_max, bound_px):
@@ -235,7 +241,7 @@ class _Timing:
     half_windows: np.ndarray  # (N+1,) half-width of the hand-over window at each relay
 
 
-def _chain_timing(poses: _ChainPoses, d_goal, v_max, w_max, criterion, blend) -> _Timing:
+def _chain_timing(poses: ChainPoses, d_goal, v_max, w_max, criterion, blend) -> _Timing:
     R, c = poses.R, poses.c
     N = len(R) - 1
     trans = d_goal * np.linalg.norm(np.diff(c, axis=0), axis=1)
@@ -282,7 +288,7 @@ class _PairDepths:
         return self.z0[:, None] * to_homogeneous(self.link.x_prev_px)
 
 
-def _pair_depths(poses: _ChainPoses, i: int, K, depth_source: str) -> _PairDepths:
+def _pair_depths(poses: ChainPoses, i: int, K, depth_source: str) -> _PairDepths:
     R, b, n = poses.R, poses.b, poses.n
     lk = poses.links[i - 1]
     Kinv = np.linalg.inv(K)
@@ -336,7 +342,7 @@ def _pair_depths(poses: _ChainPoses, i: int, K, depth_source: str) -> _PairDepth
     return _PairDepths(lk, A, gamma, L, z0, zf, resid, n_plane_depth, n_dropped)
 
 
-def _segments(poses: _ChainPoses, pairs, tm: _Timing, d_goal: float) -> tuple:
+def _segments(poses: ChainPoses, pairs, tm: _Timing, d_goal: float) -> tuple:
     """Step 5, the pieces: each link's points on its own segment and predicted on the adjacent ones."""
     N = len(pairs)
     d_ratio, t_knots = poses.d_ratio, tm.timing.t
@@ -364,7 +370,7 @@ def _segments(poses: _ChainPoses, pairs, tm: _Timing, d_goal: float) -> tuple:
     return tuple(segments)
 
 
-def _corner_jumps(poses: _ChainPoses, tm: _Timing, d_goal: float, criterion: str):
+def _corner_jumps(poses: ChainPoses, tm: _Timing, d_goal: float, criterion: str):
     """``|Δv|``, ``|Δω|`` of the planned twist at each interior relay (per unit normalized time)."""
     R, c, rv = poses.R, poses.c, tm.rotvec_rel
     sigma, t_knots = tm.timing.sigma, tm.timing.t
@@ -427,7 +433,8 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
     K, criterion = _check_planner_inputs(
         chain, K, criterion, depth_source, {"d_goal": d_goal, "max_transfer_error_px": max_transfer_error_px,
                                             "v_max": v_max, "w_max": w_max, "threshold_px": threshold_px}, blend)
-    poses = _chain_poses(chain, K, threshold_px, normal_prior, max_transfer_error_px)
+    poses = localize_chain(chain, K, threshold_px=threshold_px, normal_prior=normal_prior,
+                           max_transfer_error_px=max_transfer_error_px)
     tm = _chain_timing(poses, d_goal, v_max, w_max, criterion, blend)
     pairs = [_pair_depths(poses, i, K, depth_source) for i in range(1, chain.n_links + 1)]
     segments = _segments(poses, pairs, tm, d_goal)
@@ -454,5 +461,5 @@ def plan_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "
                      _segments=segments, _rotvec_rel=tm.rotvec_rel, _half_windows=tm.half_windows)
 
 
-__all__ = ["ChainInconsistentError", "ChainSignError", "DEPTH_SOURCES", "RelayChainData", "RelayDiagnostics",
+__all__ = ["ChainInconsistentError", "ChainPoses", "ChainSignError", "DEPTH_SOURCES", "localize_chain", "RelayChainData", "RelayDiagnostics",
            "RelayPlan", "RelaySegment", "compose_chain", "plan_relay"]

@@ -1,0 +1,286 @@
+"""The optimal path through the image memory: relays as feature sources (spec section 8).
+
+The paper's relay path visits every relay pose (:mod:`relaynav.planning.relay`); the
+relays are needed for their *features*, not their poses. Once the chain gives the start
+pose ``(R_0, c̄_0)`` in the goal frame (spec section 4, the normal fixed), the camera
+follows the section 3 path from start to goal,
+
+    R(t) = R_0 (R_0^T)^q(t),     c̄(t) = (1 - q(t)) c̄_0,
+
+and at each time the servo is fed with the features of whichever chain images see what
+the planned camera sees. Each image ``r`` of the chain (``I_0`` the start ... ``I_N`` the
+goal) is a *source* of plane points ``x_r`` (its links' matched corners), localized by the
+chain; a point's goal-frame position is ``X_f = R_r^T (Z_r K̂^-1 x_r - b̄_r)`` with the plane
+depth ``Z_r = d_r / (n_r^T K̂^-1 x_r)`` (``n_r = R_r n``, ``d_r = 1 - n^T c̄_r`` in units of
+``d^f``), and its planned image at ``t`` is ``x(t) ~ K̂ R(t) (X_f - c̄(t))``, the depth
+``d̂^f`` times the third component (equivalently ``K̂ H_{t<-r} K̂^-1 x_r`` of spec section 8).
+
+Visibility weights (spec section 8, Garcia-Aracil et al., T-RO 2005): each point's weight
+``W`` is the product of smooth ramps of its margins — inside the image by more than
+``margin_px``, the angle between its viewing rays from image ``r`` and from the planned
+camera under ``max_angle_deg``, the scale ratio ``Z_t / Z_r`` within ``[1/max_scale,
+max_scale]`` — so that features enter and leave without a jump of the command. Near the
+goal the goal image's own points take over: the other sources fade out as the goal's
+weighted count rises (their predictions carry the chain's error; the goal's are exact).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from relaynav.errors import InputError, PlanningError
+from relaynav.geometry.camera import check_intrinsics, to_homogeneous
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
+from relaynav.planning.relay import RelayChainData, localize_chain
+from relaynav.planning.timing import check_criterion, check_normalized_time, timing_peak, timing_q
+
+#: starting values of spec section 8, to tune, not laws.
+DEFAULT_MARGIN_PX = 20.0  # at 640 px width; scaled with the image width
+DEFAULT_MAX_ANGLE_DEG = 45.0
+DEFAULT_MAX_SCALE = 2.0
+#: a view is covered when this many features of weight >= 0.5 span COVERAGE_AREA of the image.
+COVERAGE_MIN_FEATURES = 12
+COVERAGE_AREA = 0.10
+
+
+def _ramp(u):
+    """Smoothstep of ``u`` clipped to [0, 1]: 0 below 0, 1 above 1, C1 in between."""
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass(frozen=True)
+class CoverageSample:
+    """Coverage of the planned view at normalized time ``t``.
+
+    n_usable : features of weight >= 0.5; area_fraction : their convex hull over the image
+    area; covered : both above the section 8 bounds; sources : (r, n_usable_r) per source.
+    """
+
+    t: float
+    n_usable: int
+    area_fraction: float
+    covered: bool
+    sources: tuple
+
+
+@dataclass(frozen=True, eq=False)
+class OptimalRelayPlan:
+    """The straight start-to-goal path with the chain images as feature sources.
+
+    Normalized time ``t`` in [0, 1]. Features of all sources are stacked; ``source_of``
+    gives each row's source image (0 = start, N = goal) and ``x_source_px`` its position
+    there.
+
+    Attributes
+    ----------
+    K : (3, 3) K̂. d_goal : d̂^f. criterion : the timing law.
+    R0 : (3, 3) goal frame seen from the start camera; c0_scaled : (3,) start centre / d^f.
+    n : (3,) plane normal in the goal frame.
+    X_goal : (m, 3) every feature's position in the goal frame, units of d^f.
+    source_of : (m,) int. x_source_px : (m, 2). source_R, source_c : per source pose.
+    chain_error_px : (N,) the chain check of each link (max px).
+    """
+
+    K: np.ndarray
+    d_goal: float
+    criterion: str
+    R0: np.ndarray
+    c0_scaled: np.ndarray
+    n: np.ndarray
+    X_goal: np.ndarray
+    source_of: np.ndarray
+    x_source_px: np.ndarray
+    source_R: np.ndarray
+    source_c: np.ndarray
+    chain_error_px: np.ndarray
+    image_size: tuple
+    margin_px: float
+    max_angle_deg: float
+    max_scale: float
+
+    @property
+    def n_sources(self) -> int:
+        return len(self.source_R)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.X_goal)
+
+    @property
+    def goal_rows(self) -> np.ndarray:
+        """Rows of the goal image's own features."""
+        return np.flatnonzero(self.source_of == self.n_sources - 1)
+
+    @property
+    def theta0_rad(self) -> float:
+        return float(np.linalg.norm(rotvec_from_matrix(self.R0)))
+
+    def _poses(self, t1):
+        """(m, 3, 3) goal frame seen from the planned camera, (m, 3) its centre / d^f."""
+        q = timing_q(t1, self.criterion)
+        rv = rotvec_from_matrix(self.R0.T)
+        R = np.einsum("ij,mjk->mik", self.R0, matrix_from_rotvec(np.outer(q, rv)).reshape(-1, 3, 3))
+        c = (1.0 - q)[:, None] * self.c0_scaled
+        return R, c
+
+    def camera_pose(self, t):
+        """4x4 ``T_goal_cam`` (units of d_goal); t (m,) gives (m, 4, 4)."""
+        t1, scalar = check_normalized_time(t)
+        R, c = self._poses(t1)
+        T = np.tile(np.eye(4), (len(t1), 1, 1))
+        T[:, :3, :3] = np.transpose(R, (0, 2, 1))
+        T[:, :3, 3] = self.d_goal * c
+        return T[0] if scalar else T
+
+    def _cam_points(self, t1):
+        R, c = self._poses(t1)
+        return np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :])  # (m, n, 3), units of d^f
+
+    def points(self, t):
+        """Planned pixel positions of every feature: (m_feat, 2) or (m, m_feat, 2)."""
+        t1, scalar = check_normalized_time(t)
+        P = self._cam_points(t1)
+        h = P @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = h[..., :2] / h[..., 2:3]
+        return x[0] if scalar else x
+
+    def depths(self, t):
+        """Planned depths (units of d_goal): (m_feat,) or (m, m_feat)."""
+        t1, scalar = check_normalized_time(t)
+        z = self.d_goal * self._cam_points(t1)[..., 2]
+        return z[0] if scalar else z
+
+    def weights(self, t):
+        """Visibility weights in [0, 1] of every feature: (m_feat,) or (m, m_feat) (module doc)."""
+        t1, scalar = check_normalized_time(t)
+        R, c = self._poses(t1)
+        P = np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :])
+        W_img, H_img = self.image_size
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = P @ self.K.T
+            x = h[..., :2] / h[..., 2:3]
+        border = np.minimum.reduce([x[..., 0] + 0.5, W_img - 0.5 - x[..., 0], x[..., 1] + 0.5, H_img - 0.5 - x[..., 1]])
+        w_img = _ramp(np.nan_to_num(border, nan=-1.0) / self.margin_px)
+        # viewing rays from the source camera and from the planned camera
+        ray_r = self.X_goal - self.source_c[self.source_of]
+        ray_t = self.X_goal[None] - c[:, None, :]
+        cosang = np.einsum("nj,mnj->mn", ray_r, ray_t) / (
+            np.linalg.norm(ray_r, axis=1)[None] * np.linalg.norm(ray_t, axis=2))
+        ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+        w_ang = _ramp((self.max_angle_deg - ang) / (self.max_angle_deg / 3.0))
+        z_r = np.einsum("nj,nj->n", self.source_R[self.source_of][:, 2, :], ray_r)
+        z_t = P[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ls = np.abs(np.log(np.where(z_t > 0, z_t / z_r[None], np.nan)) / np.log(self.max_scale))
+        w_scale = _ramp(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
+        w = w_img * w_ang * w_scale * (z_t > 0)
+        # The goal's own points take over near the goal (their positions are exact there).
+        goal = self.source_of == self.n_sources - 1
+        s_goal = w[:, goal].sum(axis=1)
+        fade = 1.0 - _ramp((s_goal - COVERAGE_MIN_FEATURES) / COVERAGE_MIN_FEATURES)
+        w = np.where(goal[None], w, w * fade[:, None])
+        return w[0] if scalar else w
+
+    def coverage(self, t) -> CoverageSample:
+        """How well the planned view at ``t`` is covered by usable features (spec section 8)."""
+        import cv2
+
+        w = self.weights(float(t))
+        x = self.points(float(t))
+        use = w >= 0.5
+        area = 0.0
+        if use.sum() >= 3:
+            hull = cv2.convexHull(x[use].astype(np.float32))
+            area = float(cv2.contourArea(hull)) / (self.image_size[0] * self.image_size[1])
+        per = tuple((int(r), int(np.sum(use & (self.source_of == r)))) for r in range(self.n_sources))
+        return CoverageSample(float(t), int(use.sum()), area,
+                              bool(use.sum() >= COVERAGE_MIN_FEATURES and area >= COVERAGE_AREA), per)
+
+    def duration(self, v_max: float, w_max: float) -> float:
+        """Seconds so that |v| <= v_max (m/s) and |ω| <= w_max (rad/s) (spec section 3)."""
+        for name, val in (("v_max", v_max), ("w_max", w_max)):
+            if not np.isfinite(val) or val <= 0:
+                raise InputError(f"{name} must be a positive finite speed, got {val!r}")
+        T = max(self.d_goal * float(np.linalg.norm(self.c0_scaled)) / v_max, self.theta0_rad / w_max)
+        return timing_peak(self.criterion) * T
+
+    def reference(self, t_s: float, duration_s: float, dt_s: float):
+        """``(s* (m, 2), ds*/dt px/s (m, 2), depths (m,), weights (m,))`` at real time ``t_s``.
+
+        The feed-forward is the secant over ``dt_s`` (the twist is held over a control
+        period); after the plan's end the reference holds at the goal with zero velocity.
+        """
+        if duration_s <= 0:
+            s = self.points(1.0)
+            return s, np.zeros_like(s), self.depths(1.0), self.weights(1.0)
+        t = min(max(t_s / duration_s, 0.0), 1.0)
+        t2 = min(max((t_s + dt_s) / duration_s, 0.0), 1.0)
+        s = self.points(t)
+        ds = (self.points(t2) - s) / dt_s if t_s < duration_s else np.zeros_like(s)
+        return s, ds, self.depths(t), self.weights(t)
+
+
+def source_points(chain: RelayChainData, poses) -> list[np.ndarray]:
+    """The plane points of each chain image (0 = start ... N = goal), (n_r, 2) px each."""
+    links = poses.links
+    out = [links[0].plane_points()[0]]
+    for lk in links:
+        out.append(lk.plane_points()[1])
+    return out
+
+
+def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "energy", *,
+                       image_size=(640, 480), max_transfer_error_px: float = 3.0, normal_prior=None,
+                       threshold_px: float = 1.0, margin_px: float | None = None,
+                       max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG,
+                       max_scale: float = DEFAULT_MAX_SCALE) -> OptimalRelayPlan:
+    """Plan the straight start-to-goal path through a relay chain (module doc, spec section 8).
+
+    Parameters
+    ----------
+    chain : the links' matched points (as for :func:`relaynav.planning.relay.plan_relay`).
+    K : (3, 3) intrinsics estimate. d_goal : d̂^f. criterion : "energy" or "acceleration".
+    image_size : (W, H) px of the camera's images.
+    max_transfer_error_px : bound of the chain check (spec section 4).
+    margin_px : the border ramp of the weights (default 20 px at 640 px width).
+    max_angle_deg, max_scale : viewing-angle and scale limits of a usable feature.
+
+    Raises
+    ------
+    InputError, PlanningError (the chain's errors, naming the link).
+    """
+    criterion = check_criterion(criterion)
+    K = check_intrinsics(K)
+    W, H = int(image_size[0]), int(image_size[1])
+    if W < 8 or H < 8:
+        raise InputError(f"image_size must be (W, H) in px, got {image_size!r}")
+    if not (np.isfinite(d_goal) and d_goal > 0):
+        raise InputError(f"d_goal must be a positive distance, got {d_goal!r}")
+    poses = localize_chain(chain, K, threshold_px=threshold_px, normal_prior=normal_prior,
+                           max_transfer_error_px=max_transfer_error_px)
+    Kinv = np.linalg.inv(K)
+    X, src, xs = [], [], []
+    for r, x in enumerate(source_points(chain, poses)):
+        m = to_homogeneous(x) @ Kinv.T
+        n_r = poses.R[r] @ poses.n
+        Z = poses.d_ratio[r] / (m @ n_r)
+        if np.any(~np.isfinite(Z) | (Z <= 0)):
+            raise PlanningError(f"chain image {r}: plane points behind its camera with the chain geometry")
+        Xf = (Z[:, None] * m - poses.b[r]) @ poses.R[r]  # R_r^T (X_r - b̄_r), row-wise
+        X.append(Xf)
+        src.append(np.full(len(x), r))
+        xs.append(x)
+    return OptimalRelayPlan(
+        K=K, d_goal=float(d_goal), criterion=criterion, R0=poses.R[0], c0_scaled=poses.c[0], n=poses.n,
+        X_goal=np.vstack(X), source_of=np.concatenate(src), x_source_px=np.vstack(xs),
+        source_R=poses.R, source_c=poses.c, chain_error_px=poses.transfer_max_px, image_size=(W, H),
+        margin_px=float(margin_px if margin_px is not None else DEFAULT_MARGIN_PX * W / 640.0),
+        max_angle_deg=float(max_angle_deg), max_scale=float(max_scale))
+
+
+__all__ = ["COVERAGE_AREA", "COVERAGE_MIN_FEATURES", "CoverageSample", "OptimalRelayPlan", "plan_optimal_relay",
+           "source_points"]
