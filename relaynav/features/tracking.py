@@ -128,8 +128,8 @@ def match_start_goal(img_start, img_goal, cfg: TrackerConfig = TrackerConfig()) 
 
 def transfer_points(img_src, img_dst, x_src_px: np.ndarray, cfg: TrackerConfig = TrackerConfig()):
     """Find points of one image in another: the SIFT homography of the dominant plane
-    predicts each point, and pyramidal KLT from ``img_src`` at the point to ``img_dst``
-    (started at the prediction) refines it. The points may come from any detector: KLT
+    predicts each point, and pyramidal KLT from the source image warped by it (at the
+    prediction) to ``img_dst`` refines it. The points may come from any detector: KLT
     finds the same physical point, where snapping to this module's corners would not.
 
     Returns ``(x_dst_px (n, 2), found (n,) bool)``; used at a relay hand-over to find the
@@ -139,14 +139,19 @@ def transfer_points(img_src, img_dst, x_src_px: np.ndarray, cfg: TrackerConfig =
     y = np.column_stack([x_src_px, np.ones(len(x_src_px))]) @ m.G_start_goal.T
     pred = y[:, :2] / y[:, 2:3]
     g_src, g_dst = to_gray(img_src), to_gray(img_dst)
+    # The source image warped into the destination's geometry by the collineation: its
+    # patch at each predicted position is the point's patch as the destination sees it
+    # (rotation, scale and perspective removed for plane points), which KLT from the raw
+    # source image cannot match once the views differ by more than a few tens of degrees.
+    h, wd = g_dst.shape
+    warped = cv2.warpPerspective(g_src, m.G_start_goal, (wd, h), flags=cv2.INTER_LINEAR)
     w = cfg.klt_window_px
-    p0 = np.asarray(x_src_px, np.float32).reshape(-1, 1, 2)
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(g_src, g_dst, p0, pred.astype(np.float32).reshape(-1, 1, 2).copy(),
+    p0 = pred.astype(np.float32).reshape(-1, 1, 2)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, g_dst, p0, p0.copy(),
                                          winSize=(w, w), maxLevel=cfg.klt_levels,
                                          criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003),
                                          flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p1 = p1.reshape(-1, 2).astype(float)
-    h, wd = g_dst.shape
     found = (st.ravel() == 1) & (np.linalg.norm(p1 - pred, axis=1) < 3.0)
     found &= (p1[:, 0] >= cfg.border_px) & (p1[:, 0] < wd - cfg.border_px)
     found &= (p1[:, 1] >= cfg.border_px) & (p1[:, 1] < h - cfg.border_px)

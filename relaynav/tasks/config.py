@@ -19,6 +19,9 @@ PLAN_SPEED_FRACTION = 0.6
 #: by ``k_error``), the database's self-calibrated K, or the latter when it exists.
 K_SOURCES = ("user", "db", "auto")
 
+#: The camera's path through relay images: straight from start to goal, or through every relay pose.
+RELAY_PATHS = ("optimal", "relays")
+
 
 @dataclass(frozen=True)
 class TaskConfig:
@@ -35,6 +38,9 @@ class TaskConfig:
         calibration, else "user"); see :func:`relaynav.database.calibrate.resolve_intrinsics`.
     k_db : the database directory whose calibration "db" and "auto" read (a relay task
         uses its own database when this is None).
+    relay_path : a relay task's path: "optimal" (the straight start-to-goal path, the relay
+        images as feature sources, spec section 8) or "relays" (the paper's path through
+        every relay pose, spec section 4).
     v_max, w_max : camera speed limits, m/s and rad/s.
     """
 
@@ -62,6 +68,7 @@ class TaskConfig:
     joint_weight: float = 1.0
     k_source: str = "user"
     k_db: str | None = None
+    relay_path: str = "optimal"
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
@@ -78,6 +85,8 @@ class TaskConfig:
             raise InputError(f"depth_error must be positive, got {self.depth_error}")
         if not (self.max_time_s > 0 and self.dt_s > 0):
             raise InputError("max_time_s and dt_s must be positive")
+        if self.relay_path not in RELAY_PATHS:
+            raise InputError(f"unknown relay path {self.relay_path!r}; expected one of {', '.join(RELAY_PATHS)}")
         if self.k_source not in K_SOURCES:
             raise InputError(f"unknown k_source {self.k_source!r}; expected one of {', '.join(K_SOURCES)}")
 
@@ -100,4 +109,4 @@ def pose_from_6(values, name: str) -> np.ndarray:
     return make_pose(matrix_from_rotvec_deg(v[3:]), v[:3])
 
 
-__all__ = ["K_SOURCES", "PLAN_SPEED_FRACTION", "TaskConfig", "pose_from_6"]
+__all__ = ["K_SOURCES", "PLAN_SPEED_FRACTION", "RELAY_PATHS", "TaskConfig", "pose_from_6"]

@@ -3,7 +3,9 @@
 The start image is acquired in the simulator, the goal image rendered at the goal pose;
 the image database gives the relay chain (``ImageDatabase.query``), the N-image planner
 the trajectories (``plan_relay``), and the servo goes through the chain with blended
-hand-overs (:mod:`relaynav.servo.relay`). The camera renders at the database's image
+hand-overs (:mod:`relaynav.servo.relay`), or, by default, along the straight
+start-to-goal path with the chain images as feature sources
+(:mod:`relaynav.planning.optimal_relay`, :mod:`relaynav.servo.feature_sources`). The camera renders at the database's image
 size: the relays were taken by the same camera. Nothing here uses the database's
 ground-truth poses.
 """
@@ -84,7 +86,9 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     """
     from relaynav.database import ImageDatabase
     from relaynav.features.tracking import match_start_goal
+    from relaynav.planning.optimal_relay import plan_optimal_relay
     from relaynav.planning.relay import RelayChainData, plan_relay
+    from relaynav.servo.feature_sources import SourceImageFeatures, WeightedPlannedController
     from relaynav.servo.relay import RelayController, RelayImageFeatures
 
     if cfg.controller != "planned":
@@ -127,30 +131,54 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         except DegenerateGeometryError as exc:
             return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
         chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
+        gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
+        tt = np.linspace(0, 1, 201)
         try:
-            plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
-                              max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max, w_max=cfg.plan_w_max)
+            if cfg.relay_path == "optimal":
+                plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                                          image_size=(ep.width_px, ep.height_px),
+                                          max_transfer_error_px=max_chain_error_px)
+            else:
+                plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                                  max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max,
+                                  w_max=cfg.plan_w_max)
         except PlanningError as exc:
             return refused(f"no plan: {exc}")
         duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
-        gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
-        ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
-        feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
-        tt = np.linspace(0, 1, 201)
+        if cfg.relay_path == "optimal":
+            ctrl = WeightedPlannedController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
+            feats = SourceImageFeatures(plan, duration, relay_imgs, start_rgb)
+            coverage = [plan.coverage(t) for t in np.linspace(0, 1, 21)]
+            diagnostics = {"path": "optimal", "n_sources": plan.n_sources, "n_features": plan.n_points,
+                           "chain_error_px": [float(e) for e in plan.chain_error_px],
+                           "coverage": [dataclasses.asdict(c) for c in coverage],
+                           "covered_everywhere": all(c.covered for c in coverage),
+                           "theta0_deg": float(np.degrees(plan.theta0_rad)),
+                           "start_distance_m": float(d_hat * np.linalg.norm(plan.c0_scaled))}
+            summary = {"relays": relays, "path": "optimal", "coverage": diagnostics["coverage"]}
+        else:
+            ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
+            feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
+            diagnostics = {"path": "relays", **plan.diagnostics.to_dict()}
+            summary = {"relays": relays, "path": "relays",
+                       "segment_times_s": [t * duration for t in plan.segment_times]}
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "db": str(db_dir), "k_source_used": used,
                                  "relays": relays, "chain": chain_info},
                          s_goal_px=ctrl.s_goal_px, controller=RELAY_CONTROLLER,
                          T_world_plan=ep.T_world_goal @ plan.camera_pose(tt), t_plan_s=tt * duration,
-                         plan_summary={"relays": relays,
-                                       "segment_times_s": [t * duration for t in plan.segment_times]})
+                         plan_summary=summary)
         res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
                                    plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
                                    log_path=log_path, log=log, progress=progress)
-        for i, tr in feats.trackers.items():
-            feats.lost_per_segment[i] = dict(tr.lost)
-        chain_info = {**chain_info, "handover_found": feats.handover_found,
-                      "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
-        return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, plan.diagnostics.to_dict(),
+        if cfg.relay_path == "optimal":
+            chain_info = {**chain_info, "sources_found": feats.found,
+                          "tracks_lost": {str(k): v for k, v in feats.lost.items()}}
+        else:
+            for i, tr in feats.trackers.items():
+                feats.lost_per_segment[i] = dict(tr.lost)
+            chain_info = {**chain_info, "handover_found": feats.handover_found,
+                          "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
+        return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, diagnostics,
                                duration, K_hat, Path(log_path) if log_path else None, res, k_source=used)
 
 

@@ -1,0 +1,182 @@
+"""Servo on the optimal relay path: weighted features from several source images (spec section 8).
+
+The plan (:class:`relaynav.planning.optimal_relay.OptimalRelayPlan`) stacks the features
+of every chain image with a visibility weight ``W`` each. The control law is the
+weighted one of Garcia-Aracil et al. (T-RO 2005):
+
+    e_W = W (s - s*),   L_W = W L̂,   T_c = -λ L_W^+ e_W + L_W^+ W ds*/dt
+
+so features enter and leave without a jump in the command, and :class:`SourceImageFeatures`
+measures each source's features from the moment their weight rises (found in the live
+image from the source image, then tracked) until it has fallen back to zero. A feature
+that is not measured is NaN, never a number.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relaynav.errors import DegenerateGeometryError, RelaynavError
+from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_px
+from relaynav.servo.interaction import interaction_matrix, limit_twist
+
+
+class WeightedPlannedController:
+    """Tracks an optimal relay plan with the weighted control law (module doc)."""
+
+    name = "planned"
+
+    def __init__(self, plan, K: np.ndarray, gains: ServoGains, duration_s: float, period_s: float):
+        self.plan = plan
+        self.K = np.asarray(K, dtype=float)
+        self.gains = gains
+        self.duration_s = float(duration_s)
+        self.period_s = float(period_s)
+        self.s_goal_px = plan.points(1.0)
+        self.goal_rows = plan.goal_rows
+        self.handovers = 0
+        self._primary = 0
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray) -> ControlOutput:
+        s_star, ds, z, w = self.plan.reference(t_s, self.duration_s, self.period_s)
+        v = valid & np.all(np.isfinite(s_px), axis=1) & (w > 0) & np.all(np.isfinite(s_star), axis=1) & (z > 0)
+        if v.sum() < 4:
+            raise RelaynavError(f"fewer than 4 weighted features measured at t = {t_s:.2f} s: the view is not "
+                                "covered")
+        W = np.repeat(w[v], 2)
+        L = W[:, None] * interaction_matrix(s_star[v], z[v], self.K)
+        Lp = np.linalg.pinv(L, rcond=1e-10)
+        twist = -self.gains.gain * Lp @ (W * (s_px[v] - s_star[v]).ravel()) + Lp @ (W * ds[v].ravel())
+        twist, sat = limit_twist(twist, self.gains.v_max, self.gains.w_max)
+        # the source that weighs most: a hand-over when it changes
+        src = self.plan.source_of
+        primary = int(np.argmax(np.bincount(src[v], weights=w[v], minlength=self.plan.n_sources)))
+        if primary != self._primary:
+            self.handovers += 1
+            self._primary = primary
+        used = v & (w >= 0.5)
+        s_ref = np.where((w > 0)[:, None], s_star, np.nan)
+        goal = np.zeros(len(v), dtype=bool)
+        goal[self.goal_rows] = True
+        goal_err = mean_distance_px(s_px, self.s_goal_px, valid & goal & np.all(np.isfinite(s_px), axis=1))
+        return ControlOutput(twist, s_ref, mean_distance_px(s_px, s_star, used if used.any() else v),
+                             goal_err, sat)
+
+
+class SourceImageFeatures:
+    """Measures the features of every source image whose weight is, or is about to be, non-zero.
+
+    ``source_images``: RGB images of the chain, index r = plan's source (0 the start image,
+    the last the goal image). A source's features are found in the live frame when its
+    weight rises (``lead_s`` ahead): the source image is warped by the plan's predicted
+    collineation into the live view and each feature aligned there by KLT (the warped
+    patch looks as the live camera sees it); then tracked
+    (:class:`relaynav.features.tracking.ImageFeatureTracker`, re-aligned on the source
+    image's own patches when the camera is back near its view). Features of an active
+    source that are not measured are looked for again every ``refind_every`` steps.
+    """
+
+    name = "image"
+
+    def __init__(self, plan, duration_s: float, source_images, start_frame_rgb, lead_s: float = 0.5,
+                 tracker_config=None, refind_every: int = 5, find_radius_px: float = 4.0):
+        from relaynav.features.tracking import ImageFeatureTracker, TrackerConfig
+
+        self.cfg = tracker_config or TrackerConfig()
+        self.plan, self.duration_s, self.lead_s = plan, float(duration_s), float(lead_s)
+        self.images = list(source_images)
+        if len(self.images) != plan.n_sources:
+            raise RelaynavError(f"{len(self.images)} source images for a plan of {plan.n_sources} sources")
+        self.rows = [np.flatnonzero(plan.source_of == r) for r in range(plan.n_sources)]
+        x0 = plan.x_source_px[self.rows[0]]
+        self.trackers = {0: ImageFeatureTracker(start_frame_rgb, x0, x0, self.cfg, goal_image=self.images[0])}
+        self.refind_every, self.find_radius_px = int(refind_every), float(find_radius_px)
+        self._step = 0
+        self.found = []  # (source, t_s, found, total) each time a source's features are looked for
+        self.lost = {}  # source -> tracks lost by cause
+
+    def _needed(self, t_s: float) -> set:
+        need = set()
+        for tt in (t_s, t_s + self.lead_s):
+            t = min(max(tt / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
+            w = self.plan.weights(t)
+            need |= {r for r in range(self.plan.n_sources) if np.any(w[self.rows[r]] > 0)}
+        return need
+
+    def _find(self, r: int, gray: np.ndarray, t_s: float, rows: np.ndarray):
+        """Source r's features ``rows`` (indices into its own) in the live image: the source image
+        warped by the plan's predicted collineation, then KLT at the predicted positions.
+
+        Returns ``(x (k, 2), found (k,))``. The prediction is the plan at ``t_s`` (the servo
+        keeps the camera within pixels of it), exact for the plane points.
+        """
+        import cv2
+
+        from relaynav.features.tracking import to_gray
+        from relaynav.geometry.homography import fit_homography_dlt
+
+        t = min(max(t_s / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
+        all_rows = self.rows[r]
+        pred_all = self.plan.points(t)[all_rows]
+        src = self.plan.x_source_px[all_rows]
+        ok = np.all(np.isfinite(pred_all), axis=1) & (self.plan.depths(t)[all_rows] > 0)
+        x = pred_all[rows].copy()
+        found = np.zeros(len(rows), dtype=bool)
+        if ok.sum() < 4:
+            return x, found
+        try:
+            G = fit_homography_dlt(src[ok], pred_all[ok])  # x_live ~ G x_source
+        except DegenerateGeometryError:
+            return x, found
+        h, w = gray.shape
+        warped = cv2.warpPerspective(to_gray(self.images[r]), G, (w, h), flags=cv2.INTER_LINEAR)
+        inside = ok[rows] & (x[:, 0] >= self.cfg.border_px) & (x[:, 0] < w - self.cfg.border_px) \
+            & (x[:, 1] >= self.cfg.border_px) & (x[:, 1] < h - self.cfg.border_px)
+        if not inside.any():
+            return x, found
+        p0 = x[inside].astype(np.float32).reshape(-1, 1, 2)
+        # The prediction is within pixels: one pyramid level (coarse levels of a warped
+        # image with empty borders send KLT astray: measured 15 of 81 found with 3 levels
+        # and a 21 px window at 320x240, 81 of 81 with 1 level and 15 px).
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, gray, p0, p0.copy(), winSize=(15, 15), maxLevel=1,
+                                             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003),
+                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1 = p1.reshape(-1, 2).astype(float)
+        good = (st.ravel() == 1) & (np.linalg.norm(p1 - x[inside], axis=1) < self.find_radius_px)
+        idx = np.flatnonzero(inside)
+        x[idx[good]] = p1[good]
+        found[idx[good]] = True
+        return x, found
+
+    def measure(self, T_world_cam, frame=None, t_s=0.0):
+        from relaynav.features.tracking import ImageFeatureTracker, to_gray
+
+        need = self._needed(t_s)
+        img = frame.rgb if hasattr(frame, "rgb") else frame
+        gray = None if img is None else to_gray(img)
+        for r in sorted(need - set(self.trackers)):
+            xr = self.plan.x_source_px[self.rows[r]]
+            x, found = self._find(r, gray, t_s, np.arange(len(xr)))
+            self.found.append((r, float(t_s), int(found.sum()), len(xr)))
+            self.trackers[r] = ImageFeatureTracker(img, x, xr, self.cfg, valid=found, goal_image=self.images[r])
+        for r in [r for r in self.trackers if r not in need]:
+            self.lost[r] = dict(self.trackers[r].lost)
+            del self.trackers[r]  # weight back to zero: stop tracking (found again if it rises)
+        s = np.full((self.plan.n_points, 2), np.nan)
+        valid = np.zeros(self.plan.n_points, dtype=bool)
+        self._step += 1
+        for r, tr in self.trackers.items():
+            x, v = tr.measure(T_world_cam, frame)
+            if gray is not None and self._step % self.refind_every == 0 and not v.all():
+                # features that entered the view since, or were lost: looked for again
+                lost = np.flatnonzero(~v)
+                xl, fl = self._find(r, gray, t_s, lost)
+                if fl.any():
+                    tr.pts[lost[fl]] = xl[fl]
+                    tr.valid[lost[fl]] = True
+                    x[lost[fl]], v[lost[fl]] = xl[fl], True
+            s[self.rows[r]], valid[self.rows[r]] = x, v
+        return s, valid
+
+
+__all__ = ["SourceImageFeatures", "WeightedPlannedController"]
