@@ -8,7 +8,8 @@ from relaynav.geometry.synthetic import make_scene
 from relaynav.planning import plan_two_view
 from relaynav.servo import (IBVSController, PBVSController, PlannedController, ServoConfig, ServoGains,
                             interaction_matrix, limit_twist, run_servo)
-from relaynav.servo.kinematic import IdealFeatures, KinematicCamera, se3_exp
+from relaynav.geometry.se3 import se3_exp
+from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
 from relaynav.servo.metrics import compute_run_metrics
 
 W, H = 640, 480

@@ -56,12 +56,6 @@ def normalize_points(x_px: np.ndarray, K: np.ndarray) -> np.ndarray:
     return to_homogeneous(x_px) @ np.linalg.inv(K).T
 
 
-def pixels_from_normalized(m: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(n, 3) homogeneous normalized points (any scale) -> (n, 2) pixel coordinates."""
-    x = np.asarray(m, dtype=float) @ K.T
-    return x[..., :2] / x[..., 2:3]
-
-
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     """Apply a 4x4 pose to (n, 3) points: ``p_a = R_a_b p_b + t_a_b``."""
     return np.asarray(p_b, dtype=float) @ T_a_b[:3, :3].T + T_a_b[:3, 3]
@@ -97,3 +91,10 @@ def project_points(K: np.ndarray, T_world_cam: np.ndarray, p_world: np.ndarray):
         x_px = x[:, :2] / x[:, 2:3]
     x_px[depth <= 0] = np.nan
     return x_px, depth
+
+
+#: ``T_cam_cameralink``: the REP-103 camera body frame ``camera_link`` (x forward, y left,
+#: z up) in the optical frame, same origin: optical z = link x, optical x = -link y,
+#: optical y = -link z. Read-only.
+T_CAM_CAMERALINK = make_pose(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), np.zeros(3))
+T_CAM_CAMERALINK.setflags(write=False)

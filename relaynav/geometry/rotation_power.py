@@ -31,7 +31,8 @@ import numpy as np
 import scipy.linalg
 
 from relaynav.errors import DegenerateGeometryError
-from relaynav.geometry.rotations import HALF_TURN_TOL_RAD, skew
+from relaynav.geometry.rotations import HALF_TURN_TOL_RAD
+from relaynav.geometry.se3 import skew
 
 #: within this angle (rad) of a half turn the rotation generator comes from ``K̂`` (the
 #: complex eigenvectors of ``A0`` are ill-conditioned there).

@@ -79,7 +79,3 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
 
-
-def skew(w: np.ndarray) -> np.ndarray:
-    """(3,) vector -> (3, 3) cross-product matrix ``[w]_x``."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])

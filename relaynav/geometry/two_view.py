@@ -31,7 +31,8 @@ from relaynav.geometry.homography import (
     scaled_depths,
 )
 from relaynav.geometry.rotation_power import RotationLikePower, rotation_like_power
-from relaynav.geometry.rotations import nearest_rotation, rotvec_from_matrix, skew
+from relaynav.geometry.rotations import nearest_rotation, rotvec_from_matrix
+from relaynav.geometry.se3 import skew
 
 MOTIONS = ("auto", "general", "rotation", "translation", "none")
 

@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from relaynav.errors import InputError, LogError
-from relaynav.geometry.camera import invert_pose
+from relaynav.geometry.camera import T_CAM_CAMERALINK, invert_pose
 from relaynav.logs import schemas as S
-from relaynav.logs._transforms import T_CAMLINK_OPTICAL, pose_to_foxglove
+from relaynav.geometry.se3 import quat_xyzw_from_matrix
 from relaynav.servo.metrics import RunMetrics, compute_run_metrics
 
 __all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "collect_versions", "to_json_value"]
@@ -85,6 +85,14 @@ def _dumps(obj) -> bytes:
 
 def _stamp(t_ns: int) -> dict:
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def pose_to_foxglove(T_a_b: np.ndarray) -> tuple[dict, dict]:
+    """(4, 4) pose -> (translation {x, y, z}, rotation {x, y, z, w}) as Foxglove stores them."""
+    t = T_a_b[:3, 3]
+    qx, qy, qz, qw = quat_xyzw_from_matrix(T_a_b[:3, :3])
+    return ({"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
+            {"x": qx, "y": qy, "z": qz, "w": qw})
 
 
 def collect_versions() -> dict[str, str]:
@@ -477,7 +485,7 @@ class RunLogWriter:
             return {"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": child,
                     "translation": translation, "rotation": rotation}
 
-        T_optical_camlink = invert_pose(T_CAMLINK_OPTICAL)
+        T_optical_camlink = T_CAM_CAMERALINK
         if T_world_link6 is not None:
             T_link6_camlink = invert_pose(T_world_link6) @ T_world_cam @ T_optical_camlink
             self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_LINK6, T_world_link6))
@@ -486,7 +494,7 @@ class RunLogWriter:
             self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_CAMERA_LINK,
                                           T_world_cam @ T_optical_camlink))
         self._publish("/tf", t_ns, tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL,
-                                      T_CAMLINK_OPTICAL))
+                                      invert_pose(T_CAM_CAMERALINK)))
         self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal))
 
     def _annotations(self, stamp, s_px, s_star_px) -> dict:

@@ -45,7 +45,8 @@ from scipy.interpolate import make_interp_spline
 
 from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, make_pose, to_homogeneous
-from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix, skew
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
+from relaynav.geometry.se3 import skew
 from relaynav.planning.timing import check_criterion, check_normalized_time, servo_reference, timing_dq, timing_peak, timing_q
 from relaynav.planning.two_view import TwoViewPlan, plan_two_view
 

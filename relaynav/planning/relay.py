@@ -69,7 +69,8 @@ from relaynav.geometry.homography import (
     scaled_depths,
     transfer_error_px,
 )
-from relaynav.geometry.rotations import matrix_from_rotvec, nearest_rotation, rotvec_from_matrix, skew
+from relaynav.geometry.rotations import matrix_from_rotvec, nearest_rotation, rotvec_from_matrix
+from relaynav.geometry.se3 import skew
 from relaynav.planning.timing import (check_criterion, check_normalized_time, exp_similar_to_skew, timing_dq,
                                       timing_peak, timing_q)
 

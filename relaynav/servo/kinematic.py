@@ -8,18 +8,9 @@ feature mode's fast tests and benchmarks, where rendering would only add time.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
 
 from relaynav.geometry.camera import project_points
-
-
-def se3_exp(twist: np.ndarray, dt_s: float) -> np.ndarray:
-    """4x4 motion of the camera frame over ``dt_s`` under a (6,) body twist (v, ω)."""
-    v, w = np.asarray(twist[:3], float), np.asarray(twist[3:], float)
-    X = np.zeros((4, 4))
-    X[:3, :3] = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    X[:3, 3] = v
-    return expm(X * dt_s)
+from relaynav.geometry.se3 import se3_exp
 
 
 class KinematicCamera:
