@@ -13,10 +13,11 @@ import pybullet as pb
 import pytest
 from scipy.linalg import expm
 
-import relaynav.sim.simulator as simulator_module
+import relaynav.sim.renderer as renderer_module
 from relaynav.errors import InputError, SimulationError
-from relaynav.sim import Simulator, load_scene, pose_error
-from relaynav.sim.simulator import T_LINK6_CAM, _quat_xyzw
+from relaynav.geometry.se3 import pose_error, quat_xyzw_from_matrix
+from relaynav.sim import Simulator, load_scene
+from relaynav.sim.arm import T_LINK6_CAM
 
 
 def _egl_available() -> bool:
@@ -72,7 +73,7 @@ def test_K_matches_rendered_marker_centroids(renderer, size):
         z = rng.uniform(0.2, 0.4, 35)
         p_cam = np.column_stack([(uv_guess - [W / 2, H / 2]) / f * z[:, None], z])
         p_world = p_cam @ T[:3, :3].T + T[:3, 3]
-        q = _quat_xyzw(T[:3, :3] @ _rot_z(29))
+        q = quat_xyzw_from_matrix(T[:3, :3] @ _rot_z(29))
         ids = []
         for p, zi in zip(p_world, z):
             side = 0.04 * W / f * zi
@@ -162,7 +163,7 @@ def test_scene_points_agree_with_rendered_depth_and_segmentation():
 
 
 def test_auto_falls_back_to_tiny_and_egl_without_plugin_raises(monkeypatch):
-    monkeypatch.setattr(simulator_module, "egl_plugin_path", lambda: None)
+    monkeypatch.setattr(renderer_module, "egl_plugin_path", lambda: None)
     with pytest.raises(SimulationError, match="EGL plugin"):
         Simulator("poster-wall", robot="free", renderer="egl", width=32, height=24)
     with Simulator("poster-wall", robot="free", renderer="auto", width=32, height=24) as sim:

@@ -164,7 +164,7 @@ def main() -> None:
         if cal is None:
             raise SystemExit(f"{args.k_db} is not calibrated: run relaynav db calibrate {args.k_db}")
         from relaynav.sim.scene import load_scene
-        from relaynav.sim.simulator import renderer_with_intrinsics
+        from relaynav.sim.renderer import renderer_with_intrinsics
 
         with DatabaseStore(args.k_db) as st:
             im = st.read_images()[0]

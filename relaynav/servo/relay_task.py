@@ -69,7 +69,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     from relaynav.planning.relay import plan_relay
     from relaynav.servo.relay import RelayController, RelayImageFeatures
     from relaynav.sim.scene import load_scene
-    from relaynav.sim.simulator import Simulator, renderer_with_intrinsics
+    from relaynav.sim.renderer import renderer_with_intrinsics
+    from relaynav.sim.simulator import Simulator
 
     if cfg.controller != "planned":
         raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")

@@ -2,9 +2,10 @@
 
 :class:`ArmKinematics` owns its own PyBullet DIRECT client holding only the xArm6 (no
 scene, no renderer plugin), so a planner can evaluate many joint configurations without
-touching a :class:`~relaynav.sim.simulator.Simulator`. It uses the simulator's frames and
-constants (camera ``T_LINK6_CAM`` on link 6, the same URDF and joint order), so the
-poses it computes are the ones the simulator reaches.
+touching a :class:`~relaynav.sim.simulator.Simulator`. It uses the simulator's arm
+(:mod:`relaynav.sim.arm`: camera ``T_LINK6_CAM`` on link 6, the same URDF and joint
+order) and inverse kinematics (:mod:`relaynav.sim.ik`), so the poses it computes are the
+ones the simulator reaches.
 
 - :meth:`ArmKinematics.fk`: ``T_world_cam`` (optical frame) of a joint vector;
 - :meth:`ArmKinematics.jacobian`: (6, 6) world-frame ``[Jv; Jw]`` of the camera origin;
@@ -18,37 +19,14 @@ poses it computes are the ones the simulator reaches.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pybullet as pb
-import pybullet_data
 
 from relaynav.errors import InputError, SimulationError
-from relaynav.geometry.camera import invert_pose
-from relaynav.sim.simulator import (CAMERA_OFFSET_LINK6_M, IK_MAX_ANGLE_ERROR_DEG, IK_MAX_POSITION_ERROR_M,
-                                    T_LINK6_CAM, XARM6_FLANGE_LINK, XARM6_JOINTS, XARM6_SEED_Q_RAD, XARM6_URDF,
-                                    _check_pose, _quat_xyzw, _rotation_log, pose_error)
-
-
-@dataclass(frozen=True)
-class IKResult:
-    """Outcome of :meth:`ArmKinematics.ik`.
-
-    q : (6,) joints [rad]; position_error_m, angle_error_deg : residual to the target;
-    reached : residual under the simulator's IK tolerances (0.5 mm, 0.05 deg);
-    within_limits : every joint inside its limits.
-    """
-
-    q: np.ndarray
-    position_error_m: float
-    angle_error_deg: float
-    reached: bool
-    within_limits: bool
-
-    @property
-    def ok(self) -> bool:
-        return self.reached and self.within_limits
+from relaynav.geometry.se3 import check_pose
+from relaynav.sim.arm import (T_LINK6_CAM, XARM6_SEED_Q_RAD, camera_jacobian, link6_pose, load_xarm6,
+                              pybullet_ik_start, set_joints)
+from relaynav.sim.ik import IKResult, joint_margin, most_centred_solution, normalized_joints, solve_damped_ik
 
 
 class ArmKinematics:
@@ -64,13 +42,12 @@ class ArmKinematics:
         if self._client < 0:
             raise SimulationError("cannot connect to PyBullet (DIRECT)")
         try:
-            pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
-            self._arm = pb.loadURDF(XARM6_URDF, [0, 0, 0], useFixedBase=True, physicsClientId=self._client)
-            info = [pb.getJointInfo(self._arm, j, physicsClientId=self._client) for j in XARM6_JOINTS]
+            arm = load_xarm6(self._client)
         except BaseException:
             self.close()
             raise
-        lim = np.array([[i[8], i[9]] for i in info])
+        self._arm = arm.body_id
+        lim = np.array(arm.limits_rad)
         if joint_limits is not None:
             lim = np.array(joint_limits, dtype=float)
             if lim.shape != (6, 2) or not np.all(np.isfinite(lim)) or np.any(lim[:, 0] >= lim[:, 1]):
@@ -115,21 +92,17 @@ class ArmKinematics:
 
         ``q`` (6,) or (m, 6).
         """
-        q = np.asarray(q, dtype=float)
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        return 2 * (q - lo) / (hi - lo) - 1
+        return normalized_joints(q, self._limits)
 
     def margin(self, q) -> np.ndarray | float:
         """min over joints of ``1 - |normalized|``: 1 mid-range, 0 at a limit, < 0 beyond."""
-        m = np.min(1 - np.abs(self.normalized(q)), axis=-1)
-        return float(m) if np.ndim(m) == 0 else m
+        return joint_margin(q, self._limits)
 
     def _set(self, q: np.ndarray) -> None:
         self._check_open()
         if self._q is not None and np.array_equal(q, self._q):
             return
-        for j, qi in zip(XARM6_JOINTS, q):
-            pb.resetJointState(self._arm, j, float(qi), 0.0, physicsClientId=self._client)
+        set_joints(self._client, self._arm, q)
         self._q = np.array(q, dtype=float)
 
     @staticmethod
@@ -145,21 +118,13 @@ class ArmKinematics:
         """(4, 4) ``T_world_cam`` of the camera optical frame at joints ``q`` (6,)."""
         q = self._check_q(q)
         self._set(q)
-        st = pb.getLinkState(self._arm, XARM6_FLANGE_LINK, computeForwardKinematics=True,
-                             physicsClientId=self._client)
-        T = np.eye(4)
-        T[:3, :3] = np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3)
-        T[:3, 3] = st[4]
-        return T @ T_LINK6_CAM
+        return link6_pose(self._client, self._arm) @ T_LINK6_CAM
 
     def jacobian(self, q) -> np.ndarray:
         """(6, 6) world-frame Jacobian ``[Jv; Jw]`` of the camera origin at ``q``."""
         q = self._check_q(q)
         self._set(q)
-        z = [0.0] * 6
-        Jv, Jw = pb.calculateJacobian(self._arm, XARM6_FLANGE_LINK, [0.0, 0.0, CAMERA_OFFSET_LINK6_M],
-                                      [float(x) for x in q], z, z, physicsClientId=self._client)
-        return np.vstack([np.asarray(Jv), np.asarray(Jw)])
+        return camera_jacobian(self._client, self._arm, q)
 
     def ik(self, T_world_cam, seed, *, iterations: int = 60, clip_to_limits: bool = False,
            tol: float = 1e-8) -> IKResult:
@@ -169,28 +134,10 @@ class ArmKinematics:
         a continuation from the previous configuration stays on its branch, and a joint
         that must pass its limit to reach the pose shows it (``within_limits`` False).
         """
-        T_target = _check_pose(T_world_cam, "T_world_cam")
-        q = self._check_q(seed).copy()
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        if clip_to_limits:
-            q = np.clip(q, lo, hi)
-        for _ in range(iterations):
-            T = self.fk(q)
-            e = np.concatenate([T_target[:3, 3] - T[:3, 3], _rotation_log(T_target[:3, :3] @ T[:3, :3].T)])
-            if np.linalg.norm(e[:3]) < tol and np.linalg.norm(e[3:]) < tol:
-                break
-            J = self.jacobian(q)
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
-            step = np.max(np.abs(dq))
-            if step > 0.3:
-                dq *= 0.3 / step
-            q = q + dq
-            if clip_to_limits:
-                q = np.clip(q, lo, hi)
-        dp, da = pose_error(T_target, self.fk(q))
-        reached = dp < IK_MAX_POSITION_ERROR_M and da < IK_MAX_ANGLE_ERROR_DEG
-        within = bool(np.all((q >= lo - 1e-9) & (q <= hi + 1e-9)))
-        return IKResult(q, dp, da, bool(reached), within)
+        T_target = check_pose(T_world_cam, "T_world_cam")
+        return solve_damped_ik(self.fk, self.jacobian, T_target, self._check_q(seed), self._limits,
+                               damping=1e-8, limit_policy="clip" if clip_to_limits else "none",
+                               iterations=iterations, tol=tol)
 
     def solve(self, T_world_cam, seeds=None) -> np.ndarray:
         """Joints within the limits reaching ``T_world_cam``, largest joint margin first.
@@ -200,29 +147,19 @@ class ArmKinematics:
         :meth:`Simulator.set_camera_pose` does. Raises :class:`SimulationError` if no
         start reaches the pose within the limits.
         """
-        T_target = _check_pose(T_world_cam, "T_world_cam")
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        T_link6 = T_target @ invert_pose(T_LINK6_CAM)
+        T_target = check_pose(T_world_cam, "T_world_cam")
         self._set(np.array(XARM6_SEED_Q_RAD))
-        ik = pb.calculateInverseKinematics(self._arm, XARM6_FLANGE_LINK, T_link6[:3, 3].tolist(),
-                                           _quat_xyzw(T_link6[:3, :3]), maxNumIterations=200,
-                                           residualThreshold=1e-6, physicsClientId=self._client)
-        self._q = None
+        ik_start = pybullet_ik_start(self._client, self._arm, T_target)
+        self._q = None   # PyBullet's IK may leave the joints elsewhere: forget the cache
         starts = list(seeds) if seeds is not None else []
-        starts += [np.array(XARM6_SEED_Q_RAD), np.array(ik[:6])]
-        full_turn = (hi - lo) >= 2 * np.pi - 1e-6
-        best, best_margin = None, -np.inf
-        for s in starts:
-            r = self.ik(T_target, np.asarray(s, dtype=float), iterations=100, clip_to_limits=True)
-            q = np.where(full_turn, np.mod(r.q + np.pi, 2 * np.pi) - np.pi, r.q)
-            if r.reached and np.all((q >= lo - 1e-9) & (q <= hi + 1e-9)):
-                m = self.margin(q)
-                if m > best_margin + 1e-9:
-                    best, best_margin = q, m
+        starts += [np.array(XARM6_SEED_Q_RAD), ik_start]
+        best, _ = most_centred_solution(
+            (self.ik(T_target, np.asarray(s, dtype=float), iterations=100, clip_to_limits=True) for s in starts),
+            self._limits)
         if best is None:
             raise SimulationError(f"camera pose at {np.round(T_target[:3, 3], 4).tolist()} m is unreachable by "
                                   f"the xArm6 within its joint limits from {len(starts)} IK starts")
-        return np.clip(best, lo, hi)
+        return np.clip(best, self._limits[:, 0], self._limits[:, 1])
 
 
-__all__ = ["ArmKinematics", "IKResult"]
+__all__ = ["ArmKinematics"]

@@ -7,25 +7,18 @@ gravity), which makes a step exactly ``q += qdot dt``.
 Frames (REP-103 names, as logged): ``world`` (robot base, z up) -> ``link6`` (the
 flange, z = tool axis) -> ``camera_optical`` (OpenCV: z forward, x right, y down), a
 fixed offset of :data:`CAMERA_OFFSET_LINK6_M` along link 6's z with the same axes, so
-the optical axis is the axis of joint 6. ``camera_link`` (x forward, y left, z up) shares
-the optical origin.
+the optical axis is the axis of joint 6 (:mod:`relaynav.sim.arm`). ``camera_link`` (x
+forward, y left, z up) shares the optical origin.
 
-Rendering: EGL (hardware OpenGL path, here Mesa's software rasterizer) when its plugin
-loads, else PyBullet's TinyRenderer. Their principal points differ (measured, see
-:data:`PRINCIPAL_POINT_OFFSET_PX` and ``tests/test_sim.py``): always use
-:attr:`Simulator.K`, which matches the renderer actually used.
+Rendering (:mod:`relaynav.sim.renderer`): EGL when its plugin loads, else PyBullet's
+TinyRenderer; their principal points differ, so always use :attr:`Simulator.K`, which
+matches the renderer actually used. Inverse kinematics: :mod:`relaynav.sim.ik`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
-
-import pkgutil
 import shutil
 import tempfile
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,33 +27,16 @@ import pybullet as pb
 import pybullet_data
 
 from relaynav.errors import InputError, SimulationError
-from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
+from relaynav.geometry.camera import T_CAM_CAMERALINK, invert_pose
+from relaynav.geometry.se3 import check_pose, quat_xyzw_from_matrix, se3_exp
+from relaynav.sim.arm import (T_LINK6_CAM, XARM6_FLANGE_LINK, XARM6_JOINTS, XARM6_SEED_Q_RAD, camera_jacobian, link6_pose,
+                              load_xarm6, pybullet_ik_start, set_joints)
+from relaynav.sim.ik import (IK_MAX_ANGLE_ERROR_DEG, IK_MAX_POSITION_ERROR_M, joint_margin, most_centred_solution,
+                             normalized_joints, solve_damped_ik)
 from relaynav.sim.meshes import write_block_obj, write_plane_obj
+from relaynav.sim.renderer import (choose_renderer, projection_matrix, quiet_stdout, release_renderer,
+                                   render_view, renderer_intrinsics, view_matrix)
 from relaynav.sim.scene import Scene, load_scene, sample_visible_points
-
-#: Camera origin on link 6's z axis, from the flange frame origin [m].
-CAMERA_OFFSET_LINK6_M = 0.06
-#: ``T_link6_cam``: optical axes = link 6 axes, origin 6 cm out along the tool axis.
-T_LINK6_CAM = make_pose(np.eye(3), [0.0, 0.0, CAMERA_OFFSET_LINK6_M])
-#: ``R_cam_cameralink``: REP-103 body frame (x forward, y left, z up) in the optical frame.
-R_CAM_CAMERALINK = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-
-#: Principal point of each renderer as (W/2 + dx, H/2 + dy) in OpenCV pixels (centre of
-#: the top-left pixel at (0, 0)). EGL is the textbook ((W-1)/2, (H-1)/2); the TinyRenderer
-#: is shifted (measured with rendered markers, < 0.1 px mean residual; see tests).
-PRINCIPAL_POINT_OFFSET_PX = {"egl": (-0.5, -0.5), "tiny": (0.0, -1.0)}
-
-XARM6_URDF = "xarm/xarm6_robot.urdf"
-XARM6_JOINTS = (1, 2, 3, 4, 5, 6)   # movable joints; joint 0 is the fixed world joint
-XARM6_FLANGE_LINK = 6
-#: Configuration from which the home view is solved: link 6 points straight down.
-XARM6_SEED_Q_RAD = (0.0, -0.3, -1.2, 0.0, 1.5, 0.0)
-
-#: Client id of the one open Simulator that uses EGL (see ``_setup_renderer``).
-_EGL_OWNER: int | None = None
-
-IK_MAX_POSITION_ERROR_M = 5e-4
-IK_MAX_ANGLE_ERROR_DEG = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,140 +74,6 @@ class TwistResult:
     clipped: bool
     saturated: bool
     jacobian_min_singular_value: float
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence what PyBullet's C code prints on file descriptor 1 (EGL banner lines).
-
-    Without it ``relaynav run --json`` would not print clean JSON.
-    """
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError):
-        yield
-        return
-    devnull = os.open(os.devnull, os.O_WRONLY)  # os.open: also works at interpreter exit
-    try:
-        os.dup2(devnull, 1)
-        try:
-            yield
-        finally:
-            _flush_c_stdio()  # C's stdout buffer would otherwise land after the restore
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
-def _flush_c_stdio() -> None:
-    try:
-        _LIBC.fflush(None)
-    except (OSError, AttributeError, TypeError):
-        pass
-
-
-try:  # resolved once at import: at interpreter exit imports are no longer possible
-    import ctypes as _ctypes
-
-    _LIBC = _ctypes.CDLL(None)
-except OSError:  # pragma: no cover
-    _LIBC = None
-
-
-def _hat(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """(4, 4) exponential of the twist ``xi = (v, w)`` (6,) [m, rad] (closed form).
-
-    ``T_a_b_new = T_a_b @ se3_exp(xi)`` moves frame b by a twist expressed in b.
-    """
-    v, w = np.asarray(xi[:3], dtype=float), np.asarray(xi[3:], dtype=float)
-    theta = np.linalg.norm(w)
-    W = _hat(w)
-    if theta < 1e-9:
-        R, V = np.eye(3) + W, np.eye(3) + W / 2
-    else:
-        a = np.sin(theta) / theta
-        b = (1 - np.cos(theta)) / theta ** 2
-        c = (1 - a) / theta ** 2
-        R = np.eye(3) + a * W + b * W @ W
-        V = np.eye(3) + b * W + c * W @ W
-    return make_pose(R, V @ v)
-
-
-def _rotation_log(R: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector [rad] of a rotation matrix (stable near 0 and pi)."""
-    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    theta = np.arccos(cos)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if theta < 1e-6:
-        return axis / 2
-    if np.pi - theta < 1e-4:
-        # Near pi the antisymmetric part vanishes: take the axis from R + I.
-        M = (R + np.eye(3)) / 2
-        k = M[:, np.argmax(np.diag(M))]
-        return theta * k / np.linalg.norm(k)
-    return theta * axis / (2 * np.sin(theta))
-
-
-def pose_error(T_target: np.ndarray, T_current: np.ndarray) -> tuple[float, float]:
-    """(position error [m], rotation angle error [deg]) between two 4x4 poses."""
-    dp = float(np.linalg.norm(T_target[:3, 3] - T_current[:3, 3]))
-    dR = T_target[:3, :3] @ T_current[:3, :3].T
-    return dp, float(np.rad2deg(np.linalg.norm(_rotation_log(dR))))
-
-
-def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"{name} must be a finite 4x4 pose, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise InputError(f"{name} must have a proper rotation block, got {R.tolist()}")
-    return T
-
-
-def _quat_xyzw(R: np.ndarray) -> list[float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    t = np.trace(R)
-    if t > 0:
-        s = 2 * np.sqrt(1 + t)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2 * np.sqrt(1 + R[i, i] - R[j, j] - R[k, k])
-        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
-        q[i] = s / 4
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-    return [float(x) for x in q]
-
-
-def renderer_intrinsics(scene: Scene, renderer_name: str, width: int, height: int) -> np.ndarray:
-    """(3, 3) exact K of a renderer ("egl" or "tiny") for ``scene``'s field of view at
-    ``width`` x ``height`` (:data:`PRINCIPAL_POINT_OFFSET_PX`)."""
-    dx, dy = PRINCIPAL_POINT_OFFSET_PX[renderer_name]
-    return intrinsics_from_fov(width, height, scene.vfov_deg, width / 2 + dx, height / 2 + dy)
-
-
-def renderer_with_intrinsics(scene: Scene, K, width: int, height: int, atol: float = 1e-6) -> str | None:
-    """The renderer whose camera is ``K`` at ``width`` x ``height`` (e.g. a database's
-    stored camera), or None: the renderers differ by half a pixel in the principal point."""
-    for name in PRINCIPAL_POINT_OFFSET_PX:
-        if np.allclose(renderer_intrinsics(scene, name, width, height), K, rtol=0, atol=atol):
-            return name
-    return None
-
-
-def egl_plugin_path() -> str | None:
-    """File of PyBullet's EGL renderer plugin, or None if this install has none."""
-    loader = pkgutil.get_loader("eglRenderer")
-    return loader.get_filename() if loader is not None else None
 
 
 class Simulator:
@@ -279,7 +121,7 @@ class Simulator:
             raise SimulationError("cannot connect to PyBullet (DIRECT)")
         self._mesh_dir = Path(tempfile.mkdtemp(prefix="relaynav-sim-"))
         try:
-            self.renderer_name = self._setup_renderer(renderer)
+            self.renderer_name = choose_renderer(self._client, renderer)
             self._build_scene()
             self._arm = None
             self._T_world_cam = self.scene.T_world_home_cam.copy()
@@ -291,45 +133,17 @@ class Simulator:
             raise
         self._K = renderer_intrinsics(self.scene, self.renderer_name, self.width, self.height)
         self._K.setflags(write=False)
-        self._projection = pb.computeProjectionMatrixFOV(
-            self.scene.vfov_deg, self.width / self.height, self.scene.near_m, self.scene.far_m,
-            physicsClientId=self._client)
+        self._projection = projection_matrix(self.scene, self.width, self.height, self._client)
 
     # ------------------------------------------------------------------ set-up
-
-    def _setup_renderer(self, renderer: str) -> str:
-        global _EGL_OWNER
-        if renderer == "tiny":
-            return "tiny"
-        if _EGL_OWNER is not None:
-            why = ("PyBullet's EGL plugin shares its state between the clients of a process "
-                   "(closing or resetting one EGL client crashes or empties the others), so "
-                   "only one Simulator at a time may use it")
-            if renderer == "egl":
-                raise SimulationError(f"renderer='egl' is already in use by another open "
-                                      f"Simulator: {why}; close it or use renderer='tiny'")
-            warnings.warn(f"EGL busy ({why}); this Simulator uses the TinyRenderer",
-                          RuntimeWarning, stacklevel=3)
-            return "tiny"
-        path = egl_plugin_path()
-        # The plugin must be loaded before any body exists, else EGL images come out empty.
-        with _quiet_stdout():
-            plugin = (pb.loadPlugin(path, "_eglRendererPlugin", physicsClientId=self._client)
-                      if path else -1)
-        if plugin >= 0:
-            _EGL_OWNER = self._client
-            return "egl"
-        if renderer == "egl":
-            raise SimulationError("renderer='egl' requested but PyBullet's EGL plugin "
-                                  f"could not be loaded (plugin file: {path})")
-        return "tiny"
 
     def _visual_body(self, obj: Path, texture: Path, T_world_body: np.ndarray) -> int:
         c = self._client
         shape = pb.createVisualShape(pb.GEOM_MESH, fileName=str(obj), rgbaColor=[1, 1, 1, 1],
                                      specularColor=[0, 0, 0], physicsClientId=c)
         body = pb.createMultiBody(0, -1, shape, T_world_body[:3, 3].tolist(),
-                                  _quat_xyzw(T_world_body[:3, :3]), physicsClientId=c)
+                                  list(quat_xyzw_from_matrix(T_world_body[:3, :3])),
+                                  physicsClientId=c)
         tex = pb.loadTexture(str(texture), physicsClientId=c)
         if tex < 0:
             raise SimulationError(f"PyBullet cannot load texture {texture}")
@@ -355,24 +169,18 @@ class Simulator:
             for i, b in enumerate(s.blocks))
 
     def _load_arm(self) -> None:
-        c = self._client
-        self._arm = pb.loadURDF(XARM6_URDF, [0, 0, 0], useFixedBase=True, physicsClientId=c)
-        info = [pb.getJointInfo(self._arm, j, physicsClientId=c) for j in XARM6_JOINTS]
-        limits = np.array([[i[8], i[9]] for i in info])
-        limits.setflags(write=False)
-        self._limits = limits
-        self._vmax = np.array([i[11] for i in info])
-        self._vmax.setflags(write=False)
+        arm = load_xarm6(self._client)
+        self._arm = arm.body_id
+        self._limits = arm.limits_rad
+        self._vmax = arm.velocity_limits_rad_s
         self._set_q(np.array(XARM6_SEED_Q_RAD))
 
     def close(self) -> None:
         """Disconnect the PyBullet client and delete the generated meshes (idempotent)."""
-        global _EGL_OWNER
         if getattr(self, "_client", -1) >= 0:
-            if _EGL_OWNER == self._client:
-                _EGL_OWNER = None
+            release_renderer(self._client)
             try:
-                with _quiet_stdout():
+                with quiet_stdout():
                     pb.disconnect(physicsClientId=self._client)
             except pb.error:
                 pass
@@ -419,48 +227,20 @@ class Simulator:
         self._check_open()
         if self._arm is None:
             return self._T_world_cam @ invert_pose(T_LINK6_CAM)
-        state = pb.getLinkState(self._arm, XARM6_FLANGE_LINK, computeForwardKinematics=True,
-                                physicsClientId=self._client)
-        # Items 4/5 are the URDF link frame; 0/1 would be the centre of mass.
-        R = np.array(pb.getMatrixFromQuaternion(state[5])).reshape(3, 3)
-        return make_pose(R, state[4])
+        return link6_pose(self._client, self._arm)
 
     def camera_link_pose(self) -> np.ndarray:
         """(4, 4) ``T_world_cameralink``: REP-103 camera body frame (x fwd, y left, z up)."""
-        return self.T_world_cam() @ make_pose(R_CAM_CAMERALINK, np.zeros(3))
+        return self.T_world_cam() @ T_CAM_CAMERALINK
 
     def render(self, with_segmentation: bool = False) -> Frame:
         """Render the current view: a :class:`Frame` of (H, W) images."""
         self._check_open()
         T = self.T_world_cam()
-        R, t = T[:3, :3], T[:3, 3]
-        # Optical frame -> OpenGL eye frame (x right, y up, z backwards): flip y and z.
-        view = pb.computeViewMatrix(t.tolist(), (t + R[:, 2]).tolist(), (-R[:, 1]).tolist(),
-                                    physicsClientId=self._client)
-        light = self.scene.lighting
-        flags = 0 if with_segmentation else pb.ER_NO_SEGMENTATION_MASK
-        # EGL renders print a banner on stdout (the first ones): silence them (~10 us).
-        with _quiet_stdout():
-            _, _, rgba, depth_buffer, seg = pb.getCameraImage(
-                self.width, self.height, view, self._projection,
-                renderer=pb.ER_BULLET_HARDWARE_OPENGL if self.renderer_name == "egl"
-                else pb.ER_TINY_RENDERER,
-                lightDirection=light.direction_world.tolist(), lightColor=light.color.tolist(),
-                lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
-                lightSpecularCoeff=light.specular, shadow=int(light.shadows), flags=flags,
-                physicsClientId=self._client)
-        rgb = np.ascontiguousarray(
-            np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3])
-        d = np.asarray(depth_buffer, dtype=np.float64).reshape(self.height, self.width)
-        near, far = self.scene.near_m, self.scene.far_m
-        # OpenGL depth buffer -> metric z: z = far*near / (far - (far - near) * depth).
-        depth_m = (far * near / (far - (far - near) * d)).astype(np.float32)
-        depth_m[d >= 1.0 - 1e-7] = np.inf
-        segmentation = None
-        if with_segmentation:
-            segmentation = np.asarray(seg, dtype=np.int32).reshape(self.height, self.width)
-            # Low 24 bits hold the body id, the rest the link index (+1).
-            segmentation = np.where(segmentation >= 0, segmentation & ((1 << 24) - 1), -1)
+        s = self.scene
+        rgb, depth_m, segmentation = render_view(
+            self._client, self.renderer_name, self.width, self.height, view_matrix(T, self._client),
+            self._projection, s.lighting, s.near_m, s.far_m, with_segmentation)
         return Frame(rgb, depth_m, T, segmentation)
 
     def scene_points_world(self, n: int, seed: int = 0):
@@ -498,14 +278,13 @@ class Simulator:
         q = self.joint_positions() if q is None else np.asarray(q, dtype=float)
         if self._arm is None:
             return np.zeros(0)
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        return 2 * (q - lo) / (hi - lo) - 1
+        return normalized_joints(q, self._limits)
 
     def joint_margin(self, q: np.ndarray | None = None) -> float:
         """min over joints of ``1 - |normalized|``: 0 at a limit, 1 mid-range (1 for free)."""
         if self._arm is None:
             return 1.0
-        return float(np.min(1 - np.abs(self.normalized_joints(q))))
+        return joint_margin(self.joint_positions() if q is None else q, self._limits)
 
     def at_joint_limit(self, tol: float = 1e-3) -> bool:
         """True if some joint is within ``tol`` [rad] of one of its limits."""
@@ -545,22 +324,11 @@ class Simulator:
         self._set_q(q)
 
     def _set_q(self, q: np.ndarray, qdot: np.ndarray | None = None) -> None:
-        qdot = np.zeros(6) if qdot is None else qdot
-        for j, qi, vi in zip(XARM6_JOINTS, q, qdot):
-            pb.resetJointState(self._arm, j, float(qi), float(vi), physicsClientId=self._client)
+        set_joints(self._client, self._arm, q, qdot)
 
     def _jacobian(self, q: np.ndarray) -> np.ndarray:
-        """(6, 6) world-frame Jacobian [Jv; Jw] of the camera origin at joints ``q``.
-
-        Expects the joints already set to ``q``. localPosition is measured from the
-        URDF link frame; every argument must be a Python list (numpy can crash here).
-        """
-        zeros = [0.0] * 6
-        Jv, Jw = pb.calculateJacobian(self._arm, XARM6_FLANGE_LINK,
-                                      [0.0, 0.0, CAMERA_OFFSET_LINK6_M],
-                                      [float(x) for x in q], zeros, zeros,
-                                      physicsClientId=self._client)
-        return np.vstack([np.asarray(Jv), np.asarray(Jw)])
+        """(6, 6) world-frame Jacobian [Jv; Jw] of the camera origin; joints already at ``q``."""
+        return camera_jacobian(self._client, self._arm, q)
 
     # ------------------------------------------------------------------ motion
 
@@ -578,35 +346,16 @@ class Simulator:
         within the joint limits reaches 0.5 mm and 0.05 deg.
         """
         self._check_open()
-        T_target = _check_pose(T_world_cam, "T_world_cam")
+        T_target = check_pose(T_world_cam, "T_world_cam")
         if self._arm is None:
             self._T_world_cam = T_target.copy()
             return
         q0 = self.joint_positions()
-        T_link6 = T_target @ invert_pose(T_LINK6_CAM)
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        ik = pb.calculateInverseKinematics(
-            self._arm, XARM6_FLANGE_LINK, T_link6[:3, 3].tolist(), _quat_xyzw(T_link6[:3, :3]),
-            maxNumIterations=200, residualThreshold=1e-6, physicsClientId=self._client)
+        ik_start = pybullet_ik_start(self._client, self._arm, T_target)   # from the joints at q0
         seed = np.array(XARM6_SEED_Q_RAD)
         seed[5] = q0[5]
-        full_turn = (hi - lo) >= 2 * np.pi - 1e-6
-        best, best_margin, failures = None, -np.inf, []
-        for start in (q0, seed, np.array(ik[:6])):
-            q, (dp, da) = self._refine_ik(start, T_target)
-            # Joints with a full turn of range (1, 4, 6): the same pose for q and q +- 2 pi;
-            # take the representative in (-pi, pi] so the answer does not depend on history.
-            q = np.where(full_turn, np.mod(q + np.pi, 2 * np.pi) - np.pi, q)
-            within = bool(np.all((q >= lo - 1e-9) & (q <= hi + 1e-9)))
-            if dp < IK_MAX_POSITION_ERROR_M and da < IK_MAX_ANGLE_ERROR_DEG and within:
-                # Several starts may land on different IK branches: keep the one farthest
-                # from the joint limits (the branch a servo can move in).
-                margin = self.joint_margin(q)
-                if margin > best_margin + 1e-9:
-                    best, best_margin = q, margin
-            else:
-                failures.append(f"residual {dp * 1e3:.2f} mm / {da:.3f} deg"
-                                + ("" if within else ", outside joint limits"))
+        best, failures = most_centred_solution(
+            (self._refine_ik(start, T_target) for start in (q0, seed, ik_start)), self._limits)
         if best is None:
             self._set_q(q0)
             p = np.round(T_target[:3, 3], 4).tolist()
@@ -615,32 +364,18 @@ class Simulator:
                                   f"xArm6 from any of 3 IK starts: {'; '.join(failures)} (need < "
                                   f"{IK_MAX_POSITION_ERROR_M * 1e3} mm, < {IK_MAX_ANGLE_ERROR_DEG} deg,"
                                   f" within limits)")
-        self._set_q(np.clip(best, lo, hi))
+        self._set_q(np.clip(best, self._limits[:, 0], self._limits[:, 1]))
 
     def _refine_ik(self, q: np.ndarray, T_target: np.ndarray, iterations: int = 100):
-        """Damped Gauss-Newton on the camera pose; joints clipped to their limits.
+        """Damped Gauss-Newton on the camera pose (damping 1e-6); a joint past a limit goes
+        round by a full turn when that lands inside, else it is clipped. Leaves the arm at
+        the answer's joints."""
+        def fk(q_rad):
+            self._set_q(q_rad)
+            return self.T_world_cam()
 
-        Returns (q (6,), (position error [m], angle error [deg])) and leaves the arm at q.
-        """
-        lo, hi = self._limits[:, 0], self._limits[:, 1]
-        q = np.clip(np.asarray(q, dtype=float), lo, hi)
-        for _ in range(iterations):
-            self._set_q(q)
-            T = self.T_world_cam()
-            e = np.concatenate([T_target[:3, 3] - T[:3, 3],
-                                _rotation_log(T_target[:3, :3] @ T[:3, :3].T)])
-            if np.linalg.norm(e[:3]) < 1e-8 and np.linalg.norm(e[3:]) < 1e-8:
-                break
-            J = self._jacobian(q)
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
-            step = np.max(np.abs(dq))
-            if step > 0.3:      # keep each step in the linear regime
-                dq *= 0.3 / step
-            q = np.clip(q + dq, lo - 2 * np.pi, hi + 2 * np.pi)
-            q = np.where(q < lo, np.where(q + 2 * np.pi <= hi, q + 2 * np.pi, lo), q)
-            q = np.where(q > hi, np.where(q - 2 * np.pi >= lo, q - 2 * np.pi, hi), q)
-        self._set_q(q)
-        return q, pose_error(T_target, self.T_world_cam())
+        return solve_damped_ik(fk, self._jacobian, T_target, q, self._limits, damping=1e-6,
+                               limit_policy="wrap", iterations=iterations, tol=1e-8)
 
     def apply_camera_twist(self, twist_cam: np.ndarray, dt_s: float) -> TwistResult:
         """Move the camera for ``dt_s`` [s] at ``twist_cam = (v, w)`` (6,) [m/s, rad/s].
@@ -659,7 +394,7 @@ class Simulator:
         if not dt_s > 0:
             raise InputError(f"dt_s must be > 0, got {dt_s}")
         if self._arm is None:
-            self._T_world_cam = self._T_world_cam @ se3_exp(xi * dt_s)
+            self._T_world_cam = self._T_world_cam @ se3_exp(xi, dt_s)
             return TwistResult(self._T_world_cam.copy(), np.zeros(0), 1.0, False, False, np.nan)
         n_sub = max(1, int(np.ceil(dt_s / self.control_period_s - 1e-9)))
         h = dt_s / n_sub
