@@ -13,8 +13,9 @@ from scipy.spatial.transform import Rotation
 from relaynav.errors import DegenerateGeometryError, InputError
 from relaynav.geometry.camera import intrinsics_from_fov, make_pose
 from relaynav.geometry.homography import fit_homography_dlt
-from relaynav.geometry.self_calibration import (collineations_to_reference, estimate_intrinsics_planar,
-                                                plane_collineations, sweep_pose)
+from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+from relaynav.geometry.self_calibration.view_graph import collineations_to_reference
+from relaynav.geometry.synthetic import plane_collineations, sweep_pose
 
 SIZE = (640, 480)
 K_TRUE = intrinsics_from_fov(640, 480, 60)
@@ -281,7 +282,7 @@ def test_collineations_to_reference_chains_a_view_graph():
 
 def _pair_graph(m, seed, noise_px, p_edge=0.15):
     """A random view graph of a sweep: pairwise collineations x_b ~ G x_a, true normals."""
-    from relaynav.geometry.self_calibration import plane_collineations as pc
+    from relaynav.geometry.synthetic import plane_collineations as pc
 
     rng = np.random.default_rng(seed)
     poses = [sweep_pose(rng) for _ in range(m)]
@@ -298,7 +299,7 @@ def _pair_graph(m, seed, noise_px, p_edge=0.15):
 
 
 def test_all_pairs_refinement_is_exact_on_exact_collineations_and_finds_the_normals():
-    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs, view_normals_from_pairs
+    from relaynav.geometry.self_calibration.all_pairs import refine_intrinsics_all_pairs, view_normals_from_pairs
 
     pairs, normals_true = _pair_graph(30, seed=21, noise_px=0.0)
     K0 = off_by(K_TRUE, (+1, -1, +1, -1), error=0.05)  # the start: a reference's estimate, a few % off
@@ -313,7 +314,7 @@ def test_all_pairs_refinement_is_exact_on_exact_collineations_and_finds_the_norm
 def test_all_pairs_refinement_beats_one_chained_reference_on_noisy_pairs():
     """0.5 px noise, 60 views: the joint fit's error is within 3 sigma of its own
     uncertainty, and below the chained single-reference estimate's (averaged over seeds)."""
-    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs, view_normals_from_pairs
+    from relaynav.geometry.self_calibration.all_pairs import refine_intrinsics_all_pairs, view_normals_from_pairs
 
     err_joint, err_chain = [], []
     for seed in range(3):
@@ -329,7 +330,7 @@ def test_all_pairs_refinement_beats_one_chained_reference_on_noisy_pairs():
 
 
 def test_all_pairs_refinement_refuses_pure_translations_parallel_to_the_plane():
-    from relaynav.geometry.self_calibration import refine_intrinsics_all_pairs
+    from relaynav.geometry.self_calibration.all_pairs import refine_intrinsics_all_pairs
 
     rng = np.random.default_rng(4)
     T0 = _reference_pose()

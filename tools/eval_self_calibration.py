@@ -29,8 +29,9 @@ from scipy.spatial import cKDTree
 from relaynav.errors import RelaynavError
 from relaynav.geometry.camera import intrinsics_from_fov
 from relaynav.geometry.homography import estimate_collineation
-from relaynav.geometry.self_calibration import (collineations_to_reference, estimate_intrinsics_planar,
-                                                plane_collineations, sweep_pose)
+from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+from relaynav.geometry.self_calibration.view_graph import collineations_to_reference
+from relaynav.geometry.synthetic import plane_collineations, sweep_pose
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "oxford-affine"
 SIZE = (640, 480)

@@ -50,15 +50,16 @@ def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_in
     by inverse-variance weighting. One reference alone scatters by +-0.2-0.5 % on f on a
     200-view sweep; five give -0.04 %. With ``refine`` (default) that average is the start
     of a joint fit on every verified pair (each view's plane normal an unknown,
-    :func:`~relaynav.geometry.self_calibration.refine_intrinsics_all_pairs`), which
+    :func:`~relaynav.geometry.self_calibration.all_pairs.refine_intrinsics_all_pairs`), which
     keeps no chain of collineations at all. ``K_init``: the start (default the stored camera K,
     for a folder of user images a guess). Raises :class:`DegenerateGeometryError` when no
     reference's views determine K, :class:`DatabaseError` for several cameras or no pairs.
     """
     from relaynav.database.store import DatabaseStore
     from relaynav.errors import DegenerateGeometryError
-    from relaynav.geometry.self_calibration import (collineations_to_reference, estimate_intrinsics_planar,
-                                                    refine_intrinsics_all_pairs, view_normals_from_pairs)
+    from relaynav.geometry.self_calibration.all_pairs import refine_intrinsics_all_pairs, view_normals_from_pairs
+    from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+    from relaynav.geometry.self_calibration.view_graph import collineations_to_reference
 
     with DatabaseStore(db_dir) as st:
         cams = st.read_cameras()

@@ -5,16 +5,24 @@ in it, the reference plane ``n^T X_f = d^f`` and the start camera pose ``T_goal_
 (pose of the start camera in the goal frame). The ideal camera path is computed here
 independently of the planner (scipy's Slerp for the rotation, linear interpolation of
 the centre), so tests can compare the two.
+
+Self-calibration's ground truth: :func:`sweep_pose` (random views of the world plane
+``z = 0``) and :func:`plane_collineations` (their collineations to view 0, by DLT on
+noisy pixels).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from relaynav.errors import DegenerateGeometryError
 from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose, project_points
+from relaynav.geometry.homography import fit_homography_dlt
+from relaynav.geometry.self_calibration.model import check_image_size
 
 
 @dataclass(frozen=True)
@@ -141,4 +149,64 @@ def perturb_intrinsics(K: np.ndarray, error: float, seed: int = 0) -> np.ndarray
     return K2
 
 
-__all__ = ["SyntheticScene", "ideal_camera_pose", "make_scene", "perturb_intrinsics", "invert_pose"]
+# ------------------------------------------- views of one plane (self-calibration)
+
+def sweep_pose(rng: np.random.Generator, distance_m=(0.35, 0.55), max_tilt_deg: float = 25.0,
+               target_jitter_m: float = 0.05) -> np.ndarray:
+    """``T_world_cam`` of a random workspace-sweep view of the plane ``z = 0`` (world).
+
+    The camera looks at a point of the plane within ``target_jitter_m`` of the origin from
+    a distance in ``distance_m``, its optical axis tilted from the plane normal by up to
+    ``max_tilt_deg`` (uniform in angle, any azimuth), with any roll.
+    """
+    target = np.array([*rng.uniform(-target_jitter_m, target_jitter_m, 2), 0.0])
+    dist = rng.uniform(*distance_m)
+    tilt = np.deg2rad(rng.uniform(0.0, max_tilt_deg))
+    az = rng.uniform(0, 2 * np.pi)
+    d = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+    z = -d
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    roll = rng.uniform(0, 2 * np.pi)
+    x = np.cos(roll) * x + np.sin(roll) * np.cross(z, x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = target + dist * d
+    return T
+
+
+def plane_collineations(K: np.ndarray, image_size, T_world_cams: Sequence[np.ndarray],
+                        rng: np.random.Generator | None = None, noise_px: float = 0.0,
+                        n_points: int = 60, margin_px: float = 10.0) -> list[np.ndarray]:
+    """Collineations ``G_i_0`` of the plane ``z = 0`` from view 0 to views 1..m, by DLT.
+
+    ``n_points`` pixels drawn uniformly in view 0 are back-projected onto the plane and
+    projected into view i; those inside image i (at least 8) get Gaussian noise of
+    ``noise_px`` in both images and :func:`~relaynav.geometry.homography.fit_homography_dlt`
+    gives ``G_i_0``. Raises :class:`DegenerateGeometryError` if a view sees fewer than 8.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    W, H = check_image_size(image_size)
+    T0 = T_world_cams[0]
+    x0 = rng.uniform([margin_px, margin_px], [W - 1 - margin_px, H - 1 - margin_px], size=(n_points, 2))
+    rays_cam = np.column_stack([x0, np.ones(n_points)]) @ np.linalg.inv(K).T
+    rays = rays_cam @ T0[:3, :3].T
+    lam = -T0[2, 3] / rays[:, 2]
+    P = T0[:3, 3] + lam[:, None] * rays
+    out = []
+    for i, T in enumerate(T_world_cams[1:], start=1):
+        xi, zi = project_points(K, T, P)
+        ok = (zi > 0) & np.all(np.isfinite(xi), axis=1)
+        ok &= (xi[:, 0] >= 0) & (xi[:, 0] <= W - 1) & (xi[:, 1] >= 0) & (xi[:, 1] <= H - 1)
+        if ok.sum() < 8:
+            raise DegenerateGeometryError(f"view {i} sees only {int(ok.sum())} of the plane points")
+        a = x0[ok] + noise_px * rng.normal(size=(ok.sum(), 2))
+        b = xi[ok] + noise_px * rng.normal(size=(ok.sum(), 2))
+        out.append(fit_homography_dlt(a, b))
+    return out
+
+
+__all__ = ["SyntheticScene", "ideal_camera_pose", "make_scene", "perturb_intrinsics", "invert_pose",
+           "sweep_pose", "plane_collineations"]
