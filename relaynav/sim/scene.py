@@ -22,6 +22,7 @@ import numpy as np
 
 from relaynav.errors import SimulationError
 from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
+from relaynav.geometry.se3 import skew
 
 #: Repository data directories (the package is installed editable from the repo).
 DATASETS_DIR = Path(__file__).resolve().parents[2] / "datasets"
@@ -367,8 +368,7 @@ def _parse_scene(data: dict, path: Path) -> Scene:
 
 def _rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """Rodrigues: (3, 3) rotation by ``angle_rad`` about the unit ``axis``."""
-    k = np.asarray(axis, dtype=float)
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    Kx = skew(np.asarray(axis, dtype=float))
     return np.eye(3) + np.sin(angle_rad) * Kx + (1 - np.cos(angle_rad)) * Kx @ Kx
 
 

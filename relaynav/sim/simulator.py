@@ -6,7 +6,7 @@ gravity), which makes a step exactly ``q += qdot dt``.
 
 Frames (REP-103 names, as logged): ``world`` (robot base, z up) -> ``link6`` (the
 flange, z = tool axis) -> ``camera_optical`` (OpenCV: z forward, x right, y down), a
-fixed offset of :data:`CAMERA_OFFSET_LINK6_M` along link 6's z with the same axes, so
+fixed offset of :data:`~relaynav.sim.arm.CAMERA_OFFSET_LINK6_M` along link 6's z with the same axes, so
 the optical axis is the axis of joint 6 (:mod:`relaynav.sim.arm`). ``camera_link`` (x
 forward, y left, z up) shares the optical origin.
 
@@ -29,8 +29,8 @@ import pybullet_data
 from relaynav.errors import InputError, SimulationError
 from relaynav.geometry.camera import T_CAM_CAMERALINK, invert_pose
 from relaynav.geometry.se3 import check_pose, quat_xyzw_from_matrix, se3_exp
-from relaynav.sim.arm import (T_LINK6_CAM, XARM6_FLANGE_LINK, XARM6_JOINTS, XARM6_SEED_Q_RAD, camera_jacobian, link6_pose,
-                              load_xarm6, pybullet_ik_start, set_joints)
+from relaynav.sim.arm import (T_LINK6_CAM, XARM6_FLANGE_LINK, XARM6_JOINTS, XARM6_SEED_Q_RAD, camera_jacobian,
+                              link6_pose, load_xarm6, pybullet_ik_start, set_joints)
 from relaynav.sim.ik import (IK_MAX_ANGLE_ERROR_DEG, IK_MAX_POSITION_ERROR_M, joint_margin, most_centred_solution,
                              normalized_joints, solve_damped_ik)
 from relaynav.sim.meshes import write_block_obj, write_plane_obj

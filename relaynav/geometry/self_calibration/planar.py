@@ -117,7 +117,8 @@ class _Model:
         return f + c + ["normal p", "normal q"]
 
     def describe(self) -> str:
-        return ("fx = fy" if self.square else "fx, fy") + (", cx, cy" if self.pp_n is None else " (principal point fixed)")
+        f = "fx = fy" if self.square else "fx, fy"
+        return f + (", cx, cy" if self.pp_n is None else " (principal point fixed)")
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
         """Normalized K and the normal parameters (p, q) from the parameter vector."""
