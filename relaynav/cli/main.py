@@ -72,7 +72,7 @@ def _library_messages(verbose: bool):
     """Show (verbose) or hide the libraries' own messages for the duration of a command."""
     if verbose:
         before = os.environ.get("RELAYNAV_VERBOSE")
-        os.environ["RELAYNAV_VERBOSE"] = "1"  # PyBullet's native output: relaynav.sim._native
+        os.environ["RELAYNAV_VERBOSE"] = "1"  # PyBullet's native output: relaynav.sim.native_output
         try:
             yield
         finally:

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from relaynav.geometry.camera import make_pose, to_homogeneous
-from relaynav.geometry.rotations import matrix_from_rotvec, skew
+from relaynav.geometry.rotations import matrix_from_rotvec
+from relaynav.geometry.se3 import skew
 
 
 # ---------------------------------------------------------------------- SO(3) helpers

@@ -59,7 +59,8 @@ from relaynav.geometry.homography import check_matched_points, scaled_depths
 from relaynav.geometry.relay_chain import (ChainInconsistentError, ChainLink, ChainSignError, NormalChoice,
                                            chain_errors, choose_normal, compose_chain, link_collineation,
                                            link_homography, localize_bad_link, pair_geometry, poses_for_normal)
-from relaynav.geometry.rotations import rotvec_from_matrix, skew
+from relaynav.geometry.rotations import rotvec_from_matrix
+from relaynav.geometry.se3 import skew
 from relaynav.planning.relay_plan import (ChainTiming, RelayDiagnostics, RelayPlan, RelaySegment, SegmentPiece,
                                           inverse_timing)
 from relaynav.planning.timing import check_criterion, timing_dq

@@ -57,7 +57,7 @@ class RelayTaskResult:
 
 def _check_db_camera(cal, K: np.ndarray, scene, db_dir, sim, W: int, H: int) -> None:
     """The database's K describes the camera that took its images: refuse another camera's."""
-    from relaynav.sim.simulator import renderer_with_intrinsics
+    from relaynav.sim.renderer import renderer_with_intrinsics
 
     if cal is None or np.allclose(cal.K_nominal, K, rtol=0, atol=1e-6):
         return
