@@ -55,7 +55,9 @@ def test_self_calibration_from_the_database(db):
 def test_relay_run_with_wrong_K_is_refused_then_succeeds_with_the_database_K(db):
     db_dir, _ = db
     goal6, disp = demo_poses()
-    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", k_error=0.3, seed=1, max_time_s=60)
+    # the paper's path through the relays: one hand-over per relay
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", k_error=0.3, seed=1, max_time_s=60,
+                     relay_path="relays")
     refused = run_relay_task(cfg, db_dir, k_source="user")
     assert refused.metrics.status == "no_plan" and "chain refused" in refused.message
     if read_calibrated_K(db_dir) is None:
@@ -84,3 +86,49 @@ def test_database_K_is_refused_for_another_renderers_camera(db):
     cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", renderer="tiny", max_time_s=1)
     with pytest.raises(SimulationError, match="another camera.*--renderer egl"):
         run_relay_task(cfg, db_dir, k_source="db")
+
+
+def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
+    """The default relay path: the straight start-to-goal path, the relays as feature sources.
+
+    Ground truth: the simulator's camera poses. Start and goal share no feature (above).
+    The demo task is a pure translation: the camera must neither bend nor roll on the way.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from relaynav.logs.reader import read_run_log
+
+    db_dir, _ = db
+    goal6, disp = demo_poses()
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", criterion="acceleration",
+                     max_time_s=40)
+    log = tmp_path / "optimal.mcap"
+    r = run_relay_task(cfg, db_dir, log_path=log)
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert r.plan_diagnostics["path"] == "optimal" and r.relays >= 1
+    assert m.straight_line_deviation < 0.05
+    assert m.path_length_m / np.linalg.norm(disp[:3]) < 1.05
+    assert m.final_error_px < 0.5
+    assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
+    Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
+    assert np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())) < 5.0  # the geodesic angle is 0
+    # Features enter and leave without a jump of the command: the largest change of the
+    # commanded speed over one control period, against the plan's own largest change (PC2).
+    # Measured 8.8e-3 against 0.98e-3 m/s (9x; 3.5e-3 while the sources change, the rest
+    # from the tracker's re-alignment near the goal); swapping the sources' weights in one
+    # step (the features' errors differ by the chain's error, 1-2 px) gave 22e-3.
+    tw = r.servo.twist_cam
+    dur = r.plan_duration_s
+    t = r.servo.t_s
+    plan_steps = []
+    for k in range(1, len(t)):
+        a, b = min(t[k - 1] / dur, 1.0), min(t[k] / dur, 1.0)
+        va = 6 * a * (1 - a) * np.linalg.norm(disp[:3]) / dur
+        vb = 6 * b * (1 - b) * np.linalg.norm(disp[:3]) / dur
+        plan_steps.append(abs(vb - va))
+    assert np.abs(np.diff(np.linalg.norm(tw[:, :3], axis=1))).max() <= 12.0 * max(plan_steps)
+    # the log holds no feature at (0, 0) and no NaN position: a feature not measured is absent
+    run = read_run_log(log)
+    s = run.s_px
+    assert not np.any(np.all(s == 0.0, axis=-1))

@@ -2,11 +2,15 @@
 
 Each pair: a start and a goal pose drawn from the scene's sweep region (with another seed
 than the database's sweep) whose poster footprints do not overlap, both reachable by the
-xArm6; the relay task runs in image mode (relaynav.servo.relay_task). Prints success rate,
-relays used, worst tracking error and path length against the straight start-goal
-distance, per pair and in summary.
+xArm6; the relay task runs in image mode (relaynav.tasks.relay), along the optimal
+start-to-goal path and/or the paper's path through the relays, on the same pairs. Per
+pair and in summary: success, relays, path length and rotation travelled against the
+straight distance and the geodesic angle, the camera centre's distance from the line,
+the tracking error, the final image error and the final pose error against the
+simulator's ground truth. Every failure is named with its reason.
 
-    python tools/bench_relay.py --db DB_DIR [--pairs 20] [--seed 1] [--k-error 0.3 --k-source db]
+    python tools/bench_relay.py --db DB_DIR [--scene poster-wall] [--pairs 30] [--seed 1]
+        [--path optimal,relays] [--workers 2] [--k-error 0.3 --k-source db] [--out R.json]
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 
-def draw_pairs(n: int, seed: int):
+def draw_pairs(n: int, seed: int, scene_name: str = "poster-wall"):
     from relaynav.errors import SimulationError
     from relaynav.geometry.camera import invert_pose, intrinsics_from_fov
     from relaynav.geometry.rotations import rotvec_from_matrix
@@ -27,7 +31,7 @@ def draw_pairs(n: int, seed: int):
     from relaynav.sim.scene import load_scene, sweep_pose
     from relaynav.sim.simulator import Simulator
 
-    scene = load_scene("poster-wall")
+    scene = load_scene(scene_name)
     K = intrinsics_from_fov(320, 240, scene.vfov_deg)
     rng = np.random.default_rng(seed)
     out = []
@@ -61,58 +65,99 @@ def draw_pairs(n: int, seed: int):
     return out
 
 
+def run_one(job):
+    """One relay run (in a worker process): the metrics of the run and its path against the truth."""
+    k, goal, disp, straight, path, db, scene, k_error, k_source = job
+    from scipy.spatial.transform import Rotation
+
+    from relaynav.errors import RelaynavError
+    from relaynav.tasks import TaskConfig, run_relay_task
+
+    t0 = time.time()
+    cfg = TaskConfig(scene=scene, displacement=disp, goal_pose=goal, features="image", k_error=k_error, seed=k,
+                     max_time_s=60.0, relay_path=path)
+    geodesic = float(np.linalg.norm(disp[3:]))
+    try:
+        r = run_relay_task(cfg, db, k_source=k_source)
+    except RelaynavError as exc:
+        return dict(pair=k, path=path, status="error", message=str(exc), straight=straight, geodesic_deg=geodesic,
+                    wall_s=time.time() - t0)
+    m = r.metrics
+    row = dict(pair=k, path=path, status=m.status, message=r.message, relays=r.relays, straight=straight,
+               geodesic_deg=geodesic, tracking=m.max_tracking_error_px, final=m.final_error_px,
+               path_m=m.path_length_m, deviation=m.straight_line_deviation,
+               position_error_mm=None if m.final_position_error_m is None else 1e3 * m.final_position_error_m,
+               rotation_error_deg=m.final_rotation_error_deg, wall_s=time.time() - t0)
+    if r.servo is not None and len(r.servo.t_s) > 1:
+        Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
+        row["rotation_travelled_deg"] = float(np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())))
+    if path == "optimal" and r.plan_diagnostics:
+        row["covered_everywhere"] = r.plan_diagnostics.get("covered_everywhere")
+    return row
+
+
+def _median(rows, key):
+    v = [r[key] for r in rows if r.get(key) is not None]
+    return (float(np.median(v)), float(np.max(v))) if v else (None, None)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--db", required=True)
+    ap.add_argument("--scene", default="poster-wall")
     ap.add_argument("--pairs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--path", default="optimal,relays", help="comma-separated: optimal, relays")
+    ap.add_argument("--workers", type=int, default=1, help="processes running pairs in parallel")
     ap.add_argument("--k-error", type=float, default=0.0)
     ap.add_argument("--k-source", choices=["auto", "user", "db"], default="user")
     ap.add_argument("--out", help="write the results as JSON")
     args = ap.parse_args()
-    from relaynav.errors import RelaynavError
-    from relaynav.tasks.relay import run_relay_task
-    from relaynav.tasks import TaskConfig
+    import multiprocessing as mp
 
-    pairs = draw_pairs(args.pairs, args.seed)
-    print(f"{len(pairs)} start/goal pairs with no common footprint (seed {args.seed})")
-    print(f"{'#':>3} {'status':12s} {'relays':>6} {'track px':>9} {'final px':>9} {'path m':>7} {'straight m':>10} "
-          f"{'ratio':>6} {'wall s':>7}")
-    rows = []
+    paths = [p.strip() for p in args.path.split(",") if p.strip()]
+    pairs = draw_pairs(args.pairs, args.seed, args.scene)
+    print(f"{len(pairs)} start/goal pairs of {args.scene} with no common footprint (seed {args.seed}); "
+          f"paths {', '.join(paths)}; {args.workers} worker(s)")
+    jobs = [(k, goal, disp, straight, p, args.db, args.scene, args.k_error, args.k_source)
+            for k, (goal, disp, straight) in enumerate(pairs) for p in paths]
     t_all = time.time()
-    for k, (goal, disp, straight) in enumerate(pairs):
-        t0 = time.time()
-        cfg = TaskConfig(displacement=disp, goal_pose=goal, features="image", k_error=args.k_error, seed=k,
-                         max_time_s=60.0)
-        try:
-            r = run_relay_task(cfg, args.db, k_source=args.k_source)
-            m = r.metrics
-            row = dict(status=m.status, relays=r.relays, tracking=m.max_tracking_error_px, final=m.final_error_px,
-                       path=m.path_length_m, straight=straight, message=r.message)
-        except RelaynavError as exc:
-            row = dict(status="error", relays=None, tracking=None, final=None, path=None, straight=straight,
-                       message=str(exc))
-        row["wall_s"] = time.time() - t0
-        rows.append(row)
-        f = lambda v, s: "-" if v is None else format(v, s)  # noqa: E731
-        print(f"{k:3d} {row['status']:12s} {f(row['relays'], 'd'):>6} {f(row['tracking'], '.2f'):>9} "
-              f"{f(row['final'], '.3f'):>9} {f(row['path'], '.3f'):>7} {straight:10.3f} "
-              f"{f(row['path'] / straight if row['path'] else None, '.2f'):>6} {row['wall_s']:7.0f}", flush=True)
-        if row["status"] != "converged":
-            print(f"      {row['message'][:200]}")
-    ok = [r for r in rows if r["status"] == "converged"]
-    print(f"\nsuccess {len(ok)}/{len(rows)} = {100 * len(ok) / max(len(rows), 1):.0f} %  (K error {args.k_error}, "
-          f"k-source {args.k_source})")
-    if ok:
-        print(f"relays used: median {np.median([r['relays'] for r in ok]):.0f}, range "
-              f"{min(r['relays'] for r in ok)}-{max(r['relays'] for r in ok)}")
-        print(f"worst tracking error: {max(r['tracking'] for r in ok):.2f} px (median of runs "
-              f"{np.median([r['tracking'] for r in ok]):.2f} px)")
-        print(f"path length / straight distance: median {np.median([r['path'] / r['straight'] for r in ok]):.2f}, "
-              f"max {max(r['path'] / r['straight'] for r in ok):.2f}")
-    print(f"total {time.time() - t_all:.0f} s")
+    rows = []
+    with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
+        for row in pool.imap_unordered(run_one, jobs):
+            rows.append(row)
+            f = lambda v, s: "-" if v is None else format(v, s)  # noqa: E731
+            print(f"{row['pair']:3d} {row['path']:8s} {row['status']:14s} relays {f(row.get('relays'), 'd'):>2} "
+                  f"path/line {f(row['path_m'] / row['straight'] if row.get('path_m') else None, '.3f')} "
+                  f"rot {f(row.get('rotation_travelled_deg'), '.1f')}/{row['geodesic_deg']:.1f} deg "
+                  f"dev {f(row.get('deviation'), '.4f')} track {f(row.get('tracking'), '.2f')} px "
+                  f"final {f(row.get('final'), '.3f')} px pos {f(row.get('position_error_mm'), '.3f')} mm "
+                  f"rot {f(row.get('rotation_error_deg'), '.3f')} deg  {row['wall_s']:.0f} s", flush=True)
+            if row["status"] != "converged":
+                print(f"      {row['message'][:240]}")
+    print(f"\ntotal {time.time() - t_all:.0f} s (K error {args.k_error}, k-source {args.k_source})")
+    for p in paths:
+        rp = [r for r in rows if r["path"] == p]
+        ok = [r for r in rp if r["status"] == "converged"]
+        for r in ok:
+            r["length_ratio"] = r["path_m"] / r["straight"]
+            if r.get("rotation_travelled_deg") is not None:
+                r["rotation_excess_deg"] = r["rotation_travelled_deg"] - r["geodesic_deg"]
+        print(f"{p}: success {len(ok)}/{len(rp)} = {100 * len(ok) / max(len(rp), 1):.0f} %")
+        for key, label in (("length_ratio", "path length / straight distance"),
+                           ("rotation_excess_deg", "rotation travelled - geodesic angle (deg)"),
+                           ("deviation", "camera centre off the line (fraction of the distance)"),
+                           ("tracking", "max tracking error (px)"), ("final", "final error (px)"),
+                           ("position_error_mm", "final position error (mm)"),
+                           ("rotation_error_deg", "final rotation error (deg)")):
+            med, mx = _median(ok, key)
+            if med is not None:
+                print(f"  {label}: median {med:.4g}, max {mx:.4g}")
+        for r in rp:
+            if r["status"] != "converged":
+                print(f"  failure, pair {r['pair']}: {r['status']}: {r['message'][:200]}")
     if args.out:
-        Path(args.out).write_text(json.dumps(rows, indent=1))
+        Path(args.out).write_text(json.dumps(sorted(rows, key=lambda r: (r["pair"], r["path"])), indent=1))
 
 
 if __name__ == "__main__":

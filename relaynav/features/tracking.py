@@ -189,7 +189,8 @@ class ImageFeatureTracker:
         if self.first:
             # The start image is the first frame: the matched corners are the measurement.
             self.first = False
-            return self.pts.copy(), self.valid.copy()
+            # not found: absent (NaN), never a position
+            return np.where(self.valid[:, None], self.pts, np.nan), self.valid.copy()
         if frame is None:
             raise InputError("image features need a rendered frame at each step")
         gray = to_gray(frame.rgb if hasattr(frame, "rgb") else frame)

@@ -178,11 +178,6 @@ class OptimalRelayPlan:
             ls = np.abs(np.log(np.where(z_t > 0, z_t / z_r[None], np.nan)) / np.log(self.max_scale))
         w_scale = _ramp(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
         w = w_img * w_ang * w_scale * (z_t > 0)
-        # The goal's own points take over near the goal (their positions are exact there).
-        goal = self.source_of == self.n_sources - 1
-        s_goal = w[:, goal].sum(axis=1)
-        fade = 1.0 - _ramp((s_goal - COVERAGE_MIN_FEATURES) / COVERAGE_MIN_FEATURES)
-        w = np.where(goal[None], w, w * fade[:, None])
         return w[0] if scalar else w
 
     def coverage(self, t) -> CoverageSample:

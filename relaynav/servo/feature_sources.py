@@ -6,7 +6,11 @@ weighted one of Garcia-Aracil et al. (T-RO 2005):
 
     e_W = W (s - s*),   L_W = W L̂,   T_c = -λ L_W^+ e_W + L_W^+ W ds*/dt
 
-so features enter and leave without a jump in the command, and :class:`SourceImageFeatures`
+so features enter and leave without a jump in the command. Two factors only the
+measurement knows multiply the plan's visibility weights: a feature newly measured (found
+when its source enters, or re-found) ramps in over a few control periods rather than at
+once, and near the goal the goal image's own features take over from the other sources
+(theirs are predicted through the chain, with its error). :class:`SourceImageFeatures`
 measures each source's features from the moment their weight rises (found in the live
 image from the source image, then tracked) until it has fallen back to zero. A feature
 that is not measured is NaN, never a number.
@@ -21,13 +25,23 @@ from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_
 from relaynav.servo.interaction import interaction_matrix, limit_twist
 
 
+def _ramp(u):
+    """Smoothstep of ``u`` clipped to [0, 1]."""
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 class WeightedPlannedController:
     """Tracks an optimal relay plan with the weighted control law (module doc)."""
 
     name = "planned"
 
-    def __init__(self, plan, K: np.ndarray, gains: ServoGains, duration_s: float, period_s: float):
+    def __init__(self, plan, K: np.ndarray, gains: ServoGains, duration_s: float, period_s: float,
+                 ramp_steps: int = 10, goal_takeover: float = 12.0, takeover_steps: int = 50):
         self.plan = plan
+        self.ramp_steps, self.goal_takeover = int(ramp_steps), float(goal_takeover)
+        self.takeover_steps, self._fade = int(takeover_steps), 1.0
+        self._age = np.zeros(plan.n_points)
         self.K = np.asarray(K, dtype=float)
         self.gains = gains
         self.duration_s = float(duration_s)
@@ -37,9 +51,30 @@ class WeightedPlannedController:
         self.handovers = 0
         self._primary = 0
 
+    def weights(self, w_plan: np.ndarray, measured: np.ndarray) -> np.ndarray:
+        """The weights the law uses: the plan's visibility weights (m,), times what only the
+        measurement knows (module doc): a feature newly measured ramps in over
+        ``ramp_steps`` control periods, and the other sources fade out as the goal image's
+        measured features (exact near the goal, where the others carry the chain's error)
+        reach ``goal_takeover`` in weight."""
+        self._age = np.where(measured, self._age + 1, 0)
+        w = w_plan * _ramp(self._age / self.ramp_steps)
+        goal = np.zeros(len(w), dtype=bool)
+        goal[self.goal_rows] = True
+        s_goal = float(np.sum(w[goal & measured]))
+        target = 1.0 - float(_ramp((s_goal - self.goal_takeover) / self.goal_takeover))
+        # at most 1/takeover_steps per period: the sources disagree by the chain's error
+        # (a pixel or two), and a quick swap of their weights would move the feedback term
+        # by that much at once
+        step = 1.0 / self.takeover_steps
+        self._fade = float(np.clip(target, self._fade - step, self._fade + step))
+        return np.where(goal, w, w * self._fade)
+
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray) -> ControlOutput:
-        s_star, ds, z, w = self.plan.reference(t_s, self.duration_s, self.period_s)
-        v = valid & np.all(np.isfinite(s_px), axis=1) & (w > 0) & np.all(np.isfinite(s_star), axis=1) & (z > 0)
+        s_star, ds, z, w_plan = self.plan.reference(t_s, self.duration_s, self.period_s)
+        measured = valid & np.all(np.isfinite(s_px), axis=1)
+        w = self.weights(w_plan, measured)
+        v = measured & (w > 0) & np.all(np.isfinite(s_star), axis=1) & (z > 0)
         if v.sum() < 4:
             raise RelaynavError(f"fewer than 4 weighted features measured at t = {t_s:.2f} s: the view is not "
                                 "covered")
