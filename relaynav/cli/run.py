@@ -28,7 +28,7 @@ a rotation vector theta*u in degrees, as in the paper's tables); the goal pose d
 to the scene's home view. With --db the camera goes through relay images of an image
 database, so start and goal views may share nothing. The run is logged to MCAP (--log,
 default a timestamped file under runs/) and ends with a status: converged,
-features_lost, joint_limit, diverged, timeout or no_plan. Exit status 0 only for
+features_lost, joint_limit, diverged, timeout, control_failed or no_plan. Exit status 0 only for
 converged, 1 for another status, 2 for bad input."""
 
 EPILOG = """\
@@ -40,7 +40,8 @@ examples:
   # a classical baseline, slower: at most 0.05 m/s and 15 deg/s
   relaynav run --controller ibvs --v-max 0.05 --w-max-deg 15
   # through relay images of a database (relaynav build-db), its self-calibrated K if any
-  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30"""
+  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30
+  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30 --path relays   # the path through every relay"""
 
 #: The library's default angular speed limit, 0.6 rad/s, in the CLI's unit.
 W_MAX_DEG_DEFAULT = math.degrees(0.6)
@@ -88,6 +89,9 @@ def register(sub) -> None:
     p.add_argument("--db", metavar="DB_DIR", help="servo through relay images of this image database "
                    "(start and goal may share nothing); without it: the two-image task")
     p.add_argument("--k-source", choices=["auto", "user", "db"], default="auto", help=K_SOURCE_HELP)
+    p.add_argument("--path", choices=["optimal", "relays"], default="optimal",
+                   help="with --db, the camera's path: 'optimal' (default) = straight from start to goal, the "
+                        "relay images serving as feature sources; 'relays' = through every relay image's pose")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
     p.add_argument("--features", choices=["image", "ideal"], default="image",
@@ -129,7 +133,7 @@ def run(args) -> int:
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight,
                      k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
-                     k_db=args.db)
+                     k_db=args.db, relay_path=args.path)
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
