@@ -51,6 +51,14 @@ def check_matched_points(x_a, x_b, name_a: str, name_b: str, min_points: int = 4
     return a, b
 
 
+def check_normal_prior(normal_prior) -> np.ndarray:
+    """A caller's plane-normal prior as a unit (3,) vector, or :class:`InputError`."""
+    prior = np.asarray(normal_prior, dtype=float)
+    if prior.shape != (3,) or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) == 0:
+        raise InputError(f"normal_prior must be a non-zero finite 3-vector, got {normal_prior!r}")
+    return prior / np.linalg.norm(prior)
+
+
 def _hartley_normalization(x: np.ndarray) -> np.ndarray:
     """3x3 similarity that moves (n, 2) points to zero mean and mean distance sqrt(2)."""
     mean = x.mean(axis=0)

@@ -32,6 +32,7 @@ import numpy as np
 from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import normalize_points, to_homogeneous
 from relaynav.geometry.homography import (
+    check_normal_prior,
     decompose_homography,
     decompose_with_normal,
     estimate_collineation,
@@ -282,9 +283,7 @@ def choose_normal(H, links, K, normal_prior):
                           f"normal common to the {len(others) + 1} informative composed Ĥ_i: worst "
                           f"disagreement {best:.3g} deg vs {second:.3g} deg for the other candidate")
     if normal_prior is not None:
-        prior = np.asarray(normal_prior, dtype=float)
-        if prior.shape != (3,) or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) == 0:
-            raise InputError(f"normal_prior must be a non-zero finite 3-vector, got {normal_prior!r}")
+        prior = check_normal_prior(normal_prior)
         ang = np.array([angle_deg(h, prior) for h in hyps])
         o = np.argsort(ang)
         return finish(o[0], "normal_prior", ang[o[1]] - ang[o[0]],

@@ -22,6 +22,7 @@ import numpy as np
 from relaynav.errors import DegenerateGeometryError, InputError, PlanningError, PointsBehindCameraError
 from relaynav.geometry.camera import check_intrinsics, normalize_points, to_homogeneous
 from relaynav.geometry.homography import (
+    check_normal_prior,
     CollineationEstimate,
     HomographySolution,
     check_matched_points,
@@ -220,10 +221,7 @@ def _choose_solution(sols, K, x_start, x_goal, inliers, normal_prior):
                 f"off-plane parallax of {int(off.sum())} points: residual {best:.3g} px "
                 f"vs {second:.3g} px for the other solution")
     if normal_prior is not None:
-        prior = np.asarray(normal_prior, dtype=float)
-        if prior.shape != (3,) or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) == 0:
-            raise InputError(f"normal_prior must be a non-zero finite 3-vector, got {normal_prior!r}")
-        prior = prior / np.linalg.norm(prior)
+        prior = check_normal_prior(normal_prior)
         ang = np.array([np.degrees(np.arccos(np.clip(s.n @ prior, -1, 1))) for s in sols])
         order = np.argsort(ang)
         return sols[order[0]], DecompositionChoice(
