@@ -192,6 +192,9 @@ def test_half_turn_with_a_wrong_K_keeps_exact_end_points():
     assert np.abs(plan.points(0.0) - scene.x_start_px).max() < 1e-9
     assert np.abs(plan.points(1.0) - scene.x_goal_px).max() < 1e-9
     assert np.all(np.isfinite(plan.points(T_GRID)))
+    # the specification's "no K needed" for pure rotations fails here: the middle moves with K̂
+    exact = plan_two_view(scene.x_start_px, scene.x_goal_px, scene.K)
+    assert np.abs(plan.points(0.5) - exact.points(0.5)).max() > 1.0
 
 
 def test_decomposition_at_a_half_turn_with_translation_is_finite_and_exact():
