@@ -6,6 +6,29 @@ Conventions (spec section 1): ``G`` maps pixel points of a *source* image to a
 homography ``H = K^-1 G K = R + b̄ n^T``, where ``(R, b)`` is the pose of the source
 camera frame seen from the destination frame (``X_dst = R X_src + b``), ``n`` the unit
 normal of the reference plane in the source frame and ``b̄ = b / d_src``.
+
+The one convention, everywhere in relaynav: a collineation is named by its destination
+then its source, ``G_dst_src`` (``x_dst ~ G_dst_src x_src``, like kornia's
+``dst_homo_src``); ``G_start_goal`` maps goal pixels to start pixels, ``G_prev_next`` a
+relay link's next image to its previous one, and the matcher's ``H_b_a`` image a to image
+b.
+
+Which function does what:
+
+- :func:`fit_homography_dlt`: the exact least-squares G of matched points (normalized
+  DLT); every refit that composition depends on uses it;
+- :func:`estimate_collineation`: the dominant plane of mixed points (USAC, then DLT refits
+  on the consensus at the residuals' scale) -> :class:`CollineationEstimate`;
+- :func:`transfer_error_px`: each point's distance to its transfer;
+- :func:`euclidean_homography`: ``K^-1 G K`` with its true scale and sign;
+- :func:`decompose_homography` / :func:`decompose_with_normal`: ``(R, b̄, n)`` without /
+  with a known normal;
+- :func:`epipole_from_parallax`, :func:`scaled_depths`: spec section 2, steps 3 and 4.
+
+The image front ends keep OpenCV's robust search where it is part of a tuned pipeline:
+:mod:`relaynav.features.matching` (USAC then a Levenberg-Marquardt refit of the guided
+matches, ``H_b_a``) and :mod:`relaynav.features.tracking` (the SIFT collineation that pairs
+corners, ``G_start_goal``); what they hand on is refitted here.
 """
 
 from __future__ import annotations
