@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import shutil
 
@@ -14,18 +13,20 @@ from mcap.reader import make_reader
 from relaynav.errors import InputError, LogError
 from relaynav.geometry.camera import project_points
 from relaynav.logs import RunLogWriter, read_run_log, repair_log, review_log
+from relaynav.logs.reader import read_messages
 from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log
 from relaynav.metrics import compute_run_metrics
 
 EXPECTED_SCHEMAS = {
     "/camera/image/compressed": "foxglove.CompressedImage",
     "/camera/calibration": "foxglove.CameraCalibration",
-    "/tf": "foxglove.FrameTransform",
+    "/tf": "foxglove.FrameTransforms",
     "/camera/annotations": "foxglove.ImageAnnotations",
     "/scene/paths": "foxglove.SceneUpdate",
+    "/robot/joints": "foxglove.JointStates",
+    "/log": "foxglove.Log",
     "/servo/errors": "relaynav.ServoErrors",
     "/servo/velocity": "relaynav.CameraTwist",
-    "/robot/joints": "relaynav.JointState",
     "/servo/status": "relaynav.ServoStatus",
     "/servo/step": "relaynav.ServoStep",
 }
@@ -81,32 +82,35 @@ def test_every_topic_has_foxglove_schema_and_parses(log_path, run):
         by_topic = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
         assert {t: s.name for t, s in by_topic.items()} == EXPECTED_SCHEMAS
         for ch in summary.channels.values():
-            assert ch.message_encoding == "json"
             schema = summary.schemas[ch.schema_id]
-            assert schema.encoding == "jsonschema"
-            assert json.loads(schema.data)["title"] == schema.name
+            if schema.name.startswith("foxglove."):     # the SDK's well-known messages
+                assert ch.message_encoding == "protobuf" and schema.encoding == "protobuf"
+            else:
+                assert ch.message_encoding == "json"
+                assert schema.encoding == "jsonschema"
+                assert json.loads(schema.data)["title"] == schema.name
         counts = {summary.channels[c].topic: n
                   for c, n in summary.statistics.channel_message_counts.items()}
         assert counts["/camera/image/compressed"] == STEPS
         assert counts["/servo/step"] == STEPS
-        assert counts["/tf"] == 4 * STEPS
-        messages: dict[str, list] = {t: [] for t in EXPECTED_SCHEMAS}
-        last_time = {}
-        for schema, channel, message in reader.iter_messages():
-            messages[channel.topic].append((message.log_time, json.loads(message.data)))
-            assert message.log_time >= last_time.get(channel.topic, 0)
-            last_time[channel.topic] = message.log_time
+        assert counts["/tf"] == STEPS                   # one FrameTransforms of 4 per step
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {a.name: a for a in reader.iter_attachments()}
+    messages: dict[str, list] = {t: [] for t in EXPECTED_SCHEMAS}
+    last_time = {}
+    for m in read_messages(log_path):
+        messages[m.topic].append((m.log_time, m.data))
+        assert m.log_time >= last_time.get(m.topic, 0)
+        last_time[m.topic] = m.log_time
+    start_ns = int(metadata["relaynav.run"]["start_unix_ns"])
 
-    # images: base64 JPEG of the right size, on the optical frame, stamped at the sim time
+    # images: JPEG of the right size, on the optical frame, stamped at start + sim time
     t0, img = messages["/camera/image/compressed"][0]
     assert img["format"] == "jpeg" and img["frame_id"] == "camera_optical"
-    decoded = cv2.imdecode(np.frombuffer(base64.b64decode(img["data"]), np.uint8),
-                           cv2.IMREAD_COLOR)
+    decoded = cv2.imdecode(np.frombuffer(img["data"], np.uint8), cv2.IMREAD_COLOR)
     assert decoded.shape == (run.height, run.width, 3)
-    assert t0 == round(run.t_s[0] * 1e9)
-    assert img["timestamp"]["sec"] * 10**9 + img["timestamp"]["nsec"] == t0
+    assert t0 == start_ns + round(run.t_s[0] * 1e9)
+    assert img["timestamp"]["seconds"] * 10**9 + img["timestamp"]["nanos"] == t0
 
     cal = messages["/camera/calibration"][0][1]
     assert cal["width"] == run.width and cal["height"] == run.height
@@ -114,11 +118,14 @@ def test_every_topic_has_foxglove_schema_and_parses(log_path, run):
     assert np.allclose(np.reshape(cal["P"], (3, 4))[:, :3], run.K)
 
     # frames: world -> link6 -> camera_link -> camera_optical, world -> goal_camera
-    pairs = {(m["parent_frame_id"], m["child_frame_id"]) for _, m in messages["/tf"]}
+    tfs = [(t, tf) for t, m in messages["/tf"] for tf in m["transforms"]]
+    pairs = {(m["parent_frame_id"], m["child_frame_id"]) for _, m in tfs}
     assert pairs == {("world", "link6"), ("link6", "camera_link"),
                      ("camera_link", "camera_optical"), ("world", "goal_camera")}
-    tf_times = {t for t, _ in messages["/tf"]}
+    tf_times = {t for t, _ in tfs}
     assert tf_times == {t for t, _ in messages["/camera/image/compressed"]}
+    goal_tf = next(m for _, m in tfs if m["child_frame_id"] == "goal_camera")
+    assert np.allclose([goal_tf["translation"][k] for k in "xyz"], run.T_world_goal[:3, 3])
 
     # annotations: goal, planned, current point sets in three colours, +0.5 px
     ann = messages["/camera/annotations"][0][1]
@@ -139,9 +146,12 @@ def test_every_topic_has_foxglove_schema_and_parses(log_path, run):
     vel = messages["/servo/velocity"][5][1]
     assert np.allclose([vel["v"][k] for k in "xyz"], run.v_cam[5])
     joints = messages["/robot/joints"][0][1]
-    assert np.allclose(joints["q_norm"], run.q_norm[0]) and np.allclose(joints["q_rad"], run.q[0])
+    assert np.allclose([j["position"] for j in joints["joints"]], run.q[0])
+    assert np.allclose(messages["/servo/step"][0][1]["q_norm"], run.q_norm[0])
     statuses = [m for _, m in messages["/servo/status"]]
     assert statuses[-1]["final"] and statuses[-1]["status"] == "converged"
+    logs = [m["message"] for _, m in messages["/log"]]
+    assert logs[0].startswith("run started") and logs[-1] == "run ended: converged"
 
     # a lost feature is null in the raw step record
     lost_step = messages["/servo/step"][STEPS // 3][1]
@@ -290,3 +300,38 @@ def test_repair_refuses_to_overwrite_its_input(log_path, tmp_path):
     result = repair_log(copy, tmp_path / "again.mcap")       # an intact file copies as is
     assert result.was_complete
     assert read_run_log(tmp_path / "again.mcap").steps == STEPS
+
+
+def test_a_run_log_starts_at_the_wall_clock_start_and_survives_a_cut(tmp_path):
+    import time
+
+    from relaynav.tasks import TaskConfig, run_task
+
+    cfg = TaskConfig(robot="free", features="ideal", renderer="tiny", width_px=320, height_px=240,
+                     displacement=(0.03, 0.0, 0.0, 0.0, 0.0, 5.0), max_time_s=3.0, n_ideal_points=20)
+    path = tmp_path / "run.mcap"
+    t_before = time.time_ns()
+    result = run_task(cfg, log_path=path)
+    t_after = time.time_ns()
+    assert result.metrics.status == "converged"
+    log = read_run_log(path)
+    start_ns = int(log.run_info["start_unix_ns"])
+    assert log.run_info["time_base"] == "wall_clock_start+sim_time"
+    assert t_before <= start_ns <= t_after
+    messages = read_messages(path)
+    assert min(m.log_time for m in messages) == messages[0].log_time == start_ns
+    steps = [m for m in messages if m.topic == "/servo/step"]
+    offsets = np.array([m.log_time - start_ns for m in steps]) / 1e9
+    np.testing.assert_allclose(offsets, result.servo.t_s, atol=1e-9)   # the simulated time
+    images = [m for m in messages if m.topic == "/camera/image/compressed"]
+    assert [m.log_time for m in images] == [m.log_time for m in steps]
+    stamp = images[0].data["timestamp"]
+    assert stamp["seconds"] * 10**9 + stamp["nanos"] == images[0].log_time
+
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    review = review_log(cut)
+    assert review.log.recovered and 0 < review.log.steps < log.steps
+    np.testing.assert_allclose(review.log.T_world_cam, log.T_world_cam[: review.log.steps])
+    assert review.metrics.iterations == review.log.steps

@@ -18,7 +18,8 @@ from relaynav.errors import LogError
 from relaynav.logs import schemas as S
 from relaynav.metrics import RunMetrics, compute_run_metrics
 
-__all__ = ["TopicInfo", "RunLog", "RepairResult", "read_run_log", "repair_log"]
+__all__ = ["TopicInfo", "RunLog", "RepairResult", "LoggedMessage", "read_messages",
+           "read_run_log", "repair_log"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -122,7 +123,14 @@ class RunLog:
         return int(self.t_s.shape[0])
 
     def topic(self, name: str) -> TopicInfo | None:
-        return next((t for t in self.topics if t.topic == name), None)
+        """The topic ``name``; a topic of the log contract without a message (the SDK
+        writes a channel with its first message) has count 0; None for any other."""
+        found = next((t for t in self.topics if t.topic == name), None)
+        if found is None and name in S.FOXGLOVE_TOPICS:
+            return TopicInfo(name, S.FOXGLOVE_TOPICS[name], "protobuf", 0)
+        if found is None and name in S.JSON_TOPICS:
+            return TopicInfo(name, S.JSON_TOPICS[name]["title"], S.MESSAGE_ENCODING, 0)
+        return found
 
     def compute_metrics(self) -> RunMetrics:
         """Metrics recomputed from the logged arrays (raises InputError if no step)."""
@@ -260,6 +268,49 @@ def _describe_size(n: int) -> str:
 
 
 # --- public API ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LoggedMessage:
+    """One message of a log, decoded: JSON and protobuf (well-known Foxglove) alike."""
+
+    topic: str
+    schema_name: str
+    log_time: int
+    data: dict
+
+
+def read_messages(path, topics=None) -> list[LoggedMessage]:
+    """Every message of ``path`` (on ``topics`` if given), decoded, in file order.
+
+    Protobuf messages (the SDK's well-known Foxglove types, log format 2) are decoded
+    with the schema stored in the file; JSON messages (every topic of format 1, the
+    ``relaynav.*`` topics of format 2) with :func:`json.loads`. A truncated file gives
+    the messages of its complete chunks. Raises :class:`LogError` for an unreadable file.
+    """
+    from relaynav.logs.protobuf import parse_descriptor_set
+
+    wanted = None if topics is None else set(topics)
+    scan = _scan(path, keep_images=True)
+    parsed: dict[int, object] = {}
+    out = []
+    for cid, log_time, _seq, data, _pub in scan.messages:
+        ch = scan.channels.get(cid)
+        if ch is None or (wanted is not None and ch.topic not in wanted):
+            continue
+        schema = scan.schemas.get(ch.schema_id)
+        name = schema.name if schema else ""
+        if ch.message_encoding == "protobuf" and schema is not None:
+            if schema.id not in parsed:
+                parsed[schema.id] = parse_descriptor_set(schema.data)
+            msg = parsed[schema.id].decode(name, data)
+        elif ch.message_encoding == "json":
+            msg = json.loads(data)
+        else:
+            raise LogError(f"{path}: topic {ch.topic} has message encoding "
+                           f"{ch.message_encoding!r}, which relaynav does not decode")
+        out.append(LoggedMessage(ch.topic, name, log_time, msg))
+    return out
+
 
 def read_run_log(path) -> RunLog:
     """Read a relaynav run log (intact or truncated) into a :class:`RunLog`.

@@ -1,9 +1,12 @@
 """Write a servo run to an MCAP file that Foxglove opens and ``relaynav review`` reads.
 
-Messages are JSON with Foxglove's JSON schemas (see :mod:`relaynav.logs.schemas` for the
-topic list); ``log_time`` is the simulated time in nanoseconds, strictly increasing
-from step to step. Chunks are zstd-compressed and small (256 KiB by default), and the
-file is flushed after each step, so a killed process loses at most the open chunk:
+The messages go through the Foxglove SDK (``foxglove-sdk``): one set of channels (the
+well-known Foxglove messages where one fits, relaynav's JSON schemas for the rest; see
+:mod:`relaynav.logs.schemas`) feeds an MCAP file and, with ``live_port``, a WebSocket
+server that Foxglove connects to while the servo runs. ``log_time`` is the wall-clock
+time of the run's start plus the simulated time (strictly increasing from step to step).
+Chunks are zstd-compressed and small (256 KiB by default) and the open chunk is closed
+at least every ``flush_every_s`` seconds, so a killed process loses at most that much:
 :func:`relaynav.logs.reader.read_run_log` recovers the rest.
 
 Example
@@ -20,7 +23,6 @@ Example
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import json
 import os
@@ -38,15 +40,18 @@ from relaynav.logs import schemas as S
 from relaynav.logs._transforms import T_CAMLINK_OPTICAL, pose_to_foxglove
 from relaynav.metrics import RunMetrics, compute_run_metrics
 
-__all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "collect_versions", "to_json_value"]
+__all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "DEFAULT_LIVE_HOST", "DEFAULT_LIVE_PORT",
+           "collect_versions", "to_json_value"]
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
 """Bytes of uncompressed messages per chunk: about 4 JPEG frames at 640x480."""
 
-# Annotation colours (also used by the review plots): current, planned, goal.
-COLOR_CURRENT = {"r": 0.0, "g": 0.8, "b": 0.0, "a": 1.0}
-COLOR_PLANNED = {"r": 0.1, "g": 0.45, "b": 1.0, "a": 1.0}
-COLOR_GOAL = {"r": 1.0, "g": 0.15, "b": 0.15, "a": 1.0}
+# Annotation colours (r, g, b, a): current, planned, goal.
+COLOR_CURRENT = (0.0, 0.8, 0.0, 1.0)
+COLOR_PLANNED = (0.1, 0.45, 1.0, 1.0)
+COLOR_GOAL = (1.0, 0.15, 0.15, 1.0)
+DEFAULT_LIVE_PORT = 8765
+DEFAULT_LIVE_HOST = "127.0.0.1"
 _MAX_PATH_POINTS = 1000
 
 
@@ -87,6 +92,12 @@ def _stamp(t_ns: int) -> dict:
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
 
 
+def _timestamp(t_ns: int):
+    from foxglove.messages import Timestamp
+
+    return Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
+
+
 def collect_versions() -> dict[str, str]:
     """Versions of relaynav and the libraries a run depends on (no import of pybullet)."""
     import cv2
@@ -95,7 +106,7 @@ def collect_versions() -> dict[str, str]:
 
     versions = {"relaynav": __version__, "python": platform.python_version(),
                 "numpy": np.__version__, "opencv": cv2.__version__}
-    for dist in ("mcap", "zstandard", "pybullet", "scipy"):
+    for dist in ("foxglove-sdk", "mcap", "zstandard", "pybullet", "scipy"):
         try:
             versions[dist] = importlib_metadata.version(dist)
         except importlib_metadata.PackageNotFoundError:
@@ -127,12 +138,12 @@ def _decimate(points: np.ndarray, max_points: int = _MAX_PATH_POINTS) -> np.ndar
 # --- the writer ------------------------------------------------------------------------
 
 class RunLogWriter:
-    """Context manager writing one run to an MCAP file (JSON messages, zstd chunks).
+    """Context manager writing one run through the Foxglove SDK: MCAP file and live server.
 
     Parameters
     ----------
-    path : str or Path
-        Output file (overwritten).
+    path : str, Path or None
+        Output MCAP file (overwritten); None: no file (e.g. a live view only).
     config : dict
         The run's configuration (JSON-serializable; numpy values are converted).
     K : array-like, shape (3, 3)
@@ -153,8 +164,18 @@ class RunLogWriter:
         JPEG quality of ``/camera/image/compressed`` (OpenCV scale, 0-100).
     chunk_size : int
         Uncompressed bytes per MCAP chunk: what a crash can lose at most.
+    flush_every_s : float
+        The open chunk is also closed (and the file flushed) when this many wall-clock
+        seconds passed since the last time: a crash loses at most that much of the run.
     path_every : int
         The executed path on ``/scene/paths`` is republished every ``path_every`` steps.
+    live_port : int, optional
+        Serve the channels live on a Foxglove WebSocket server at this port (0: any free
+        port, see :attr:`live_port`); None: no server.
+    live_host : str
+        The server's address (default 127.0.0.1, this machine only).
+    start_unix_ns : int, optional
+        Wall-clock time of the run's start, ns since the epoch (default: now).
 
     On an exception inside the ``with`` block the writer records the final status
     ``"error"`` (``"interrupted"`` for KeyboardInterrupt / SystemExit) and closes the
@@ -164,14 +185,19 @@ class RunLogWriter:
     def __init__(self, path, *, config: dict, K, width: int, height: int, T_world_goal,
                  s_goal_px, controller: str, features: str, robot: str | None = None,
                  joint_names=None, jpeg_quality: int = 90,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, path_every: int = 5):
-        from mcap.writer import CompressionType, Writer
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, flush_every_s: float = 1.0,
+                 path_every: int = 5, live_port: int | None = None,
+                 live_host: str = DEFAULT_LIVE_HOST, start_unix_ns: int | None = None):
+        import foxglove
+        from foxglove import channels as fc
 
         from relaynav.geometry.camera import check_intrinsics
 
         if not isinstance(config, dict):
             raise InputError(f"config must be a dict, got {type(config).__name__}")
-        self.path = Path(path)
+        if path is None and live_port is None:
+            raise InputError("RunLogWriter needs a path, a live_port or both")
+        self.path = None if path is None else Path(path)
         self.K = check_intrinsics(K)
         self.width, self.height = int(width), int(height)
         if self.width <= 0 or self.height <= 0:
@@ -184,32 +210,54 @@ class RunLogWriter:
         self.joint_names = None if joint_names is None else [str(j) for j in joint_names]
         self.jpeg_quality = int(jpeg_quality)
         self.path_every = max(1, int(path_every))
+        self.flush_every_s = float(flush_every_s)
         try:
             config_meta = {str(k): json.dumps(v, default=to_json_value, allow_nan=True)
                            for k, v in config.items()}
         except (TypeError, ValueError) as exc:
             raise InputError(f"config is not JSON-serializable: {exc}") from exc
+        self.start_ns = int(time.time_ns() if start_unix_ns is None else start_unix_ns)
 
-        try:
-            self._file = open(self.path, "wb")
-        except OSError as exc:
-            raise LogError(f"cannot write log {self.path}: {exc.strerror or exc}") from exc
-        self._writer = Writer(self._file, chunk_size=int(chunk_size),
-                              compression=CompressionType.ZSTD)
+        self._context = foxglove.Context()
+        self._mcap = None
+        self._server = None
+        if self.path is not None:
+            if self.path.is_dir():
+                raise LogError(f"cannot write log {self.path}: it is a directory")
+            if not self.path.parent.is_dir():
+                raise LogError(f"cannot write log {self.path}: the folder "
+                               f"{self.path.parent} does not exist")
+            from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+            options = MCAPWriteOptions(compression=MCAPCompression.Zstd, profile=S.PROFILE,
+                                       chunk_size=int(chunk_size), compression_threads=0)
+            try:
+                self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True,
+                                                context=self._context, writer_options=options)
+            except Exception as exc:  # the SDK raises its own error types
+                raise LogError(f"cannot write log {self.path}: {exc}") from exc
+        self._ch = {
+            "/camera/image/compressed": fc.CompressedImageChannel(
+                "/camera/image/compressed", context=self._context),
+            "/camera/calibration": fc.CameraCalibrationChannel(
+                "/camera/calibration", context=self._context),
+            "/tf": fc.FrameTransformsChannel("/tf", context=self._context),
+            "/camera/annotations": fc.ImageAnnotationsChannel(
+                "/camera/annotations", context=self._context),
+            "/scene/paths": fc.SceneUpdateChannel("/scene/paths", context=self._context),
+            "/robot/joints": fc.JointStatesChannel("/robot/joints", context=self._context),
+            "/log": fc.LogChannel("/log", context=self._context),
+        }
+        for topic, schema in S.JSON_TOPICS.items():
+            self._ch[topic] = foxglove.Channel(
+                topic, message_encoding=S.MESSAGE_ENCODING, context=self._context,
+                schema=foxglove.Schema(name=schema["title"], encoding=S.SCHEMA_ENCODING,
+                                       data=S.schema_bytes(schema)))
+        if live_port is not None:
+            self._start_server(live_host, int(live_port))
+
         versions = collect_versions()
-        self._writer.start(profile=S.PROFILE,
-                           library=f"relaynav {versions['relaynav']}; mcap {versions['mcap']}")
-        self._channels: dict[str, int] = {}
-        self._sequence: dict[str, int] = {}
-        for topic, schema in S.TOPICS.items():
-            schema_id = self._writer.register_schema(
-                name=schema["title"], encoding=S.SCHEMA_ENCODING,
-                data=S.schema_bytes(schema))
-            self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding=S.MESSAGE_ENCODING, schema_id=schema_id)
-            self._sequence[topic] = 0
-
-        self._writer.add_metadata(S.META_RUN, {
+        self._metadata(S.META_RUN, {
             "format_version": S.LOG_FORMAT_VERSION,
             "controller": self.controller, "features": self.features,
             "robot": json.dumps(self.robot),
@@ -219,18 +267,62 @@ class RunLogWriter:
             "T_world_goal": json.dumps(self.T_world_goal.tolist()),
             "s_goal_px": json.dumps(nan_to_null(self.s_goal_px)),
             "created_unix_s": repr(time.time()),
+            "start_unix_ns": str(self.start_ns),
+            "time_base": S.TIME_BASE,
             "argv": json.dumps(sys.argv),
         })
-        self._writer.add_metadata(S.META_CONFIG, config_meta)
-        self._writer.add_metadata(S.META_VERSIONS, versions)
-        self._file.flush()
+        self._metadata(S.META_CONFIG, config_meta)
+        self._metadata(S.META_VERSIONS, versions)
 
-        self._t_ns = -1          # log time of the last step
+        self._t_ns = -1          # simulated time of the last step
         self._last_status = "running"
         self._planned_c_world: np.ndarray | None = None
         self._steps: dict[str, list] = {k: [] for k in
                                         ("t_s", "T_world_cam", "s_px", "s_star_px", "q_norm")}
         self._finished = False
+        self._last_flush = time.monotonic()
+        # The run's first messages, at its start: the camera and the goal frame.
+        stamp = _timestamp(self.start_ns)
+        self._ch["/camera/calibration"].log(self._calibration(stamp), log_time=self.start_ns)
+        self._log_text(self.start_ns, 2, f"run started: controller {self.controller}, "
+                       f"features {self.features}, robot {self.robot or 'free camera'}")
+        self._flush()
+
+    # -- live server -----------------------------------------------------------------------
+    def _start_server(self, host: str, port: int) -> None:
+        import threading
+
+        import foxglove
+
+        subscribed = self._subscribed = threading.Event()
+
+        class _Listener:
+            def on_subscribe(self, client, channel):
+                subscribed.set()
+
+        try:
+            self._server = foxglove.start_server(name="relaynav", host=host, port=port,
+                                                 context=self._context,
+                                                 server_listener=_Listener())
+        except Exception as exc:
+            raise LogError(f"cannot start the live server on {host}:{port}: {exc}") from exc
+        self.live_host = host
+
+    @property
+    def live_port(self) -> int | None:
+        """The live server's port (None without a server)."""
+        return None if self._server is None else int(self._server.port)
+
+    @property
+    def live_url(self) -> str | None:
+        """``ws://host:port`` of the live server (None without a server)."""
+        return None if self._server is None else f"ws://{self.live_host}:{self.live_port}"
+
+    def wait_for_viewer(self, timeout_s: float) -> bool:
+        """Block until a client subscribed to a channel, or ``timeout_s``; True if one did."""
+        if self._server is None:
+            return False
+        return self._subscribed.wait(timeout=max(0.0, float(timeout_s)))
 
     # -- context manager ---------------------------------------------------------------
     def __enter__(self) -> RunLogWriter:
@@ -252,11 +344,28 @@ class RunLogWriter:
         return False
 
     # -- low-level -----------------------------------------------------------------------
-    def _publish(self, topic: str, t_ns: int, message: dict) -> None:
-        seq = self._sequence[topic]
-        self._sequence[topic] = seq + 1
-        self._writer.add_message(channel_id=self._channels[topic], log_time=t_ns,
-                                 data=_dumps(message), publish_time=t_ns, sequence=seq)
+    def _wall_ns(self, t_sim_ns: int) -> int:
+        return self.start_ns + max(int(t_sim_ns), 0)
+
+    def _publish_json(self, topic: str, t_ns: int, message: dict) -> None:
+        self._ch[topic].log(_dumps(message), log_time=t_ns)
+
+    def _metadata(self, name: str, data: dict) -> None:
+        if self._mcap is not None:
+            self._mcap.write_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def _log_text(self, t_ns: int, level: int, text: str) -> None:
+        from foxglove.messages import Log, LogLevel
+
+        levels = {1: LogLevel.Debug, 2: LogLevel.Info, 3: LogLevel.Warning, 4: LogLevel.Error}
+        self._ch["/log"].log(Log(timestamp=_timestamp(t_ns), level=levels[level],
+                                 message=text, name="relaynav"), log_time=t_ns)
+
+    def _flush(self, force: bool = True) -> None:
+        now = time.monotonic()
+        if self._mcap is not None and (force or now - self._last_flush >= self.flush_every_s):
+            self._mcap.flush()
+            self._last_flush = now
 
     def _check_open(self) -> None:
         if self._finished:
@@ -301,37 +410,45 @@ class RunLogWriter:
         doc = {"T_world_cam": nan_to_null(T_plan),
                "s_star_px": None if s_plan is None else nan_to_null(s_plan),
                "t_s": None if t_plan is None else nan_to_null(t_plan)}
-        t_ns = max(self._t_ns, 0)
-        self._writer.add_attachment(create_time=time.time_ns(), log_time=t_ns,
-                                    name=S.ATTACHMENT_PLAN, media_type="application/json",
-                                    data=_dumps(doc))
+        t_ns = self._wall_ns(self._t_ns)
+        if self._mcap is not None:
+            self._mcap.attach(create_time=time.time_ns(), log_time=t_ns,
+                              name=S.ATTACHMENT_PLAN, media_type="application/json",
+                              data=_dumps(doc))
         info = {"poses": str(p),
                 "has_image_trajectory": json.dumps(s_plan is not None),
                 "path_length_m": repr(float(np.linalg.norm(np.diff(c_plan, axis=0),
                                                            axis=1).sum()))}
         for k, v in (summary or {}).items():
             info[str(k)] = json.dumps(v, default=to_json_value)
-        self._writer.add_metadata(S.META_PLAN, info)
+        self._metadata(S.META_PLAN, info)
         self._publish_paths(t_ns)
-        self._file.flush()
+        self._flush()
 
     def _publish_paths(self, t_ns: int) -> None:
-        def line(points, color, width):
-            return {"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                    "thickness": width, "scale_invariant": True,
-                    "points": [{"x": p[0], "y": p[1], "z": p[2]} for p in points.tolist()],
-                    "color": color, "colors": [], "indices": []}
+        from foxglove.messages import (Color, LinePrimitive, Point3, Pose, Quaternion,
+                                       SceneEntity, SceneUpdate, SpherePrimitive, Vector3)
 
-        def sphere(c, color, d=0.02):
-            return {"pose": {"position": {"x": c[0], "y": c[1], "z": c[2]},
-                             "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                    "size": {"x": d, "y": d, "z": d}, "color": color}
+        origin = Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
+                      orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+        stamp = _timestamp(t_ns)
+
+        def color(c):
+            return Color(r=c[0], g=c[1], b=c[2], a=c[3])
+
+        def line(points, c, width):
+            return LinePrimitive(pose=origin, thickness=width, scale_invariant=True,
+                                 points=[Point3(x=p[0], y=p[1], z=p[2]) for p in points.tolist()],
+                                 color=color(c))
+
+        def sphere(p, c, d=0.02):
+            return SpherePrimitive(pose=Pose(position=Vector3(x=p[0], y=p[1], z=p[2]),
+                                             orientation=Quaternion(w=1.0)),
+                                   size=Vector3(x=d, y=d, z=d), color=color(c))
 
         def entity(eid, lines=(), spheres=()):
-            return {"timestamp": _stamp(t_ns), "frame_id": S.FRAME_WORLD, "id": eid,
-                    "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-                    "metadata": [], "lines": list(lines), "spheres": list(spheres)}
+            return SceneEntity(timestamp=stamp, frame_id=S.FRAME_WORLD, id=eid,
+                               lines=list(lines), spheres=list(spheres))
 
         goal = self.T_world_goal[:3, 3].tolist()
         entities = [entity("goal", spheres=[sphere(goal, COLOR_GOAL)])]
@@ -344,7 +461,7 @@ class RunLogWriter:
             if len(c) >= 2:
                 entities.append(entity("executed_path", lines=[
                     line(_decimate(c), COLOR_CURRENT, 3.0)]))
-        self._publish("/scene/paths", t_ns, {"deletions": [], "entities": entities})
+        self._ch["/scene/paths"].log(SceneUpdate(entities=entities), log_time=t_ns)
 
     # -- steps ----------------------------------------------------------------------------
     def log_step(self, t_s: float, *, T_world_cam, T_world_link6=None, s_px, s_star_px=None,
@@ -355,7 +472,8 @@ class RunLogWriter:
         Parameters
         ----------
         t_s : float
-            Simulated time, seconds (>= 0, strictly increasing from step to step).
+            Simulated time, seconds (>= 0, strictly increasing from step to step); the
+            messages are stamped with the run's wall-clock start plus ``t_s``.
         T_world_cam : array-like, shape (4, 4)
             Camera (optical frame) pose.
         T_world_link6 : array-like, shape (4, 4), optional
@@ -371,6 +489,8 @@ class RunLogWriter:
         status : str
             Controller status after this step.
         """
+        from foxglove.messages import (CompressedImage, JointState, JointStates)
+
         self._check_open()
         n = self.n_features
         T_world_cam = _as_array("T_world_cam", T_world_cam, (4, 4))
@@ -386,8 +506,8 @@ class RunLogWriter:
         t_s = float(t_s)
         if not np.isfinite(t_s) or t_s < 0:
             raise InputError(f"t_s must be a finite time >= 0, got {t_s}")
-        t_ns = int(round(t_s * 1e9))
-        if t_ns <= self._t_ns:
+        t_sim_ns = int(round(t_s * 1e9))
+        if t_sim_ns <= self._t_ns:
             raise InputError(f"t_s must increase from step to step: got {t_s} s after "
                              f"{self._t_ns / 1e9} s")
         jpeg = None
@@ -395,39 +515,43 @@ class RunLogWriter:
             jpeg = self._encode_jpeg(image_rgb)
 
         k = self.step_count
-        self._t_ns = t_ns
-        self._last_status = str(status)
-        stamp = _stamp(t_ns)
+        self._t_ns = t_sim_ns
+        t_ns = self._wall_ns(t_sim_ns)
+        status = str(status)
+        if status != self._last_status:
+            self._log_text(t_ns, 2, f"step {k}: status {status}")
+        self._last_status = status
+        stamp = _timestamp(t_ns)
+        jstamp = _stamp(t_ns)
 
         if jpeg is not None:
-            self._publish("/camera/image/compressed", t_ns, {
-                "timestamp": stamp, "frame_id": S.FRAME_CAMERA_OPTICAL,
-                "data": base64.b64encode(jpeg).decode("ascii"), "format": "jpeg"})
-            self._publish("/camera/calibration", t_ns, self._calibration(stamp))
+            self._ch["/camera/image/compressed"].log(CompressedImage(
+                timestamp=stamp, frame_id=S.FRAME_CAMERA_OPTICAL, data=jpeg, format="jpeg"),
+                log_time=t_ns)
+            self._ch["/camera/calibration"].log(self._calibration(stamp), log_time=t_ns)
         self._publish_tf(stamp, t_ns, T_world_cam, T_world_link6)
-        self._publish("/camera/annotations", t_ns, self._annotations(stamp, s_px, s_star_px))
+        self._ch["/camera/annotations"].log(self._annotations(stamp, s_px, s_star_px),
+                                            log_time=t_ns)
         d_goal, d_star = s_px - self.s_goal_px, s_px - s_star_px
-        self._publish("/servo/errors", t_ns, {
-            "timestamp": stamp, "iteration": k,
+        self._publish_json("/servo/errors", t_ns, {
+            "timestamp": jstamp, "iteration": k,
             "tracking_error_px": _mean_dist(s_px, s_star_px),
             "goal_error_px": _mean_dist(s_px, self.s_goal_px),
             "goal_error_coords_px": nan_to_null(np.round(d_goal.ravel(), 3)),
             "tracking_error_coords_px": nan_to_null(np.round(d_star.ravel(), 3))})
-        self._publish("/servo/velocity", t_ns, {
-            "timestamp": stamp, "frame_id": S.FRAME_CAMERA_OPTICAL,
+        self._publish_json("/servo/velocity", t_ns, {
+            "timestamp": jstamp, "frame_id": S.FRAME_CAMERA_OPTICAL,
             "v": dict(zip("xyz", nan_to_null(v_cam))), "w": dict(zip("xyz", nan_to_null(w_cam)))})
-        if q is not None or q_norm is not None:
-            count = len(q if q is not None else q_norm)
-            names = self.joint_names or [f"joint{i + 1}" for i in range(count)]
-            self._publish("/robot/joints", t_ns, {
-                "timestamp": stamp, "name": names,
-                "q_rad": [] if q is None else nan_to_null(q),
-                "q_norm": [] if q_norm is None else nan_to_null(q_norm)})
-        self._publish("/servo/status", t_ns, {"timestamp": stamp, "iteration": k,
-                                              "status": self._last_status, "final": False,
-                                              "detail": ""})
-        self._publish("/servo/step", t_ns, {
-            "timestamp": stamp, "iteration": k, "t_s": t_s,
+        if q is not None:
+            names = self.joint_names or [f"joint{i + 1}" for i in range(len(q))]
+            self._ch["/robot/joints"].log(JointStates(timestamp=stamp, joints=[
+                JointState(name=name, position=float(x)) for name, x in zip(names, q)]),
+                log_time=t_ns)
+        self._publish_json("/servo/status", t_ns, {"timestamp": jstamp, "iteration": k,
+                                                   "status": self._last_status, "final": False,
+                                                   "detail": ""})
+        self._publish_json("/servo/step", t_ns, {
+            "timestamp": jstamp, "iteration": k, "t_s": t_s,
             "T_world_cam": nan_to_null(T_world_cam.ravel()),
             "T_world_link6": None if T_world_link6 is None else nan_to_null(T_world_link6.ravel()),
             "s_px": nan_to_null(s_px), "s_star_px": nan_to_null(s_star_px),
@@ -443,7 +567,7 @@ class RunLogWriter:
         self._steps["q_norm"].append(q_norm)
         if k % self.path_every == 0:
             self._publish_paths(t_ns)
-        self._file.flush()
+        self._flush(force=False)
 
     def _encode_jpeg(self, image) -> bytes:
         import cv2
@@ -463,46 +587,55 @@ class RunLogWriter:
             raise LogError(f"JPEG encoding failed for an image of shape {image.shape}")
         return buf.tobytes()
 
-    def _calibration(self, stamp: dict) -> dict:
+    def _calibration(self, stamp):
+        from foxglove.messages import CameraCalibration
+
         K = self.K
         P = np.hstack([K, np.zeros((3, 1))])
-        return {"timestamp": stamp, "frame_id": S.FRAME_CAMERA_OPTICAL,
-                "width": self.width, "height": self.height, "distortion_model": "plumb_bob",
-                "D": [0.0] * 5, "K": K.ravel().tolist(), "R": np.eye(3).ravel().tolist(),
-                "P": P.ravel().tolist()}
+        return CameraCalibration(timestamp=stamp, frame_id=S.FRAME_CAMERA_OPTICAL,
+                                 width=self.width, height=self.height,
+                                 distortion_model="plumb_bob", D=[0.0] * 5,
+                                 K=K.ravel().tolist(), R=np.eye(3).ravel().tolist(),
+                                 P=P.ravel().tolist())
 
     def _publish_tf(self, stamp, t_ns, T_world_cam, T_world_link6) -> None:
+        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
+
         def tf(parent, child, T):
             translation, rotation = pose_to_foxglove(T)
-            return {"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": child,
-                    "translation": translation, "rotation": rotation}
+            return FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
+                                  translation=Vector3(**translation),
+                                  rotation=Quaternion(**rotation))
 
         T_optical_camlink = invert_pose(T_CAMLINK_OPTICAL)
+        transforms = []
         if T_world_link6 is not None:
             T_link6_camlink = invert_pose(T_world_link6) @ T_world_cam @ T_optical_camlink
-            self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_LINK6, T_world_link6))
-            self._publish("/tf", t_ns, tf(S.FRAME_LINK6, S.FRAME_CAMERA_LINK, T_link6_camlink))
+            transforms += [tf(S.FRAME_WORLD, S.FRAME_LINK6, T_world_link6),
+                           tf(S.FRAME_LINK6, S.FRAME_CAMERA_LINK, T_link6_camlink)]
         else:
-            self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_CAMERA_LINK,
-                                          T_world_cam @ T_optical_camlink))
-        self._publish("/tf", t_ns, tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL,
-                                      T_CAMLINK_OPTICAL))
-        self._publish("/tf", t_ns, tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal))
+            transforms.append(tf(S.FRAME_WORLD, S.FRAME_CAMERA_LINK,
+                                 T_world_cam @ T_optical_camlink))
+        transforms += [tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL, T_CAMLINK_OPTICAL),
+                       tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal)]
+        self._ch["/tf"].log(FrameTransforms(transforms=transforms), log_time=t_ns)
 
-    def _annotations(self, stamp, s_px, s_star_px) -> dict:
-        def points(x_px, color, size):
+    def _annotations(self, stamp, s_px, s_star_px):
+        from foxglove.messages import (Color, ImageAnnotations, Point2, PointsAnnotation,
+                                       PointsAnnotationType)
+
+        def points(x_px, c, size):
             ok = np.isfinite(x_px).all(axis=1)
             # Foxglove counts from the top-left pixel's corner; 0.001 px is plenty here.
             pts = np.round(x_px[ok] + 0.5, 3).tolist()
-            return {"timestamp": stamp, "type": 1,
-                    "points": [{"x": u, "y": v} for u, v in pts],
-                    "outline_color": color, "outline_colors": [], "fill_color": color,
-                    "thickness": size}
+            col = Color(r=c[0], g=c[1], b=c[2], a=c[3])
+            return PointsAnnotation(timestamp=stamp, type=PointsAnnotationType.Points,
+                                    points=[Point2(x=u, y=v) for u, v in pts],
+                                    outline_color=col, fill_color=col, thickness=size)
 
-        return {"circles": [], "texts": [], "points": [
-            points(self.s_goal_px, COLOR_GOAL, 7.0),
-            points(s_star_px, COLOR_PLANNED, 6.0),
-            points(s_px, COLOR_CURRENT, 5.0)]}
+        return ImageAnnotations(points=[points(self.s_goal_px, COLOR_GOAL, 7.0),
+                                        points(s_star_px, COLOR_PLANNED, 6.0),
+                                        points(s_px, COLOR_CURRENT, 5.0)])
 
     # -- end ------------------------------------------------------------------------------
     def compute_metrics(self, status: str) -> RunMetrics | None:
@@ -520,7 +653,7 @@ class RunLogWriter:
 
     def finish(self, status: str, metrics: RunMetrics | None = None, *,
                detail: str = "") -> RunMetrics | None:
-        """Write the final status and the metrics, then close the file.
+        """Write the final status and the metrics, then close the file and the server.
 
         If ``metrics`` is None they are computed from the logged steps. Returns the
         metrics written (None if no step was logged).
@@ -533,10 +666,12 @@ class RunLogWriter:
                     metrics = self.compute_metrics(status)
                 except InputError:
                     metrics = None
-            t_ns = max(self._t_ns, 0)
-            self._publish("/servo/status", t_ns, {
+            t_ns = self._wall_ns(self._t_ns)
+            self._publish_json("/servo/status", t_ns, {
                 "timestamp": _stamp(t_ns), "iteration": max(self.step_count - 1, 0),
                 "status": status, "final": True, "detail": str(detail)})
+            self._log_text(t_ns, 2 if status == "converged" else 3,
+                           f"run ended: {status}" + (f" ({detail})" if detail else ""))
             self._publish_paths(t_ns)
             result = {"status": status, "detail": str(detail),
                       "steps": str(self.step_count),
@@ -544,8 +679,7 @@ class RunLogWriter:
             if metrics is not None:
                 metrics_dict = metrics.to_dict() if isinstance(metrics, RunMetrics) else metrics
                 result["metrics"] = json.dumps(metrics_dict, default=to_json_value)
-            self._writer.add_metadata(S.META_RESULT, result)
-            self._writer.finish()
+            self._metadata(S.META_RESULT, result)
         finally:
             self._finished = True
             self._close_quietly()
@@ -553,12 +687,20 @@ class RunLogWriter:
 
     def _close_quietly(self) -> None:
         self._finished = True
-        try:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-        except (OSError, ValueError):
-            pass
-        try:
-            self._file.close()
-        except OSError:
-            pass
+        if self._mcap is not None:
+            try:
+                self._mcap.close()
+            except Exception:  # noqa: BLE001 - closing must not raise over the run's error
+                pass
+            self._mcap = None
+        for ch in self._ch.values():
+            try:
+                ch.close()
+            except Exception:  # noqa: BLE001
+                pass
+        if self._server is not None:
+            try:
+                self._server.stop()
+            except Exception:  # noqa: BLE001
+                pass
+            self._server = None
