@@ -40,3 +40,15 @@ def parse_intrinsics(spec: str) -> np.ndarray:
             raise InputError(f"--K must have 4 numbers fx,fy,cx,cy, got {len(vals)}")
     fx, fy, cx, cy = vals
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def parse_size(spec: str, option: str = "--size") -> tuple[int, int]:
+    """``(W, H)`` from ``WxH`` (e.g. ``640x480``), both positive."""
+    parts = str(spec).lower().split("x")
+    try:
+        w, h = (int(v) for v in parts)
+    except ValueError:
+        raise InputError(f"{option} must be WIDTHxHEIGHT in pixels (e.g. 640x480), got {spec!r}") from None
+    if w <= 0 or h <= 0 or w > 8192 or h > 8192:
+        raise InputError(f"{option} must be between 1x1 and 8192x8192 pixels, got {spec!r}")
+    return w, h

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from relaynav.cli.common import K_SOURCE_HELP
+from relaynav.cli.common import K_SOURCE_HELP, parse_size
 from relaynav.errors import InputError
 
 DESCRIPTION = """\
@@ -110,9 +110,20 @@ def register(sub) -> None:
     p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto",
                    help="egl: PyBullet's hardware OpenGL renderer; tiny: its software TinyRenderer; "
                         "auto (default): egl when it loads, else tiny")
+    p.add_argument("--size", metavar="WxH", help="camera image size, e.g. 320x240 (default: the scene's)")
     p.add_argument("--log", metavar="PATH.mcap", help="MCAP log (default: runs/run-YYYYmmdd-HHMMSS.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
     p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
+    p.add_argument("--live", action="store_true",
+                   help="serve the run to Foxglove while it runs: a WebSocket server on the log's "
+                        "channels (Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:PORT)")
+    p.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                   help="port of the --live server (default 8765; 0: any free port, printed on stderr)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the --live server (default 127.0.0.1: this machine only)")
+    p.add_argument("--live-wait", type=float, default=0.0, metavar="S",
+                   help="with --live: wait up to S seconds for a viewer to subscribe before the servo "
+                        "starts (default 0: start at once)")
     p.set_defaults(func=run)
 
 
@@ -121,6 +132,7 @@ def run(args) -> int:
 
     if args.log and args.no_log:
         raise InputError("--log and --no-log exclude each other")
+    size = parse_size(args.size) if args.size else (None, None)
     cfg = TaskConfig(scene=args.scene, displacement=tuple(args.displacement),
                      goal_pose=tuple(args.goal_pose) if args.goal_pose else None, robot=args.robot,
                      controller=args.controller, criterion=args.criterion, features=args.features,
@@ -129,7 +141,7 @@ def run(args) -> int:
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight,
                      k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
-                     k_db=args.db)
+                     k_db=args.db, width_px=size[0], height_px=size[1])
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
@@ -137,12 +149,29 @@ def run(args) -> int:
             raise InputError(f"--log must name a .mcap file, got {log}")
         log.parent.mkdir(parents=True, exist_ok=True)
     show = not args.json and sys.stderr.isatty()
+    live = None
+    if args.live:
+        from relaynav.tasks.episode import LiveView
+
+        if not 0 <= args.live_port <= 65535:
+            raise InputError(f"--live-port must be a port number 0-65535, got {args.live_port}")
+        if args.live_wait < 0:
+            raise InputError(f"--live-wait must be >= 0 seconds, got {args.live_wait}")
+
+        def on_ready(url):
+            print(f"live: {url}  (Foxglove: Open connection > Foxglove WebSocket; layout "
+                  "docs/foxglove-layout.json)", file=sys.stderr, flush=True)
+
+        live = LiveView(port=args.live_port, host=args.live_host, wait_s=args.live_wait,
+                        on_ready=on_ready)
+    elif args.live_port != 8765 or args.live_wait or args.live_host != "127.0.0.1":
+        raise InputError("--live-port, --live-host and --live-wait need --live")
     if args.db:
         from relaynav.tasks.relay import run_relay_task
 
-        result = run_relay_task(cfg, args.db, log_path=log, progress=show)
+        result = run_relay_task(cfg, args.db, log_path=log, progress=show, live=live)
     else:
-        result = run_task(cfg, log_path=log, progress=show)
+        result = run_task(cfg, log_path=log, progress=show, live=live)
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:

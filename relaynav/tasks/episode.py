@@ -144,24 +144,48 @@ class EpisodeLog:
     plan_summary: dict | None = None
 
 
+@dataclass(frozen=True)
+class LiveView:
+    """Serve a run live to Foxglove (a WebSocket server on the log's channels).
+
+    port : 0 for any free port. host : the address to bind (default this machine only).
+    wait_s : before the servo starts, wait up to this long for a viewer to subscribe.
+    on_ready : called with the server's ``ws://host:port`` URL once it listens.
+    """
+
+    port: int = 8765
+    host: str = "127.0.0.1"
+    wait_s: float = 0.0
+    on_ready: object = None
+
+
 def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
                 plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
-                progress: bool = False, render_frames: bool = True) -> tuple[ServoResult, RunMetrics]:
+                progress: bool = False, render_frames: bool = True,
+                live: LiveView | None = None) -> tuple[ServoResult, RunMetrics]:
     """Servo from the start pose, logging and showing progress; return the record and metrics.
 
     ``render_frames``: the features need the rendered image (image mode); in ideal mode
-    the simulator renders only for the log.
+    the simulator renders only for the log. ``live``: also serve the log's channels to
+    Foxglove while the servo runs (with or without a log file).
     """
     cfg, sim = ep.cfg, ep.sim
     with contextlib.ExitStack() as stack:
         writer = None
-        if log_path is not None and log is not None:
+        if log is not None and (log_path is not None or live is not None):
             from relaynav.logs import RunLogWriter
 
             writer = stack.enter_context(RunLogWriter(
                 log_path, config=log.config, K=ep.K_true, width=ep.width_px, height=ep.height_px,
                 T_world_goal=ep.T_world_goal, s_goal_px=log.s_goal_px, controller=log.controller,
-                features=cfg.features, robot=cfg.robot if ep.has_arm else None))
+                features=cfg.features, robot=cfg.robot if ep.has_arm else None,
+                live_port=None if live is None else live.port,
+                live_host="127.0.0.1" if live is None else live.host))
+            if live is not None:
+                if live.on_ready is not None:
+                    live.on_ready(writer.live_url)
+                if live.wait_s > 0:
+                    writer.wait_for_viewer(live.wait_s)
             if log.T_world_plan is not None:
                 writer.log_plan(log.T_world_plan, log.x_plan_px, t_planned_s=log.t_plan_s,
                                 summary=log.plan_summary or {})
@@ -194,5 +218,5 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     return res, metrics
 
 
-__all__ = ["Episode", "EpisodeLog", "FreeCamera", "no_run_metrics", "open_episode", "plane_distance_m",
+__all__ = ["Episode", "EpisodeLog", "FreeCamera", "LiveView", "no_run_metrics", "open_episode", "plane_distance_m",
            "run_episode", "task_poses"]

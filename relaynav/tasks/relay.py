@@ -69,7 +69,8 @@ def _check_db_camera(cal, K: np.ndarray, scene, db_dir, sim, W: int, H: int) -> 
 
 
 def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
-                   k_source: str | None = None, max_chain_error_px: float = 3.0) -> RelayTaskResult:
+                   k_source: str | None = None, max_chain_error_px: float = 3.0,
+                   live=None) -> RelayTaskResult:
     """Run the relay task of ``cfg`` through the database ``db_dir`` (module doc).
 
     Parameters
@@ -77,6 +78,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     cfg : the task (``controller`` "planned", ``features`` "image").
     db_dir : the image database of the scene.
     log_path : optional MCAP file. progress : show a progress bar.
+    live : serve the run to Foxglove while it runs (:class:`~relaynav.tasks.episode.LiveView`).
     k_source : overrides ``cfg.k_source`` ("user", "db" or "auto", see
         :func:`relaynav.database.calibrate.resolve_intrinsics`); the database read for
         "db" and "auto" is ``cfg.k_db`` or else ``db_dir``.
@@ -145,7 +147,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                                        "segment_times_s": [t * duration for t in plan.segment_times]})
         res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
                                    plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
-                                   log_path=log_path, log=log, progress=progress)
+                                   log_path=log_path, log=log, progress=progress, live=live)
         for i, tr in feats.trackers.items():
             feats.lost_per_segment[i] = dict(tr.lost)
         chain_info = {**chain_info, "handover_found": feats.handover_found,

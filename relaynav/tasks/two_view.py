@@ -25,7 +25,7 @@ from relaynav.servo.controllers import IBVSController, PBVSController, PlannedCo
 from relaynav.servo.kinematic import IdealFeatures
 from relaynav.servo.loop import ServoResult
 from relaynav.tasks.config import TaskConfig
-from relaynav.tasks.episode import Episode, EpisodeLog, no_run_metrics, open_episode, run_episode
+from relaynav.tasks.episode import Episode, EpisodeLog, LiveView, no_run_metrics, open_episode, run_episode
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,8 @@ def _plan(cfg: TaskConfig, ep: Episode, x_start, x_goal, K_hat, d_hat):
                                     image_size=(ep.width_px, ep.height_px), criterion=cfg.criterion, base_plan=plan)
 
 
-def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False) -> TaskResult:
+def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False,
+             live: LiveView | None = None) -> TaskResult:
     """Run one two-image positioning task end to end (see the module doc).
 
     Parameters
@@ -109,6 +110,7 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
     cfg : the task.
     log_path : optional MCAP file to write the run to.
     progress : show a progress bar on stderr.
+    live : serve the run to Foxglove while it runs (:class:`~relaynav.tasks.episode.LiveView`).
 
     Returns
     -------
@@ -169,7 +171,7 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
                                    plan_end_s=duration if cfg.controller in ("planned", "potential") else 0.0,
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
-                                   render_frames=cfg.features == "image")
+                                   render_frames=cfg.features == "image", live=live)
         return result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
                       {k: 1e3 * v for k, v in res.cost_s.items()})
 
