@@ -141,7 +141,8 @@ def compute_run_metrics(
     s_goal_px : array-like, shape (n, 2)
         Goal feature positions, pixels.
     T_world_goal : array-like, shape (4, 4)
-        Goal camera pose.
+        Goal camera pose (NaN where it is unknown, e.g. a goal given as a foreign image:
+        the pose errors and the straight-line deviation are then None).
     width_px, height_px : int
         Image size.
     q_norm : array-like, shape (m, k), optional
@@ -203,8 +204,8 @@ def compute_run_metrics(
         sim_time_s=float(t_s[-1] - t_s[0]),
         final_error_px=_finite_or_none(final_error),
         max_tracking_error_px=_finite_or_none(max_tracking),
-        final_position_error_m=final_position_error,
-        final_rotation_error_deg=final_rotation_error,
+        final_position_error_m=_finite_or_none(final_position_error),  # None: goal pose unknown
+        final_rotation_error_deg=_finite_or_none(final_rotation_error),
         path_length_m=path_length,
         straight_line_deviation=_finite_or_none(deviation),
         min_border_margin_px=_finite_or_none(min_margin),

@@ -29,7 +29,7 @@ examples:
   relaynav run --help                # a command's options and examples (each has them)"""
 
 # Order is the order in `relaynav --help`.
-COMMANDS = ("demo", "plan", "run", "review", "match", "build_db", "query", "db")
+COMMANDS = ("demo", "plan", "run", "render", "review", "match", "build_db", "query", "db")
 
 
 def build_parser() -> argparse.ArgumentParser:

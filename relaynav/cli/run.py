@@ -24,8 +24,10 @@ Servo a simulated eye-in-hand camera (on the xArm6, or free-flying) from a start
 a goal view of a scene, and log the run.
 
 The start camera pose is given relative to the goal camera (--displacement: metres, then
-a rotation vector theta*u in degrees, as in the paper's tables); the goal pose defaults
-to the scene's home view. With --db the camera goes through relay images of an image
+a rotation vector theta*u in degrees, as in the paper's tables) or in the world
+(--start-pose); the goal pose defaults to the scene's home view. The goal may be an
+image instead (--goal-image IMG, e.g. written by relaynav render): "reach the view of
+this picture". With --db the camera goes through relay images of an image
 database, so start and goal views may share nothing. The run is logged to MCAP (--log,
 default a timestamped file under runs/) and ends with a status: converged,
 features_lost, joint_limit, diverged, timeout or no_plan. Exit status 0 only for
@@ -40,7 +42,11 @@ examples:
   # a classical baseline, slower: at most 0.05 m/s and 15 deg/s
   relaynav run --controller ibvs --v-max 0.05 --w-max-deg 15
   # through relay images of a database (relaynav build-db), its self-calibrated K if any
-  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30"""
+  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30
+  # the goal as an image (relaynav render records its pose), the start in the world
+  relaynav run --goal-image goal.png --start-pose 0.38 0.02 0.47 127.28 -127.28 0 --robot free
+  # watch it in Foxglove while it runs (Open connection: ws://127.0.0.1:8765)
+  relaynav run --robot free --features ideal --live --live-wait 30"""
 
 #: The library's default angular speed limit, 0.6 rad/s, in the CLI's unit.
 W_MAX_DEG_DEFAULT = math.degrees(0.6)
@@ -68,11 +74,18 @@ def register(sub) -> None:
                        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default="poster-wall", help="built-in scene name (poster-wall, relief-blocks) or the path of a scene TOML file")
     p.add_argument("--displacement", type=float, nargs=6, metavar=("TX", "TY", "TZ", "RX", "RY", "RZ"),
-                   default=[0.1, 0.05, -0.1, 0.0, 0.0, 90.0],
+                   default=None,
                    help="start pose in the goal camera frame: m and rotation vector in deg "
                         "(default 0.1 0.05 -0.1 0 0 90)")
     p.add_argument("--goal-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
                    help="goal camera pose in the world (m, rotation vector deg); default: the scene's home view")
+    p.add_argument("--goal-image", metavar="IMG",
+                   help="the goal as an image of the goal view (any format OpenCV reads): with --db it is "
+                        "localized in the database, without it the goal features come from the image; its "
+                        "pose, recorded by relaynav render or stored for a database image, gives the pose "
+                        "errors")
+    p.add_argument("--start-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
+                   help="start camera pose in the world (m, rotation vector deg), instead of --displacement")
     p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6",
                    help="xarm6: the camera on the arm's flange (joint limits, inverse kinematics); "
                         "free: a free-flying camera (default xarm6)")
@@ -133,7 +146,13 @@ def run(args) -> int:
     if args.log and args.no_log:
         raise InputError("--log and --no-log exclude each other")
     size = parse_size(args.size) if args.size else (None, None)
-    cfg = TaskConfig(scene=args.scene, displacement=tuple(args.displacement),
+    if args.goal_image and args.goal_pose:
+        raise InputError("--goal-image and --goal-pose exclude each other: the image is the goal")
+    if args.start_pose and args.displacement:
+        raise InputError("--start-pose and --displacement exclude each other")
+    displacement = tuple(args.displacement) if args.displacement else (0.1, 0.05, -0.1, 0.0, 0.0, 90.0)
+    cfg = TaskConfig(scene=args.scene, displacement=displacement, goal_image=args.goal_image,
+                     start_pose=tuple(args.start_pose) if args.start_pose else None,
                      goal_pose=tuple(args.goal_pose) if args.goal_pose else None, robot=args.robot,
                      controller=args.controller, criterion=args.criterion, features=args.features,
                      k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,

@@ -129,6 +129,7 @@ def _mean_dist(a: np.ndarray, b: np.ndarray) -> float | None:
 
 
 def _decimate(points: np.ndarray, max_points: int = _MAX_PATH_POINTS) -> np.ndarray:
+    points = points[np.isfinite(points).all(axis=1)]
     if len(points) <= max_points:
         return points
     idx = np.unique(np.linspace(0, len(points) - 1, max_points).round().astype(int))
@@ -451,10 +452,11 @@ class RunLogWriter:
                                lines=list(lines), spheres=list(spheres))
 
         goal = self.T_world_goal[:3, 3].tolist()
-        entities = [entity("goal", spheres=[sphere(goal, COLOR_GOAL)])]
-        if self._planned_c_world is not None and len(self._planned_c_world) >= 2:
-            entities.append(entity("planned_path", lines=[
-                line(_decimate(self._planned_c_world), COLOR_PLANNED, 3.0)]))
+        entities = ([entity("goal", spheres=[sphere(goal, COLOR_GOAL)])]
+                    if np.all(np.isfinite(self.T_world_goal)) else [])
+        planned = None if self._planned_c_world is None else _decimate(self._planned_c_world)
+        if planned is not None and len(planned) >= 2:
+            entities.append(entity("planned_path", lines=[line(planned, COLOR_PLANNED, 3.0)]))
         if self._steps["T_world_cam"]:
             c = np.array([T[:3, 3] for T in self._steps["T_world_cam"]])
             entities.append(entity("start", spheres=[sphere(c[0].tolist(), COLOR_CURRENT)]))
@@ -616,8 +618,9 @@ class RunLogWriter:
         else:
             transforms.append(tf(S.FRAME_WORLD, S.FRAME_CAMERA_LINK,
                                  T_world_cam @ T_optical_camlink))
-        transforms += [tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL, T_CAMLINK_OPTICAL),
-                       tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal)]
+        transforms.append(tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL, T_CAMLINK_OPTICAL))
+        if np.all(np.isfinite(self.T_world_goal)):     # NaN: a goal image of unknown pose
+            transforms.append(tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal))
         self._ch["/tf"].log(FrameTransforms(transforms=transforms), log_time=t_ns)
 
     def _annotations(self, stamp, s_px, s_star_px):

@@ -28,6 +28,11 @@ class TaskConfig:
         rotation vector theta*u (deg), as in the paper's tables.
     goal_pose : optional (6,) goal camera pose in the world: position (m) and rotation
         vector (deg) of the optical frame; default the scene's home view.
+    goal_image : optional path of an image of the goal view (instead of ``goal_pose``):
+        the goal features come from it; its pose (recorded in the file, or stored in the
+        database) gives the ground truth. See :mod:`relaynav.tasks.goal_image`.
+    start_pose : optional (6,) start camera pose in the world (as ``goal_pose``); when
+        given it replaces ``displacement``.
     k_error : the controller's intrinsics have fx, fy, cx, cy each times 1 +- k_error
         (signs from ``seed``). depth_error : factor on the plane distance it is given.
     k_source : "user" (the camera's nominal K spoiled by ``k_error``), "db" (the
@@ -62,12 +67,18 @@ class TaskConfig:
     joint_weight: float = 1.0
     k_source: str = "user"
     k_db: str | None = None
+    goal_image: str | None = None
+    start_pose: tuple | None = None
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
             raise InputError(f"displacement must be 6 finite numbers TX TY TZ RX RY RZ, got {self.displacement}")
         if self.goal_pose is not None and (len(self.goal_pose) != 6 or not np.all(np.isfinite(self.goal_pose))):
             raise InputError(f"goal pose must be 6 finite numbers X Y Z RX RY RZ, got {self.goal_pose}")
+        if self.start_pose is not None and (len(self.start_pose) != 6 or not np.all(np.isfinite(self.start_pose))):
+            raise InputError(f"start pose must be 6 finite numbers X Y Z RX RY RZ, got {self.start_pose}")
+        if self.goal_image is not None and self.goal_pose is not None:
+            raise InputError("give the goal as a pose or as an image (goal_image), not both")
         if self.controller not in CONTROLLERS:
             raise InputError(f"unknown controller {self.controller!r}; expected one of {', '.join(CONTROLLERS)}")
         if self.features not in ("image", "ideal"):

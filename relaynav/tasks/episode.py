@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import SimulationError
+from relaynav.errors import InputError, SimulationError
 from relaynav.metrics import RunMetrics, compute_run_metrics
 from relaynav.servo.loop import ServoConfig, ServoResult, run_servo
 from relaynav.tasks.config import TaskConfig, pose_from_6
@@ -80,42 +80,75 @@ def plane_distance_m(scene, T_world_cam: np.ndarray) -> float:
     return float(abs(scene.plane_normal_world @ (T_world_cam[:3, 3] - scene.plane_point_world)))
 
 
-def task_poses(cfg: TaskConfig, scene) -> tuple[np.ndarray, np.ndarray]:
-    """``(T_world_goal, T_world_start)`` of a task: the goal pose (or the scene's home view)
-    and the start displaced from it."""
-    T_world_goal = scene.T_world_home_cam.copy() if cfg.goal_pose is None else pose_from_6(cfg.goal_pose, "goal pose")
+def task_poses(cfg: TaskConfig, scene, goal=None) -> tuple[np.ndarray | None, np.ndarray]:
+    """``(T_world_goal, T_world_start)`` of a task: the goal pose (that of the goal image
+    ``goal`` when given, None if it has none; else ``cfg.goal_pose`` or the scene's home
+    view) and the start: ``cfg.start_pose``, else the goal displaced by ``cfg.displacement``."""
+    if goal is not None:
+        T_world_goal = None if goal.T_world_cam is None else np.array(goal.T_world_cam, float)
+    elif cfg.goal_pose is None:
+        T_world_goal = scene.T_world_home_cam.copy()
+    else:
+        T_world_goal = pose_from_6(cfg.goal_pose, "goal pose")
+    if cfg.start_pose is not None:
+        return T_world_goal, pose_from_6(cfg.start_pose, "start pose")
+    if T_world_goal is None:
+        raise InputError(f"the goal image {goal.path} records no pose (and is no database image with a "
+                         "stored pose), so there is nothing to displace the start from: give the start "
+                         "with --start-pose X Y Z RX RY RZ")
     return T_world_goal, T_world_goal @ pose_from_6(cfg.displacement, "displacement")
 
 
 def open_episode(cfg: TaskConfig, stack: contextlib.ExitStack, *, width_px: int | None = None,
-                 height_px: int | None = None) -> Episode:
+                 height_px: int | None = None, goal=None) -> Episode:
     """Open the simulator of ``cfg`` in ``stack`` and render the goal and start views.
 
     The image size is ``width_px x height_px`` when given (a relay task renders at its
-    database's size), else the configuration's. Raises :class:`SimulationError` for an
-    unknown scene or a pose the robot cannot reach, naming which.
+    database's size), else the configuration's. ``goal``: a
+    :class:`~relaynav.tasks.goal_image.GoalImage`, the goal view itself (the camera takes
+    its size); its pose, if known, is the goal pose, else ``T_world_goal`` is NaN (no
+    pose errors in the metrics). Raises :class:`SimulationError` for an unknown scene or
+    a pose the robot cannot reach, naming which.
     """
     from relaynav.sim.scene import load_scene
-    from relaynav.sim.simulator import Simulator
+    from relaynav.sim.simulator import Frame, Simulator
 
     scene = load_scene(cfg.scene)
-    T_world_goal, T_world_start = task_poses(cfg, scene)
+    T_world_goal, T_world_start = task_poses(cfg, scene, goal)
+    if goal is not None:
+        gw, gh = goal.size
+        want = (width_px or cfg.width_px, height_px or cfg.height_px)
+        if want[0] is not None and (want[0], want[1]) != (gw, gh):
+            raise InputError(f"the goal image {goal.path} is {gw}x{gh}, the camera "
+                             f"{'(the database images) ' if width_px else ''}is {want[0]}x{want[1]}")
+        width_px, height_px = gw, gh
     sim = stack.enter_context(Simulator(scene, robot=cfg.robot, renderer=cfg.renderer,
                                         width=width_px or cfg.width_px, height=height_px or cfg.height_px))
-    try:
-        sim.set_camera_pose(T_world_goal)
-    except SimulationError as exc:
-        raise SimulationError(f"the goal pose is unreachable for the {cfg.robot}: {exc}") from None
-    goal_frame = sim.render()
+    if T_world_goal is not None:
+        try:
+            sim.set_camera_pose(T_world_goal)
+        except SimulationError as exc:
+            raise SimulationError(f"the goal pose is unreachable for the {cfg.robot}: {exc}") from None
+        goal_frame = sim.render()
+        if goal is not None:
+            goal_frame = Frame(rgb=goal.rgb, depth_m=goal_frame.depth_m, T_world_cam=T_world_goal)
+    else:
+        T_world_goal = np.full((4, 4), np.nan)
+        goal_frame = Frame(rgb=goal.rgb, depth_m=np.full(goal.rgb.shape[:2], np.inf, np.float32),
+                           T_world_cam=T_world_goal)
     try:
         sim.set_camera_pose(T_world_start)
     except SimulationError as exc:
-        raise SimulationError(f"the start pose (goal pose + displacement) is unreachable for the "
+        what = "--start-pose" if cfg.start_pose is not None else "goal pose + displacement"
+        raise SimulationError(f"the start pose ({what}) is unreachable for the "
                               f"{cfg.robot}: {exc}") from None
     start_frame = sim.render()
+    known = bool(np.all(np.isfinite(T_world_goal)))
+    # Without the goal's pose the controller is given the start's distance to the plane.
     return Episode(cfg=cfg, scene=scene, sim=sim, K_true=np.array(sim.K), width_px=sim.width, height_px=sim.height,
                    T_world_goal=T_world_goal, T_world_start=T_world_start, goal_frame=goal_frame,
-                   start_frame=start_frame, d_true_m=plane_distance_m(scene, T_world_goal))
+                   start_frame=start_frame,
+                   d_true_m=plane_distance_m(scene, T_world_goal if known else T_world_start))
 
 
 def no_run_metrics(cfg: TaskConfig, status: str, controller: str | None = None) -> RunMetrics:

@@ -68,6 +68,11 @@ def _check_db_camera(cal, K: np.ndarray, scene, db_dir, sim, W: int, H: int) -> 
         f"describe this camera" + (f"; run with --renderer {other}" if other else ""))
 
 
+def _same_view(a: np.ndarray, b: np.ndarray, max_mean_diff: float = 1.0) -> bool:
+    """Two images of (practically) the same view: mean absolute difference under one grey level."""
+    return a.shape == b.shape and float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean()) < max_mean_diff
+
+
 def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
                    k_source: str | None = None, max_chain_error_px: float = 3.0,
                    live=None) -> RelayTaskResult:
@@ -96,7 +101,12 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     cfg = dataclasses.replace(cfg, k_source=k_source or cfg.k_source, k_db=cfg.k_db or str(db_dir))
     with ImageDatabase.open(db_dir) as db, contextlib.ExitStack() as stack:
         first = next(iter(db.images.values()))
-        ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height)
+        goal = None
+        if cfg.goal_image is not None:
+            from relaynav.tasks.goal_image import load_goal_image
+
+            goal = load_goal_image(cfg.goal_image, db, db_dir)   # localized in the database
+        ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height, goal=goal)
         K_hat, used = controller_intrinsics(cfg, ep.K_true)
         if used == "db":
             from relaynav.database.calibrate import read_calibrated_K
@@ -119,8 +129,12 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
-            relay_imgs.append(bgr[..., ::-1])
+            rgb = bgr[..., ::-1]
+            if _same_view(rgb, goal_rgb) or _same_view(rgb, relay_imgs[-1]):
+                continue  # the goal view itself is a database image (or a relay repeats): no motion to it
+            relay_imgs.append(rgb)
         relay_imgs.append(goal_rgb)
+        relays = len(relay_imgs) - 2
         # The database chose the images; the servo's own front end (Harris corners matched
         # through a SIFT homography, the corners its tracker snaps to) gives each link's
         # points, so that tracked and planned points are the same corners.
@@ -140,6 +154,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
         tt = np.linspace(0, 1, 201)
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "db": str(db_dir), "k_source_used": used,
+                                 **({} if goal is None else {"goal_pose_source": goal.pose_source}),
                                  "relays": relays, "chain": chain_info},
                          s_goal_px=ctrl.s_goal_px, controller=RELAY_CONTROLLER,
                          T_world_plan=ep.T_world_goal @ plan.camera_pose(tt), t_plan_s=tt * duration,

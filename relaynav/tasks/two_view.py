@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relaynav.errors import PlanningError, SimulationError
+from relaynav.errors import InputError, PlanningError, SimulationError
 from relaynav.geometry.camera import project_points
 from relaynav.geometry.synthetic import perturb_intrinsics
 from relaynav.metrics import RunMetrics
@@ -120,10 +120,18 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
     Raises
     ------
     SimulationError, InputError : a setup that cannot run (unknown scene, unreachable pose,
-    fewer than 4 features seen in both views).
+    fewer than 4 features seen in both views, an unreadable goal image).
     """
+    goal = None
+    if cfg.goal_image is not None:
+        from relaynav.tasks.goal_image import load_goal_image
+
+        goal = load_goal_image(cfg.goal_image)
+        if cfg.features == "ideal" and goal.T_world_cam is None:
+            raise InputError(f"--features ideal projects scene points into the goal view, which needs its pose; "
+                             f"the goal image {goal.path} records none: use --features image")
     with contextlib.ExitStack() as stack:
-        ep = open_episode(cfg, stack)
+        ep = open_episode(cfg, stack, goal=goal)
         K = ep.K_true
         K_hat, k_source = controller_intrinsics(cfg, K)
         d_hat = ep.d_true_m * cfg.depth_error
@@ -164,7 +172,8 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         else:
             ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         tt = np.linspace(0, 1, 101)
-        log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source}, s_goal_px=xg,
+        extra = {} if goal is None else {"goal_pose_source": goal.pose_source}
+        log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source, **extra}, s_goal_px=xg,
                          controller=cfg.controller, T_world_plan=ep.T_world_goal @ plan.camera_pose(tt),
                          x_plan_px=plan.points(tt), t_plan_s=tt * duration,
                          plan_summary={"criterion": cfg.criterion, "duration_s": duration, **diag})
