@@ -6,7 +6,7 @@ Two image sources:
   (``--count`` views of a scrambled Halton sequence seeded by ``--seed`` over aim offsets,
   distance, tilt, tilt azimuth and roll; see :mod:`relaynav.database.sweep`), at
   ``--width`` x ``--height`` (default 320x240);
-- ``--images DIR``: the PNG/JPEG images of a folder (any size; ``--K fx,fy,cx,cy`` for
+- ``--images DIR``: the images of a folder in any format OpenCV reads (any size; ``--K fx,fy,cx,cy`` for
   their intrinsics, else a 60 degree vertical fov guess).
 
 Then: features, retrieval index, verification of each image with its ``--top-k``
@@ -33,8 +33,10 @@ Build (or resume) an image database. Two image sources:
   --scene NAME   render a sweep of the scene's sweep region with a free camera: --count
                  views spread over aim offsets, distance, tilt, tilt azimuth and roll
                  (a scrambled Halton sequence seeded by --seed), at --width x --height
-  --images DIR   the PNG/JPEG images of a folder, any size (--K fx,fy,cx,cy for their
-                 intrinsics, else a 60 degree vertical field of view is assumed)
+  --images DIR   the images of a folder (PNG, JPEG, PGM/PPM, TIFF, BMP, WebP: any format
+                 OpenCV reads), any size (--K fx,fy,cx,cy for their intrinsics, else a
+                 60 degree vertical field of view is assumed); the database keeps a PNG
+                 copy of each under its own name in OUT/images/
 
 Then: the features of each image, a retrieval index, the verification of each image
 with its --top-k retrieved images (a collineation with at least --min-inliers
@@ -120,6 +122,9 @@ def run(args) -> int:
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")
+    if not args.scene:
+        print(f"images: PNG copies under your file names in {rep.db_dir / 'images'} (a non-PNG file's "
+              f"copy is NAME.EXT.png); the originals in {args.images} are untouched")
     print(f"time: images {rep.time_images_s:.1f} s, index {rep.time_index_s:.1f} s, "
           f"pairs {rep.time_pairs_s:.1f} s, total {rep.time_total_s:.1f} s")
     return 0

@@ -55,7 +55,7 @@ from relaynav.features import (
 from relaynav.geometry.camera import intrinsics_from_fov
 
 #: Image file suffixes accepted by ``--images``.
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+from relaynav.image_files import IMAGE_SUFFIXES  # every format OpenCV reads
 
 
 #: Feature settings added after schema v1's first builds, with the values those builds used
@@ -173,7 +173,9 @@ class SweepSource:
 
 
 class FolderSource:
-    """The PNG/JPEG images of a folder (recursively, sorted by relative path).
+    """The images of a folder in any format OpenCV reads (PNG, JPEG, PGM/PPM, TIFF, BMP,
+    WebP...; recursively, sorted by relative path). The database stores a PNG copy of
+    each under the user's own name (:func:`stored_name`).
 
     ``K`` (3, 3) applies to every image; without it each image size gets the guess of a
     60 degree vertical field of view centred at ``((W-1)/2, (H-1)/2)`` (stored with
@@ -186,7 +188,8 @@ class FolderSource:
             raise InputError(f"image folder {self.folder} does not exist")
         self.files = sorted(p for p in self.folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
         if not self.files:
-            raise InputError(f"no PNG or JPEG images in {self.folder}")
+            raise InputError(f"no images in {self.folder} (looked for the formats OpenCV reads: "
+                             f"{', '.join(s.lstrip('.') for s in IMAGE_SUFFIXES)})")
         self.K = None if K is None else np.asarray(K, float).reshape(3, 3)
 
     def settings(self) -> dict:
@@ -207,13 +210,15 @@ class FolderSource:
         return str(self.files[index].relative_to(self.folder))
 
     def get(self, index: int) -> SourceImage:
+        from relaynav.image_files import read_image_bgr, read_image_pose
+
         path = self.files[index]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"cannot read image {path}")
+        bgr = read_image_bgr(path)
         h, w = bgr.shape[:2]
         K, src = self.camera(w, h)
-        return SourceImage(bgr=bgr, K=K, K_source=src, source=self.name(index), T_world_cam=None)
+        pose = read_image_pose(path)   # recorded by relaynav render: evaluation only
+        return SourceImage(bgr=bgr, K=K, K_source=src, source=self.name(index),
+                           T_world_cam=None if pose is None else pose.T_world_cam)
 
     def close(self) -> None:
         pass
@@ -281,6 +286,16 @@ def _progress(iterable, enabled: bool, **kw):
 def image_name(image_id: int) -> str:
     """Relative path of image ``image_id``'s PNG: ``images/000001.png``."""
     return f"{IMAGES_DIRNAME}/{image_id:06d}.png"
+
+
+def stored_name(image_id: int, source: str) -> str:
+    """Relative path of the stored PNG copy: a sweep view's ``images/000001.png``; a user's
+    image keeps its own relative path and name (``images/sub/IMG_7.png``; a non-PNG file's
+    copy adds ``.png``: ``images/scan.pgm.png``), so no two files collide."""
+    if source.startswith("sweep:"):
+        return image_name(image_id)
+    rel = source.replace("\\", "/")
+    return f"{IMAGES_DIRNAME}/{rel if rel.lower().endswith('.png') else rel + '.png'}"
 
 
 def candidate_pairs(index: RetrievalIndex, image_ids, features, top_k: int,
@@ -384,7 +399,8 @@ class SerialEngine:
 
 def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
     """PNG (atomically) then its row, keypoints and descriptors (one transaction)."""
-    name = image_name(u.image_id)
+    name = stored_name(u.image_id, u.source)
+    (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
     _write_bytes_atomic(out_dir / name, u.png)
     cid = store.add_camera(u.width, u.height, u.K, u.K_source)
     store.add_image(ImageRecord(u.image_id, name, u.width, u.height, cid, u.source,
