@@ -66,8 +66,9 @@ def test_check_reports_corrupt_blob_and_missing_file(db_dir, tmp_path, capsys):
         h = conn.execute("SELECT H FROM two_view_geometries LIMIT 1").fetchone()[0]
         conn.execute("UPDATE two_view_geometries SET H = ? WHERE rowid = (SELECT MIN(rowid) FROM two_view_geometries)",
                      (h[:-8],))
+        name3 = conn.execute("SELECT name FROM images WHERE image_id = 3").fetchone()[0]
     conn.close()
-    (bad / "images" / "000003.png").unlink()
+    (bad / name3).unlink()   # own images keep their names: image 3's copy is images/view2.png
     code = main(["db", "info", str(bad), "--check"])
     err = capsys.readouterr().err
     assert code == 1 and "Traceback" not in err
