@@ -158,3 +158,35 @@ def test_a_log_cut_inside_its_first_record_is_refused(capsys, tmp_path, log_path
     path.write_bytes(log_path.read_bytes()[:40])
     code, _, err = _cli(capsys, "review", str(path))
     assert code == 2 and "truncated" in err and "Traceback" not in err
+
+
+def test_export_frames_of_a_new_an_old_and_a_cut_log(tmp_path, capsys):
+    from pathlib import Path
+
+    import numpy as np
+
+    from relaynav.cli.main import main
+    from relaynav.image_files import read_image_bgr, read_image_pose
+    from relaynav.logs import read_run_log
+    from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log
+
+    run = make_synthetic_run(10, width=160, height=120, seed=2)
+    new = tmp_path / "new.mcap"
+    write_synthetic_log(new, run, chunk_size=16 * 1024)
+    old = Path(__file__).parent / "data" / "jsonschema-v1-synthetic.mcap"
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(new.read_bytes()[: new.stat().st_size // 2])
+    for log_path, steps in ((new, 10), (old, 12), (cut, None)):
+        out = tmp_path / f"frames-{log_path.stem}"
+        assert main(["review", str(log_path), "--export-frames", str(out)]) == 0
+        assert "exported" in capsys.readouterr().out
+        frames = sorted(out.glob("frame-*.jpg"))
+        log = read_run_log(log_path)
+        assert len(frames) == (steps if steps is not None else log.steps) > 0
+        img = read_image_bgr(frames[-1])
+        assert img.shape == (log.height, log.width, 3)
+        np.testing.assert_allclose(read_image_pose(frames[-1]).T_world_cam, log.T_world_cam[len(frames) - 1])
+        assert (out / "frames.csv").read_text().count("\n") == len(frames) + 1
+    # the exported JPEG is the logged one: its pixels are the synthetic image's, up to JPEG loss
+    first = read_image_bgr(tmp_path / "frames-new" / "frame-000000.jpg")[..., ::-1].astype(int)
+    assert np.abs(first - run.image(0).astype(int)).mean() < 3.0
