@@ -109,3 +109,21 @@ def test_live_run_advertises_foxglove_channels_and_streams_while_running(tmp_pat
     statuses = [json.loads(p)["status"] for _, p in got["/servo/status"]]
     assert statuses[0] == "running"
     assert "log: " in out
+
+
+def test_a_busy_live_port_is_an_error_naming_it(tmp_path, capsys):
+    import socket
+
+    from relaynav.cli.main import main
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        code = main(["run", "--robot", "free", "--features", "ideal", "--renderer", "tiny", "--size", "160x120",
+                     "--live", "--live-port", str(port), "--log", str(tmp_path / "x.mcap"),
+                     "--displacement", "0.02", "0", "0", "0", "0", "3"])
+    assert code == 2
+    assert f"cannot start the live server on 127.0.0.1:{port}" in capsys.readouterr().err
+    assert main(["run", "--live-port", "9000", "--no-log"]) == 2          # --live-port needs --live
+    assert "need --live" in capsys.readouterr().err

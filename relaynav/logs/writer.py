@@ -255,7 +255,12 @@ class RunLogWriter:
                 schema=foxglove.Schema(name=schema["title"], encoding=S.SCHEMA_ENCODING,
                                        data=S.schema_bytes(schema)))
         if live_port is not None:
-            self._start_server(live_host, int(live_port))
+            try:
+                self._start_server(live_host, int(live_port))
+            except LogError:
+                if self._mcap is not None:
+                    self._mcap.close()
+                raise
 
         versions = collect_versions()
         self._metadata(S.META_RUN, {
