@@ -60,6 +60,8 @@ def review_to_dict(review: RunReview) -> dict:
         "recovered": log.recovered,
         "recovery_message": log.recovery_message,
         "duration_s": log.duration_s,
+        "format_version": log.run_info.get("format_version"),
+        "start_unix_ns": log.run_info.get("start_unix_ns"),
         "steps": log.steps,
         "message_count": log.message_count,
         "topics": [{"topic": t.topic, "schema": t.schema_name, "encoding": t.message_encoding,
@@ -86,6 +88,17 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _time_base(log: RunLog) -> str:
+    """What the messages' times mean in this log, in words."""
+    start = log.run_info.get("start_unix_ns")
+    if start is None:   # log format 1
+        return "simulated time from 0 (an older log: Foxglove shows it on 1970-01-01)"
+    import datetime
+
+    when = datetime.datetime.fromtimestamp(int(start) / 1e9, datetime.timezone.utc)
+    return f"wall clock: the run started {when:%Y-%m-%d %H:%M:%S.%f} UTC, plus the simulated time"
+
+
 def format_review(review: RunReview) -> str:
     """Human-readable summary of a reviewed log."""
     log = review.log
@@ -98,6 +111,7 @@ def format_review(review: RunReview) -> str:
              f"{len(log.s_goal_px)} features, plan {'yes' if log.planned_T_world_cam is not None else 'no'}",
              f"  duration    {log.duration_s:.3f} s, {log.steps} steps, "
              f"{log.message_count} messages",
+             f"  times       {_time_base(log)}",
              "  topics"]
     width = max((len(t.topic) for t in log.topics), default=10)
     swidth = max((len(t.schema_name) for t in log.topics), default=10)
