@@ -68,6 +68,8 @@ def test_simulation_run_is_quiet_and_prints_clean_json(work, tmp_path):
     ("db", "info", "{d}/db"),
     ("db", "info", "{d}/db", "--check"),
     ("review", "{d}/run.mcap", "--plots", "{d}/plots"),
+    ("review", "{d}/run.mcap", "--export-frames", "{d}/frames"),
+    ("render", "--size", "160x120", "--renderer", "tiny", "--out", "{d}/render.png"),
     ("plan", "--start", "{d}/start.csv", "--goal", "{d}/goal.csv", "--K", "@K"),
     ("demo", "--help"),
 ], ids=lambda c: " ".join(a for a in c if "{d}" not in a and a != "@K"))
