@@ -63,7 +63,7 @@ def register(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--scene", help="render a sweep of this scene: a built-in name (poster-wall, relief-blocks) or a scene file")
-    src.add_argument("--images", metavar="DIR", help="index the PNG/JPEG images of DIR instead")
+    src.add_argument("--images", metavar="DIR", help="index the images of DIR instead (any format OpenCV reads; copies keep their names)")
     p.add_argument("--out", required=True, metavar="DB_DIR", help="database directory to create")
     p.add_argument("--count", type=int, default=300, help="sweep views to render (default 300)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sweep (default 0)")
