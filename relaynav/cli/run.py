@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from relaynav.cli.common import K_SOURCE_HELP
+from relaynav.cli.common import K_SOURCE_HELP, parse_size
 from relaynav.errors import InputError
 
 DESCRIPTION = """\
@@ -24,8 +24,10 @@ Servo a simulated eye-in-hand camera (on the xArm6, or free-flying) from a start
 a goal view of a scene, and log the run.
 
 The start camera pose is given relative to the goal camera (--displacement: metres, then
-a rotation vector theta*u in degrees, as in the paper's tables); the goal pose defaults
-to the scene's home view. With --db the camera goes through relay images of an image
+a rotation vector theta*u in degrees, as in the paper's tables) or in the world
+(--start-pose); the goal pose defaults to the scene's home view. The goal may be an
+image instead (--goal-image IMG, e.g. written by relaynav render): "reach the view of
+this picture". With --db the camera goes through relay images of an image
 database, so start and goal views may share nothing. The run is logged to MCAP (--log,
 default a timestamped file under runs/) and ends with a status: converged,
 features_lost, joint_limit, diverged, timeout, control_failed or no_plan. Exit status 0 only for
@@ -41,7 +43,11 @@ examples:
   relaynav run --controller ibvs --v-max 0.05 --w-max-deg 15
   # through relay images of a database (relaynav build-db), its self-calibrated K if any
   relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30
-  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30 --path relays   # the path through every relay"""
+  relaynav run --db DB_DIR --displacement 0 -0.3 0 0 0 30 --path relays   # the path through every relay
+  # the goal as an image (relaynav render records its pose), the start in the world
+  relaynav run --goal-image goal.png --start-pose 0.38 0.02 0.47 127.28 -127.28 0 --robot free
+  # watch it in Foxglove while it runs (Open connection: ws://127.0.0.1:8765)
+  relaynav run --robot free --features ideal --live --live-wait 30"""
 
 #: The library's default angular speed limit, 0.6 rad/s, in the CLI's unit.
 W_MAX_DEG_DEFAULT = math.degrees(0.6)
@@ -69,11 +75,18 @@ def register(sub) -> None:
                        description=DESCRIPTION, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default="poster-wall", help="built-in scene name (poster-wall, relief-blocks) or the path of a scene TOML file")
     p.add_argument("--displacement", type=float, nargs=6, metavar=("TX", "TY", "TZ", "RX", "RY", "RZ"),
-                   default=[0.1, 0.05, -0.1, 0.0, 0.0, 90.0],
+                   default=None,
                    help="start pose in the goal camera frame: m and rotation vector in deg "
                         "(default 0.1 0.05 -0.1 0 0 90)")
     p.add_argument("--goal-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
                    help="goal camera pose in the world (m, rotation vector deg); default: the scene's home view")
+    p.add_argument("--goal-image", metavar="IMG",
+                   help="the goal as an image of the goal view (any format OpenCV reads): with --db it is "
+                        "localized in the database, without it the goal features come from the image; its "
+                        "pose, recorded by relaynav render or stored for a database image, gives the pose "
+                        "errors")
+    p.add_argument("--start-pose", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"),
+                   help="start camera pose in the world (m, rotation vector deg), instead of --displacement")
     p.add_argument("--robot", choices=["xarm6", "free"], default="xarm6",
                    help="xarm6: the camera on the arm's flange (joint limits, inverse kinematics); "
                         "free: a free-flying camera (default xarm6)")
@@ -114,9 +127,20 @@ def register(sub) -> None:
     p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto",
                    help="egl: PyBullet's hardware OpenGL renderer; tiny: its software TinyRenderer; "
                         "auto (default): egl when it loads, else tiny")
+    p.add_argument("--size", metavar="WxH", help="camera image size, e.g. 320x240 (default: the scene's)")
     p.add_argument("--log", metavar="PATH.mcap", help="MCAP log (default: runs/run-YYYYmmdd-HHMMSS.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
     p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
+    p.add_argument("--live", action="store_true",
+                   help="serve the run to Foxglove while it runs: a WebSocket server on the log's "
+                        "channels (Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:PORT)")
+    p.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                   help="port of the --live server (default 8765; 0: any free port, printed on stderr)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the --live server (default 127.0.0.1: this machine only)")
+    p.add_argument("--live-wait", type=float, default=0.0, metavar="S",
+                   help="with --live: wait up to S seconds for a viewer to subscribe before the servo "
+                        "starts (default 0: start at once)")
     p.set_defaults(func=run)
 
 
@@ -125,7 +149,14 @@ def run(args) -> int:
 
     if args.log and args.no_log:
         raise InputError("--log and --no-log exclude each other")
-    cfg = TaskConfig(scene=args.scene, displacement=tuple(args.displacement),
+    size = parse_size(args.size) if args.size else (None, None)
+    if args.goal_image and args.goal_pose:
+        raise InputError("--goal-image and --goal-pose exclude each other: the image is the goal")
+    if args.start_pose and args.displacement:
+        raise InputError("--start-pose and --displacement exclude each other")
+    displacement = tuple(args.displacement) if args.displacement else (0.1, 0.05, -0.1, 0.0, 0.0, 90.0)
+    cfg = TaskConfig(scene=args.scene, displacement=displacement, goal_image=args.goal_image,
+                     start_pose=tuple(args.start_pose) if args.start_pose else None,
                      goal_pose=tuple(args.goal_pose) if args.goal_pose else None, robot=args.robot,
                      controller=args.controller, criterion=args.criterion, features=args.features,
                      k_error=args.k_error, depth_error=args.depth_error, seed=args.seed, max_time_s=args.max_time,
@@ -133,7 +164,7 @@ def run(args) -> int:
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight,
                      k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
-                     k_db=args.db, relay_path=args.path)
+                     k_db=args.db, relay_path=args.path, width_px=size[0], height_px=size[1])
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
@@ -141,12 +172,29 @@ def run(args) -> int:
             raise InputError(f"--log must name a .mcap file, got {log}")
         log.parent.mkdir(parents=True, exist_ok=True)
     show = not args.json and sys.stderr.isatty()
+    live = None
+    if args.live:
+        from relaynav.tasks.episode import LiveView
+
+        if not 0 <= args.live_port <= 65535:
+            raise InputError(f"--live-port must be a port number 0-65535, got {args.live_port}")
+        if args.live_wait < 0:
+            raise InputError(f"--live-wait must be >= 0 seconds, got {args.live_wait}")
+
+        def on_ready(url):
+            print(f"live: {url}  (Foxglove: Open connection > Foxglove WebSocket; layout "
+                  "docs/foxglove-layout.json)", file=sys.stderr, flush=True)
+
+        live = LiveView(port=args.live_port, host=args.live_host, wait_s=args.live_wait,
+                        on_ready=on_ready)
+    elif args.live_port != 8765 or args.live_wait or args.live_host != "127.0.0.1":
+        raise InputError("--live-port, --live-host and --live-wait need --live")
     if args.db:
         from relaynav.tasks.relay import run_relay_task
 
-        result = run_relay_task(cfg, args.db, log_path=log, progress=show)
+        result = run_relay_task(cfg, args.db, log_path=log, progress=show, live=live)
     else:
-        result = run_task(cfg, log_path=log, progress=show)
+        result = run_task(cfg, log_path=log, progress=show, live=live)
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:

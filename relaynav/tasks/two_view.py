@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relaynav.errors import PlanningError, SimulationError
+from relaynav.errors import InputError, PlanningError, SimulationError
 from relaynav.geometry.camera import project_points
 from relaynav.geometry.synthetic import perturb_intrinsics
 from relaynav.metrics import RunMetrics
@@ -25,7 +25,7 @@ from relaynav.servo.controllers import IBVSController, PBVSController, PlannedCo
 from relaynav.servo.kinematic import IdealFeatures
 from relaynav.servo.loop import ServoResult
 from relaynav.tasks.config import TaskConfig
-from relaynav.tasks.episode import Episode, EpisodeLog, no_run_metrics, open_episode, run_episode
+from relaynav.tasks.episode import Episode, EpisodeLog, LiveView, no_run_metrics, open_episode, run_episode
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,8 @@ def _plan(cfg: TaskConfig, ep: Episode, x_start, x_goal, K_hat, d_hat):
                                     image_size=(ep.width_px, ep.height_px), criterion=cfg.criterion, base_plan=plan)
 
 
-def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False) -> TaskResult:
+def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False,
+             live: LiveView | None = None) -> TaskResult:
     """Run one two-image positioning task end to end (see the module doc).
 
     Parameters
@@ -109,6 +110,7 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
     cfg : the task.
     log_path : optional MCAP file to write the run to.
     progress : show a progress bar on stderr.
+    live : serve the run to Foxglove while it runs (:class:`~relaynav.tasks.episode.LiveView`).
 
     Returns
     -------
@@ -118,10 +120,18 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
     Raises
     ------
     SimulationError, InputError : a setup that cannot run (unknown scene, unreachable pose,
-    fewer than 4 features seen in both views).
+    fewer than 4 features seen in both views, an unreadable goal image).
     """
+    goal = None
+    if cfg.goal_image is not None:
+        from relaynav.tasks.goal_image import load_goal_image
+
+        goal = load_goal_image(cfg.goal_image)
+        if cfg.features == "ideal" and goal.T_world_cam is None:
+            raise InputError(f"--features ideal projects scene points into the goal view, which needs its pose; "
+                             f"the goal image {goal.path} records none: use --features image")
     with contextlib.ExitStack() as stack:
-        ep = open_episode(cfg, stack)
+        ep = open_episode(cfg, stack, goal=goal)
         K = ep.K_true
         K_hat, k_source = controller_intrinsics(cfg, K)
         d_hat = ep.d_true_m * cfg.depth_error
@@ -162,14 +172,15 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         else:
             ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         tt = np.linspace(0, 1, 101)
-        log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source}, s_goal_px=xg,
+        extra = {} if goal is None else {"goal_pose_source": goal.pose_source}
+        log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source, **extra}, s_goal_px=xg,
                          controller=cfg.controller, T_world_plan=ep.T_world_goal @ plan.camera_pose(tt),
                          x_plan_px=plan.points(tt), t_plan_s=tt * duration,
                          plan_summary={"criterion": cfg.criterion, "duration_s": duration, **diag})
         res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
                                    plan_end_s=duration if cfg.controller in ("planned", "potential") else 0.0,
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
-                                   render_frames=cfg.features == "image")
+                                   render_frames=cfg.features == "image", live=live)
         return result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
                       {k: 1e3 * v for k, v in res.cost_s.items()})
 
