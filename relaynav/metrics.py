@@ -18,7 +18,7 @@ import numpy as np
 
 from relaynav.errors import InputError
 
-__all__ = ["RunMetrics", "compute_run_metrics"]
+__all__ = ["RunMetrics", "TruthErrors", "compute_run_metrics", "truth_errors"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,11 @@ class RunMetrics:
         Min over steps and joints of ``1 - |q_norm|`` (None for a free camera).
     controller, features : str
         Names of the control law and of the feature type.
+    measurement_error_median_px, measurement_error_max_px : float or None
+        In simulation: measured against the true image positions of the features (from the
+        rendered geometry and the true poses); None when unknown.
+    true_tracking_error_median_px, true_tracking_error_max_px : float or None
+        In simulation: the true image positions against the planned ones.
     """
 
     status: str
@@ -66,6 +71,10 @@ class RunMetrics:
     min_joint_margin: float | None
     controller: str
     features: str
+    measurement_error_median_px: float | None = None
+    measurement_error_max_px: float | None = None
+    true_tracking_error_median_px: float | None = None
+    true_tracking_error_max_px: float | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict (the ``relaynav run --json`` object); NaN never appears."""
@@ -213,3 +222,29 @@ def compute_run_metrics(
         controller=str(controller),
         features=str(features),
     )
+
+
+@dataclass(frozen=True)
+class TruthErrors:
+    """Errors against the truth over a run (px; None where nothing was measured).
+
+    measurement : measured vs true position, over the measured features of every step.
+    tracking : true position vs planned position, over every step's planned features.
+    """
+
+    measurement_median_px: float | None
+    measurement_max_px: float | None
+    tracking_median_px: float | None
+    tracking_max_px: float | None
+
+
+def truth_errors(s_px: np.ndarray, s_star_px: np.ndarray, s_true_px: np.ndarray) -> TruthErrors:
+    """:class:`TruthErrors` of (m, n, 2) measured, planned and true positions (NaN: none)."""
+    def stats(a, b):
+        d = np.linalg.norm(a - b, axis=-1)
+        d = d[np.isfinite(d)]
+        return (float(np.median(d)), float(np.max(d))) if len(d) else (None, None)
+
+    mm, mx = stats(s_px, s_true_px)
+    tm, tx = stats(s_true_px, s_star_px)
+    return TruthErrors(mm, mx, tm, tx)

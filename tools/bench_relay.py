@@ -87,7 +87,8 @@ def run_one(job):
                geodesic_deg=geodesic, tracking=m.max_tracking_error_px, final=m.final_error_px,
                path_m=m.path_length_m, deviation=m.straight_line_deviation,
                position_error_mm=None if m.final_position_error_m is None else 1e3 * m.final_position_error_m,
-               rotation_error_deg=m.final_rotation_error_deg, wall_s=time.time() - t0)
+               rotation_error_deg=m.final_rotation_error_deg, true_tracking=m.true_tracking_error_max_px,
+               measurement=m.measurement_error_median_px, wall_s=time.time() - t0)
     if r.servo is not None and len(r.servo.t_s) > 1:
         Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
         row["rotation_travelled_deg"] = float(np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())))
@@ -147,7 +148,10 @@ def main() -> None:
         for key, label in (("length_ratio", "path length / straight distance"),
                            ("rotation_excess_deg", "rotation travelled - geodesic angle (deg)"),
                            ("deviation", "camera centre off the line (fraction of the distance)"),
-                           ("tracking", "max tracking error (px)"), ("final", "final error (px)"),
+                           ("tracking", "max tracking error (px)"),
+                           ("true_tracking", "max true tracking error, true vs planned (px)"),
+                           ("measurement", "median measurement error, measured vs true (px)"),
+                           ("final", "final error (px)"),
                            ("position_error_mm", "final position error (mm)"),
                            ("rotation_error_deg", "final rotation error (deg)")):
             med, mx = _median(ok, key)

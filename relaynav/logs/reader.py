@@ -8,6 +8,8 @@ file. Image messages are counted, not decoded.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,6 +117,7 @@ class RunLog:
     planned_T_world_cam: np.ndarray | None = None
     planned_s_star_px: np.ndarray | None = None
     planned_t_s: np.ndarray | None = None
+    s_true_px: np.ndarray | None = None  # (m, n, 2) true positions (simulation), None if not logged
     message_count: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -134,11 +137,20 @@ class RunLog:
 
     def compute_metrics(self) -> RunMetrics:
         """Metrics recomputed from the logged arrays (raises InputError if no step)."""
-        return compute_run_metrics(
+        m = compute_run_metrics(
             self.t_s, self.T_world_cam[:, :3, 3], self.T_world_cam[:, :3, :3],
             self.s_px, self.s_star_px, self.s_goal_px, self.T_world_goal,
             self.width, self.height, self.q_norm, status=self.status,
             controller=self.controller, features=self.features)
+        if self.s_true_px is None:
+            return m
+        from relaynav.metrics import truth_errors
+
+        te = truth_errors(self.s_px, self.s_star_px, self.s_true_px)
+        return dataclasses.replace(m, measurement_error_median_px=te.measurement_median_px,
+                                   measurement_error_max_px=te.measurement_max_px,
+                                   true_tracking_error_median_px=te.tracking_median_px,
+                                   true_tracking_error_max_px=te.tracking_max_px)
 
 
 @dataclass(frozen=True)
@@ -373,6 +385,8 @@ def read_run_log(path) -> RunLog:
         T_world_link6 = (None if any(x is None for x in link6) else _array(link6, (4, 4)))
         s_px = _array([st["s_px"] for st in steps], (n, 2))
         s_star_px = _array([st["s_star_px"] for st in steps], (n, 2))
+        trues = [st.get("s_true_px") for st in steps]
+        s_true_px = None if any(x is None for x in trues) else _array(trues, (n, 2))
         v_cam = _array([st["v_cam"] for st in steps], (3,))
         w_cam = _array([st["w_cam"] for st in steps], (3,))
         qs = [st.get("q") for st in steps]
@@ -384,6 +398,7 @@ def read_run_log(path) -> RunLog:
         T_world_cam = np.zeros((0, 4, 4))
         T_world_link6 = None
         s_px = s_star_px = np.zeros((0, n, 2))
+        s_true_px = None
         v_cam = w_cam = np.zeros((0, 3))
         q = q_norm = None
     step_status = tuple(str(st.get("status", "")) for st in steps)
@@ -438,7 +453,7 @@ def read_run_log(path) -> RunLog:
         recovered=recovered, recovery_message=recovery_message,
         logged_metrics=logged_metrics,
         t_s=t_s, T_world_cam=T_world_cam, T_world_link6=T_world_link6,
-        s_px=s_px, s_star_px=s_star_px, v_cam=v_cam, w_cam=w_cam, q=q, q_norm=q_norm,
+        s_px=s_px, s_star_px=s_star_px, s_true_px=s_true_px, v_cam=v_cam, w_cam=w_cam, q=q, q_norm=q_norm,
         step_status=step_status, K=K, width=width, height=height,
         T_world_goal=np.array(_loads(run.get("T_world_goal", "null")), dtype=float),
         s_goal_px=s_goal_px, controller=str(run.get("controller", "")),

@@ -480,7 +480,7 @@ class RunLogWriter:
     # -- steps ----------------------------------------------------------------------------
     def log_step(self, t_s: float, *, T_world_cam, T_world_link6=None, s_px, s_star_px=None,
                  v_cam, w_cam, q=None, q_norm=None, image_rgb=None,
-                 status: str = "running") -> None:
+                 status: str = "running", s_true_px=None) -> None:
         """Record one control step.
 
         Parameters
@@ -572,6 +572,7 @@ class RunLogWriter:
             "v_cam": nan_to_null(v_cam), "w_cam": nan_to_null(w_cam),
             "q": None if q is None else nan_to_null(q),
             "q_norm": None if q_norm is None else nan_to_null(q_norm),
+            "s_true_px": None if s_true_px is None else nan_to_null(_as_array("s_true_px", s_true_px, (n, 2))),
             "status": self._last_status})
 
         self._steps["t_s"].append(t_s)

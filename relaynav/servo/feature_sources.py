@@ -46,8 +46,10 @@ class WeightedPlannedController:
         self.gains = gains
         self.duration_s = float(duration_s)
         self.period_s = float(period_s)
-        self.s_goal_px = plan.points(1.0)
         self.goal_rows = plan.goal_rows
+        # the goal is the goal image's own features; the other sources' have no goal position
+        self.s_goal_px = np.full((plan.n_points, 2), np.nan)
+        self.s_goal_px[self.goal_rows] = plan.points(1.0)[self.goal_rows]
         self.handovers = 0
         self._primary = 0
 

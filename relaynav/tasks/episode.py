@@ -11,12 +11,13 @@ tracks. Everything else is here, written once:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from relaynav.errors import InputError, SimulationError
-from relaynav.metrics import RunMetrics, compute_run_metrics
+from relaynav.metrics import RunMetrics, compute_run_metrics, truth_errors
 from relaynav.servo.loop import ServoConfig, ServoResult, run_servo
 from relaynav.tasks.config import TaskConfig, pose_from_6
 
@@ -195,12 +196,14 @@ class LiveView:
 def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
                 plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
                 progress: bool = False, render_frames: bool = True,
-                live: LiveView | None = None) -> tuple[ServoResult, RunMetrics]:
+                live: LiveView | None = None, truth=None) -> tuple[ServoResult, RunMetrics]:
     """Servo from the start pose, logging and showing progress; return the record and metrics.
 
     ``render_frames``: the features need the rendered image (image mode); in ideal mode
     the simulator renders only for the log. ``live``: also serve the log's channels to
-    Foxglove while the servo runs (with or without a log file).
+    Foxglove while the servo runs (with or without a log file). ``truth``: a
+    :class:`relaynav.tasks.groundtruth.FeatureTruth`; the metrics then hold the errors
+    against it (measured vs true, true vs planned).
     """
     cfg, sim = ep.cfg, ep.sim
     with contextlib.ExitStack() as stack:
@@ -229,14 +232,20 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
             bar = stack.enter_context(tqdm(total=max_time_s, unit="sim s", desc=f"{controller_name} run",
                                            bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} sim s [{elapsed}]"))
 
+        s_true = []
+
         def on_step(k, t_s, rec):
+            if truth is not None:
+                depth = None if rec["frame"] is None else rec["frame"].depth_m
+                s_true.append(truth.true_positions(rec["T_world_cam"], depth))
             if writer is None:
                 return
             frame = rec["frame"] if rec["frame"] is not None else sim.render()  # ideal mode: for the log only
             writer.log_step(t_s, T_world_cam=rec["T_world_cam"],
                             T_world_link6=sim.T_world_link6() if ep.has_arm else None,
                             s_px=rec["s_px"], s_star_px=rec["s_star_px"], v_cam=rec["twist_cam"][:3],
-                            w_cam=rec["twist_cam"][3:], q=rec["q"], q_norm=rec["q_norm"], image_rgb=frame.rgb)
+                            w_cam=rec["twist_cam"][3:], q=rec["q"], q_norm=rec["q_norm"], image_rgb=frame.rgb,
+                            s_true_px=s_true[-1] if truth is not None else None)
 
         sim.set_camera_pose(ep.T_world_start)
         res = run_servo(ep.robot, features, controller, ServoConfig(dt_s=cfg.dt_s, max_time_s=max_time_s),
@@ -246,6 +255,12 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
         metrics = compute_run_metrics(res.t_s, T[:, :3, 3], T[:, :3, :3], res.s_px, res.s_star_px, s_goal_px,
                                       ep.T_world_goal, ep.width_px, ep.height_px, q_norm=res.q_norm,
                                       status=res.status, controller=controller_name, features=cfg.features)
+        if truth is not None and s_true:
+            te = truth_errors(res.s_px, res.s_star_px, np.stack(s_true))
+            metrics = dataclasses.replace(
+                metrics, measurement_error_median_px=te.measurement_median_px,
+                measurement_error_max_px=te.measurement_max_px, true_tracking_error_median_px=te.tracking_median_px,
+                true_tracking_error_max_px=te.tracking_max_px)
         if writer is not None:
             writer.finish(res.status, metrics, detail=res.message)
     return res, metrics

@@ -75,6 +75,39 @@ def _same_view(a: np.ndarray, b: np.ndarray, max_mean_diff: float = 1.0) -> bool
     return a.shape == b.shape and float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean()) < max_mean_diff
 
 
+def _feature_truth(ep, db, relay_ids, plan, relay_path: str):
+    """The features' physical points (EVALUATION ONLY): each source image's positions
+    back-projected through that view's rendered depth, the database images rendered again
+    at their stored poses; None when a pose is unknown (a goal image without one)."""
+    from relaynav.errors import SimulationError as _SimError
+    from relaynav.tasks.groundtruth import FeatureTruth, points_from_depth
+
+    poses = [ep.T_world_start] + [db.images[i].T_world_cam for i in relay_ids] + [ep.T_world_goal]
+    if any(T is None or not np.all(np.isfinite(T)) for T in poses):
+        return None
+    depths = [ep.start_frame.depth_m]
+    for T in poses[1:-1]:
+        try:
+            ep.sim.set_camera_pose(T)
+            depths.append(ep.sim.render().depth_m)
+        except _SimError:  # a relay pose the arm cannot reach: its features' truth unknown
+            depths.append(None)
+    depths.append(ep.goal_frame.depth_m)
+    if relay_path == "optimal":
+        groups = [(np.flatnonzero(plan.source_of == r), r) for r in range(plan.n_sources)]
+        x_of = plan.x_source_px
+    else:  # the paper's path: segment i's points are given in its goal image I_i
+        from relaynav.servo.relay import segment_slices
+
+        groups = [(np.arange(sl.start, sl.stop), i + 1) for i, sl in enumerate(segment_slices(plan))]
+        x_of = np.concatenate([plan.segment(i).x_goal_px for i in range(1, plan.n_links + 1)])
+    p = np.full((len(x_of), 3), np.nan)
+    for rows, r in groups:
+        if depths[r] is not None:
+            p[rows] = points_from_depth(ep.K_true, poses[r], depths[r], x_of[rows])
+    return FeatureTruth(p, ep.K_true, ep.width_px, ep.height_px)
+
+
 def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
                    k_source: str | None = None, max_chain_error_px: float = 3.0,
                    live=None) -> RelayTaskResult:
@@ -128,8 +161,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
                                    K_hat, None, k_source=used)
 
-        relay_imgs = [start_rgb]
-        for p in chain.image_paths[1:-1]:
+        relay_imgs, relay_ids = [start_rgb], []
+        for iid, p in zip(chain.image_ids[1:-1], chain.image_paths[1:-1]):
             bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
@@ -137,6 +170,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             if _same_view(rgb, goal_rgb) or _same_view(rgb, relay_imgs[-1]):
                 continue  # the goal view itself is a database image (or a relay repeats): no motion to it
             relay_imgs.append(rgb)
+            relay_ids.append(iid)
         relay_imgs.append(goal_rgb)
         relays = len(relay_imgs) - 2
         # The database chose the images; the servo's own front end (Harris corners matched
@@ -184,9 +218,11 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                          s_goal_px=ctrl.s_goal_px, controller=RELAY_CONTROLLER,
                          T_world_plan=ep.T_world_goal @ plan.camera_pose(tt), t_plan_s=tt * duration,
                          plan_summary=summary)
+        truth = _feature_truth(ep, db, relay_ids, plan, cfg.relay_path)
         res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
                                    plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
-                                   log_path=log_path, log=log, progress=progress, live=live)
+                                   log_path=log_path, log=log, progress=progress, live=live,
+                                   truth=truth)
         if cfg.relay_path == "optimal":
             chain_info = {**chain_info, "sources_found": feats.found,
                           "tracks_lost": {str(k): v for k, v in feats.lost.items()}}

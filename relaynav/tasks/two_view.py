@@ -26,6 +26,7 @@ from relaynav.servo.kinematic import IdealFeatures
 from relaynav.servo.loop import ServoResult
 from relaynav.tasks.config import TaskConfig
 from relaynav.tasks.episode import Episode, EpisodeLog, LiveView, no_run_metrics, open_episode, run_episode
+from relaynav.tasks.groundtruth import FeatureTruth, points_from_depth
 
 
 @dataclass(frozen=True)
@@ -177,10 +178,17 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
                          controller=cfg.controller, T_world_plan=ep.T_world_goal @ plan.camera_pose(tt),
                          x_plan_px=plan.points(tt), t_plan_s=tt * duration,
                          plan_summary={"criterion": cfg.criterion, "duration_s": duration, **diag})
+        truth = None
+        if np.all(np.isfinite(ep.T_world_goal)):
+            # the features' physical points: known in ideal mode, else the goal image's
+            # positions back-projected through the goal view's rendered depth
+            p_true = p_world[rows] if cfg.features == "ideal" else points_from_depth(
+                K, ep.T_world_goal, ep.goal_frame.depth_m, xg)
+            truth = FeatureTruth(p_true, K, ep.width_px, ep.height_px)
         res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
                                    plan_end_s=duration if cfg.controller in ("planned", "potential") else 0.0,
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
-                                   render_frames=cfg.features == "image", live=live)
+                                   render_frames=cfg.features == "image", live=live, truth=truth)
         return result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
                       {k: 1e3 * v for k, v in res.cost_s.items()})
 
