@@ -21,6 +21,11 @@ from relaynav.errors import InputError
 __all__ = ["RunMetrics", "TruthErrors", "compute_run_metrics", "truth_errors"]
 
 
+#: the metrics against the simulator's truth (absent from ``to_dict`` when unknown)
+TRUTH_FIELDS = ("measurement_error_median_px", "measurement_error_max_px", "true_tracking_error_median_px",
+                "true_tracking_error_max_px")
+
+
 @dataclass(frozen=True)
 class RunMetrics:
     """Metrics of one run; undefined values (no valid feature, no joints...) are None.
@@ -77,9 +82,13 @@ class RunMetrics:
     true_tracking_error_max_px: float | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready dict (the ``relaynav run --json`` object); NaN never appears."""
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in asdict(self).items()}
+        """JSON-ready dict (the ``relaynav run --json`` object); NaN never appears. The
+        errors against the truth appear only where it is known (simulated runs)."""
+        d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+        for k in TRUTH_FIELDS:
+            if d[k] is None:
+                del d[k]
+        return d
 
 
 #: a start-goal chord shorter than this (m) has no meaningful straight line: the deviation
