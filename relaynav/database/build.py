@@ -2,17 +2,26 @@
 
 :func:`build_database` runs four stages, each resumable:
 
-1. **images** (one transaction per image: row, keypoints, descriptors; the PNG is written
-   first, atomically, so a row never points at a missing or partial file);
-2. **index**: PCA projection + cKDTree over every descriptor
-   (:class:`~relaynav.database.index.RetrievalIndex`), stored projection;
+1. **images** (one unit per image: row, keypoints, descriptors and vocabulary words; the
+   PNG is written first, atomically, so a row never points at a missing or partial
+   file). The words (:meth:`~relaynav.database.index.Vocabulary.nearest_words`) are the
+   inverted file's entry for the image: the index is built as the images are added;
+2. **index**: every image is retrieved against the inverted file of all images
+   (:class:`~relaynav.database.index.InvertedIndex`, from the stored words: no
+   descriptor is read); a build with ``IndexConfig.method = "kdtree"`` fits the PCA
+   projection and queries a cKDTree over every descriptor instead (the schema-1 way);
 3. **pairs**: each image is matched only with its ``top_k`` retrieved images (at most
    ``top_k * n_images`` pairs, not ``n^2/2``), each verified by
-   :func:`relaynav.features.match_features` (homography of the dominant plane), one
-   transaction per pair (tried pairs are recorded, verified or not, so a resumed build
-   does not redo them);
+   :func:`relaynav.features.match_features` (homography of the dominant plane), one unit
+   per pair (tried pairs are recorded, verified or not, so a resumed build does not
+   redo them);
 4. **graph**: an edge for every verified pair with at least ``min_inliers`` inliers,
-   weight ``1 / n_inliers``, written together with ``build_state = complete``.
+   weight ``1 / n_inliers``, written together with ``build_state = complete``; then the
+   WAL is checkpointed into the one database file.
+
+Commits: units are written in batches of ``commit_every`` per transaction (WAL mode,
+``synchronous = NORMAL``: see :mod:`relaynav.database.store`). A kill loses at most the
+open batch, whose units the resumed build recomputes, identically.
 
 Determinism: the sweep poses come from the seed, rendering and feature extraction are
 deterministic, the projection is fitted on all descriptors in id order, the pairs are
@@ -44,7 +53,10 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from relaynav.database.index import IndexConfig, RetrievalIndex, fit_projection
+from relaynav.database.index import (
+    LEGACY_INDEX_SETTINGS, IndexConfig, InvertedIndex, RetrievalIndex, Vocabulary, default_vocabulary,
+    fit_projection,
+)
 from relaynav.database.schema import CONFIG_PLANAR, IMAGES_DIRNAME, SCHEMA_VERSION, pair_id_from_image_ids
 from relaynav.database.store import DatabaseStore, ImageRecord, TwoViewGeometry, db_file
 from relaynav.database.sweep import sweep_parameters
@@ -56,6 +68,9 @@ from relaynav.geometry.camera import intrinsics_from_fov
 
 #: Image file suffixes accepted by ``--images``.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+#: Units (images, pairs) per transaction of a build's writer.
+COMMIT_EVERY = 64
 
 
 #: Feature settings added after schema v1's first builds, with the values those builds used
@@ -106,8 +121,11 @@ class BuildConfig:
             feat["descriptor_level_offsets"] = tuple(feat["descriptor_level_offsets"])
             for key, legacy in LEGACY_FEATURE_SETTINGS.items():
                 feat.setdefault(key, legacy)
+            index = dict(s["index"])
+            for key, legacy in LEGACY_INDEX_SETTINGS.items():
+                index.setdefault(key, legacy)
             return cls(feature=FeatureConfig(**feat), match=MatchConfig(**s["match"]),
-                       index=IndexConfig(**s["index"]), top_k=int(s["top_k"]))
+                       index=IndexConfig(**index), top_k=int(s["top_k"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise DatabaseError(f"build settings are incomplete or invalid: {exc!r}") from None
 
@@ -283,12 +301,13 @@ def image_name(image_id: int) -> str:
     return f"{IMAGES_DIRNAME}/{image_id:06d}.png"
 
 
-def candidate_pairs(index: RetrievalIndex, image_ids, features, top_k: int,
+def candidate_pairs(index, image_ids, features, top_k: int,
                     progress: bool = False) -> dict[tuple[int, int], float]:
     """``{(id1, id2): votes}`` (id1 < id2): each image with its ``top_k`` retrieved images.
 
-    A pair found from both sides keeps the larger vote count. At most ``top_k * n``
-    pairs.
+    ``index``: a :class:`RetrievalIndex` or :class:`InvertedIndex`; ``features``: what
+    its ``retrieve`` takes for each image (features, or words). A pair found from both
+    sides keeps the larger vote count. At most ``top_k * n`` pairs.
     """
     pairs: dict[tuple[int, int], float] = {}
     for iid, f in _progress(list(zip(image_ids, features)), progress, desc="retrieval", unit="img"):
@@ -303,7 +322,8 @@ class ImageUnit:
     """One image ready to be stored (stage 1's unit of work, whatever computed it).
 
     ``png`` is the exact file content written to ``images/``; ``features`` were extracted
-    from its decoded pixels.
+    from its decoded pixels; ``words`` (n, w) are their vocabulary words, nearest first
+    (None for a kd-tree build).
     """
 
     image_id: int
@@ -315,6 +335,7 @@ class ImageUnit:
     source: str
     T_world_cam: np.ndarray | None
     features: Features
+    words: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,12 +350,23 @@ class PairResult:
     message: str
 
 
-def image_unit(image_id: int, png: bytes, features_config: FeatureConfig, whitening: Whitening,
-               K: np.ndarray, K_source: str, source: str, T_world_cam: np.ndarray | None) -> ImageUnit:
-    """Decode ``png`` and extract its features: the pure part of stage 1."""
+def image_words(features: Features, vocabulary: Vocabulary | None, index: IndexConfig) -> np.ndarray | None:
+    """(n, query_words) words of an image's descriptors (None without a vocabulary)."""
+    if vocabulary is None or index.method != "vocabulary":
+        return None
+    if len(features) == 0:
+        return np.zeros((0, index.query_words), np.int64)
+    return vocabulary.nearest_words(features.descriptors, index.query_words)
+
+
+def image_unit(image_id: int, png: bytes, config: BuildConfig, whitening: Whitening,
+               vocabulary: Vocabulary | None, K: np.ndarray, K_source: str, source: str,
+               T_world_cam: np.ndarray | None) -> ImageUnit:
+    """Decode ``png``, extract its features and their words: the pure part of stage 1."""
     bgr = decode_png(png, image_name(image_id))  # features of exactly what is stored
-    feats = extract_features(bgr, features_config, whitening)
-    return ImageUnit(image_id, png, bgr.shape[1], bgr.shape[0], K, K_source, source, T_world_cam, feats)
+    feats = extract_features(bgr, config.feature, whitening)
+    return ImageUnit(image_id, png, bgr.shape[1], bgr.shape[0], K, K_source, source, T_world_cam, feats,
+                     image_words(feats, vocabulary, config.index))
 
 
 def verify_pair(image_id1: int, image_id2: int, votes: float, fa: Features, fb: Features,
@@ -356,17 +388,26 @@ class SerialEngine:
     """Computes the three stages in this process, one unit after the other (the default).
 
     The engine protocol of :func:`run_build`: ``image_units`` yields an
-    :class:`ImageUnit` per index of ``todo``, IN THAT ORDER; ``candidate_pairs`` returns
-    ``{(id1, id2): votes}``; ``verify_pairs`` yields a :class:`PairResult` per pair, in
-    any order; ``close`` releases what the engine holds (called once, also on errors).
+    :class:`ImageUnit` per index of ``todo``, IN THAT ORDER; ``candidate_pairs`` (kd-tree
+    builds) and ``candidate_pairs_words`` (vocabulary builds) return ``{(id1, id2):
+    votes}``; ``verify_pairs`` yields a :class:`PairResult` per pair, in any order;
+    ``close`` releases what the engine holds (called once, also on errors).
     """
 
-    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening):
+    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening,
+                    vocabulary: Vocabulary | None = None):
         for i in todo:
             img = source.get(i)
             png = encode_png(img.bgr, image_name(i + 1))
-            yield image_unit(i + 1, png, config.feature, whitening, img.K, img.K_source, img.source,
+            yield image_unit(i + 1, png, config, whitening, vocabulary, img.K, img.K_source, img.source,
                              img.T_world_cam)
+
+    def candidate_pairs_words(self, ids: list[int], words: list[np.ndarray], vocabulary_size: int,
+                              config: BuildConfig, progress: bool) -> dict:
+        index = InvertedIndex(vocabulary_size, config.index)
+        for iid, w in zip(ids, words):
+            index.add(iid, w)
+        return candidate_pairs(index, ids, words, config.top_k, progress)
 
     def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
                         projection: np.ndarray, config: BuildConfig, progress: bool) -> dict:
@@ -388,11 +429,12 @@ def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
     _write_bytes_atomic(out_dir / name, u.png)
     cid = store.add_camera(u.width, u.height, u.K, u.K_source)
     store.add_image(ImageRecord(u.image_id, name, u.width, u.height, cid, u.source,
-                                hashlib.sha256(u.png).hexdigest(), u.T_world_cam), u.features)
+                                hashlib.sha256(u.png).hexdigest(), u.T_world_cam), u.features, u.words)
 
 
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
-                   progress: bool = True, callback: Callable[[str, int], None] | None = None) -> BuildReport:
+                   progress: bool = True, callback: Callable[[str, int], None] | None = None,
+                   commit_every: int = COMMIT_EVERY) -> BuildReport:
     """Build (or resume building) an image database in ``out_dir`` (see module doc).
 
     Parameters
@@ -408,7 +450,10 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
         tqdm progress bars on stderr.
     callback : callable, optional
         ``callback(stage, k)`` after each committed unit (stage ``"image"`` or ``"pair"``,
-        ``k`` = units committed in this run); for progress reporting and tests.
+        ``k`` = units committed in this run); for progress reporting and tests. So that
+        ``k`` units are durable when it runs, a callback makes every unit its own commit.
+    commit_every : int
+        Units (images, pairs) per transaction without a callback.
 
     Raises
     ------
@@ -421,16 +466,21 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
     relaynav.database.distributed.build_database_distributed : the same build, its
         stages computed on a Dask cluster (same database).
     """
-    return run_build(source, out_dir, config, resume, progress, callback, SerialEngine())
+    return run_build(source, out_dir, config, resume, progress, callback, SerialEngine(), commit_every)
 
 
 def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, progress: bool,
-              callback: Callable[[str, int], None] | None, engine) -> BuildReport:
+              callback: Callable[[str, int], None] | None, engine, commit_every: int = COMMIT_EVERY
+              ) -> BuildReport:
     """:func:`build_database` with the stages computed by ``engine`` (see
-    :class:`SerialEngine`); this process alone writes the database, one transaction per
-    unit, in the same order whatever the engine: images by id, pairs as they come (their
-    rows do not depend on the order), then the graph."""
+    :class:`SerialEngine`); this process alone writes the database, in batches of
+    ``commit_every`` units (1 with a callback), in the same order whatever the engine:
+    images by id, pairs as they come (their rows do not depend on the order), then the
+    graph."""
     t0 = time.perf_counter()
+    if int(commit_every) < 1:
+        raise InputError(f"commit_every must be >= 1, got {commit_every}")
+    every = 1 if callback is not None else int(commit_every)
     out_dir = Path(out_dir)
     try:
         exists = db_file(out_dir).is_file()
@@ -440,6 +490,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         settings = json.loads(json.dumps(
             {"build": config.to_settings(), "source": source.settings(), "schema_version": SCHEMA_VERSION}))
         whitening = default_whitening()
+        vocabulary = default_vocabulary() if config.index.method == "vocabulary" else None
         (out_dir / IMAGES_DIRNAME).mkdir(parents=True, exist_ok=True)
         store = DatabaseStore(out_dir, create=True)
     except BaseException:
@@ -455,11 +506,18 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
             raise DatabaseError(f"cannot resume {out_dir}: its build settings differ ({'; '.join(diff)})")
         if not old:  # settings last: their presence means the set-up committed
             store.write_whitening(whitening)
+            if vocabulary is not None:
+                store.write_array("vocabulary", vocabulary.to_array())
             store.set_meta("build_state", "building")
             store.write_settings(settings)
         stored_wh = store.read_whitening()
         if not (np.array_equal(stored_wh.W, whitening.W) and np.array_equal(stored_wh.mean, whitening.mean)):
             raise DatabaseError(f"cannot resume {out_dir}: it was built with another whitening")
+        if vocabulary is not None:
+            stored_voc = store.read_array("vocabulary").astype(np.float32)
+            if not np.array_equal(stored_voc, vocabulary.centroids):
+                raise DatabaseError(f"cannot resume {out_dir}: it was built with another vocabulary "
+                                    f"({len(stored_voc)} words stored, {vocabulary.size} in this relaynav)")
 
         # 1. images
         t_img = time.perf_counter()
@@ -467,12 +525,15 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         todo = [i for i in range(len(source)) if i + 1 not in have]
         added = 0
         try:
-            units = engine.image_units(source, todo, config, whitening)
-            for u in _progress(units, progress, desc="images", unit="img", total=len(todo)):
-                _store_image(store, out_dir, u)
-                added += 1
-                if callback is not None:
-                    callback("image", added)
+            units = engine.image_units(source, todo, config, whitening, vocabulary)
+            with store.batch():
+                for u in _progress(units, progress, desc="images", unit="img", total=len(todo)):
+                    _store_image(store, out_dir, u)
+                    added += 1
+                    if added % every == 0:
+                        store.commit()
+                        if callback is not None:
+                            callback("image", added)
         finally:
             source.close()
         t_img = time.perf_counter() - t_img
@@ -482,12 +543,20 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         ids = store.image_ids()
         if len(ids) < 2:
             raise DatabaseError(f"a database needs at least 2 images, {out_dir} has {len(ids)}")
-        feats_all = [store.read_features(i) for i in ids]
-        mean, projection = fit_projection(np.concatenate([f.descriptors for f in feats_all]),
-                                          config.index.n_components)
-        store.write_array("index_mean", mean)
-        store.write_array("index_projection", projection)
-        pairs = engine.candidate_pairs(ids, feats_all, mean, projection, config, progress)
+        if vocabulary is not None:
+            words = dict(store.iter_words())
+            if sorted(words) != ids:
+                raise DatabaseError(f"{out_dir}: {len(ids) - len(words)} image(s) have no words in image_words")
+            pairs = engine.candidate_pairs_words(ids, [words[i] for i in ids], vocabulary.size, config, progress)
+            del words
+            feats_all = [store.read_features(i) for i in ids]
+        else:
+            feats_all = [store.read_features(i) for i in ids]
+            mean, projection = fit_projection(np.concatenate([f.descriptors for f in feats_all]),
+                                              config.index.n_components)
+            store.write_array("index_mean", mean)
+            store.write_array("index_projection", projection)
+            pairs = engine.candidate_pairs(ids, feats_all, mean, projection, config, progress)
         t_idx = time.perf_counter() - t_idx
 
         # 3. pairs
@@ -498,16 +567,20 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                             if pair_id_from_image_ids(a, b) not in tried)
         n_added = 0
         results = engine.verify_pairs(todo_pairs, by_id, config)
-        for r in _progress(results, progress, desc="pairs", unit="pair", total=len(todo_pairs)):
-            store.add_pair_result(r.image_id1, r.image_id2, r.votes, r.n_candidates, r.geometry, r.message)
-            n_added += 1
-            if callback is not None:
-                callback("pair", n_added)
+        with store.batch():
+            for r in _progress(results, progress, desc="pairs", unit="pair", total=len(todo_pairs)):
+                store.add_pair_result(r.image_id1, r.image_id2, r.votes, r.n_candidates, r.geometry, r.message)
+                n_added += 1
+                if n_added % every == 0:
+                    store.commit()
+                    if callback is not None:
+                        callback("pair", n_added)
         t_pairs = time.perf_counter() - t_pairs
 
         # 4. graph
         edges = [(a, b, n, 1.0 / n) for a, b, n in store.verified_pairs() if n >= config.min_inliers]
         store.write_graph_edges(edges)
+        store.finish_writing()
         return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
                            time.perf_counter() - t0)

@@ -133,7 +133,18 @@ def check_database(db_dir: str | Path) -> list[str]:
                         elif n_kp.get(iid, len(a)) != len(a):
                             problems.append(f"image {iid}: {n_kp[iid]} keypoints but {len(a)} descriptors")
             ids = {r[0] for r in c.execute("SELECT image_id FROM images")}
-            for table in ("keypoints", "descriptors"):
+            tables = ["keypoints", "descriptors"]
+            if st.schema_version >= 2 and "vocabulary" in {r[0] for r in c.execute("SELECT name FROM arrays")}:
+                tables.append("image_words")
+                n_words = int(c.execute("SELECT rows FROM arrays WHERE name = 'vocabulary'").fetchone()[0])
+                for iid, r, cc, dt, data, crc in c.execute(
+                        "SELECT image_id, rows, cols, dtype, data, crc32 FROM image_words"):
+                    a = _decode(problems, f"image_words[{iid}]", data, dt, r, cc, crc, BLOB_DTYPES["image_words.data"])
+                    if a is not None and n_kp.get(iid, len(a)) != len(a):
+                        problems.append(f"image {iid}: {n_kp[iid]} keypoints but {len(a)} rows of words")
+                    if a is not None and len(a) and int(a.max()) >= n_words:
+                        problems.append(f"image_words[{iid}]: word {int(a.max())} beyond the {n_words}-word vocabulary")
+            for table in tables:
                 have = {r[0] for r in c.execute(f"SELECT image_id FROM {table}")}
                 for iid in sorted(ids - have):
                     problems.append(f"image {iid} has no {table}")

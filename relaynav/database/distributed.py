@@ -4,11 +4,17 @@
 with the three compute stages run as tasks on a ``dask.distributed`` cluster (a
 ``LocalCluster`` of ``workers`` processes it starts, or an existing ``scheduler``):
 
-1. **images**: one task per image, ``extract_task`` (decode the PNG, extract features);
-2. **index**: the client fits the PCA projection (as the serial build), broadcasts the
-   descriptors once, and ``retrieve_task`` queries ``query_chunk`` images per task
-   against a :class:`~relaynav.database.index.RetrievalIndex` rebuilt (once) on each
-   worker;
+1. **images**: one task per image, ``extract_task`` (decode the PNG, extract features
+   and their vocabulary words: the inverted file is built as the images come in);
+2. **index**: the inverted file is SHARDED: the images are split into one contiguous
+   range per worker, each worker receives the words of its range only (no descriptor
+   travels, and no worker holds the whole index), and ``retrieve_words_task`` scores a
+   chunk of ``query_chunk`` query images against one shard; the client merges each
+   query's per-shard top lists (:func:`~relaynav.database.index.merge_top`: exact, a
+   score depends on the query and the one image). For a kd-tree build (schema-1
+   settings) the client fits the PCA projection, broadcasts the descriptors once, and
+   ``retrieve_task`` queries against a :class:`~relaynav.database.index.RetrievalIndex`
+   rebuilt (once) on each worker;
 3. **pairs**: ``verify_task`` matches and verifies ``pair_chunk`` consecutive pairs (in
    pair-id order, so a chunk shares its first image); each image's features are
    scattered once and move between workers as dask needs them.
@@ -52,6 +58,7 @@ version) installed.
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Callable
@@ -60,10 +67,10 @@ import cv2
 import numpy as np
 
 from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, decode_png, encode_png, image_name, run_build,
-    verify_pair,
+    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, decode_png, encode_png, image_name, image_words,
+    run_build, verify_pair,
 )
-from relaynav.database.index import RetrievalIndex
+from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary, merge_top
 from relaynav.database.schema import CONFIG_PLANAR
 from relaynav.database.store import TwoViewGeometry
 from relaynav.errors import InputError, RelaynavError
@@ -109,12 +116,28 @@ def features_from_arrays(d: dict) -> Features:
 
 # ------------------------------------------------------------------ worker tasks (pure)
 
-def extract_task(item: dict, build_settings: dict, whitening_arrays: dict) -> dict:
-    """Features of one image. ``item``: ``{"image_id", "png": bytes}`` or
+#: Per worker process: the vocabulary of the current build (token, vocabulary).
+_VOCABULARY_CACHE: dict[str, Vocabulary] = {}
+
+
+def _vocabulary(vocabulary_array: np.ndarray | None) -> Vocabulary | None:
+    if vocabulary_array is None:
+        return None
+    key = str(zlib.crc32(np.ascontiguousarray(vocabulary_array).tobytes()))
+    voc = _VOCABULARY_CACHE.get(key)
+    if voc is None:
+        _VOCABULARY_CACHE.clear()
+        voc = _VOCABULARY_CACHE[key] = Vocabulary(vocabulary_array)
+    return voc
+
+
+def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
+                 vocabulary_array: np.ndarray | None = None) -> dict:
+    """Features of one image and their words. ``item``: ``{"image_id", "png": bytes}`` or
     ``{"image_id", "path": str}`` (then the PNG is encoded here and returned).
 
     Returns ``{"image_id", "png" (bytes or None), "width", "height", "features"
-    (features_to_arrays), "seconds"}``.
+    (features_to_arrays), "words" ((n, w) uint32 or None), "seconds", "cpu_seconds"}``.
     """
     t0, c0 = time.perf_counter(), time.process_time()
     config = BuildConfig.from_settings(build_settings)
@@ -130,9 +153,10 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict) -> di
         png = returned_png = encode_png(bgr, image_name(iid))
     bgr = decode_png(png, image_name(iid))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
+    words = image_words(feats, _vocabulary(vocabulary_array), config.index)
     return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
-            "features": features_to_arrays(feats), "seconds": time.perf_counter() - t0,
-            "cpu_seconds": time.process_time() - c0}
+            "features": features_to_arrays(feats), "words": None if words is None else words.astype(np.uint32),
+            "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 #: Per worker process: the retrieval index of the current build (token, index).
@@ -179,9 +203,48 @@ def retrieve_task(token: str, payload: dict, build_settings: dict, positions: li
     return {"hits": hits, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
+def words_payload(image_ids: list[int], words: list[np.ndarray]) -> dict:
+    """Images and their (n, w) words as flat arrays: ``{"image_ids", "counts", "words"}``."""
+    return {"image_ids": np.asarray(image_ids, np.int64), "counts": np.array([len(w) for w in words], np.int64),
+            "words": np.concatenate([np.asarray(w, np.uint32).reshape(len(w), -1) for w in words])}
+
+
+def _payload_words(p: dict) -> list[np.ndarray]:
+    bounds = np.r_[0, np.cumsum(p["counts"])]
+    return [p["words"][s:e].astype(np.int64) for s, e in zip(bounds[:-1], bounds[1:])]
+
+
+#: Per worker process: the inverted-file shards of the current build (token -> shard).
+_SHARD_CACHE: dict[str, InvertedIndex] = {}
+
+
+def retrieve_words_task(token: str, shard: dict, vocabulary_size: int, build_settings: dict,
+                        queries: dict) -> dict:
+    """The ``top_k`` images of one shard for each query image.
+
+    ``shard``: :func:`words_payload` of the shard's images (indexed by their nearest
+    word); ``queries``: :func:`words_payload` of the query images (all their words).
+    Returns ``{"hits": [(image_id, [(image_id, votes), ...]), ...], "seconds",
+    "cpu_seconds"}``; the shard is indexed once per worker and build (``token``).
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    config = BuildConfig.from_settings(build_settings)
+    index = _SHARD_CACHE.get(token)
+    if index is None:
+        index = InvertedIndex(vocabulary_size, config.index)
+        for iid, w in zip(shard["image_ids"].tolist(), _payload_words(shard)):
+            index.add(iid, w)
+        _SHARD_CACHE[token] = index
+    hits = [(int(qid), index.retrieve(w, config.top_k, exclude_image_id=int(qid)))
+            for qid, w in zip(queries["image_ids"].tolist(), _payload_words(queries))]
+    return {"hits": hits, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
+
+
 def clear_worker_cache() -> None:
-    """Drop the cached retrieval index of this worker process."""
+    """Drop the cached retrieval index, shards and vocabulary of this worker process."""
     _INDEX_CACHE.clear()
+    _SHARD_CACHE.clear()
+    _VOCABULARY_CACHE.clear()
 
 
 def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], features: list[dict],
@@ -274,10 +337,15 @@ class DaskEngine:
         self._futures: set = set()  # held on the cluster, released when consumed
 
     # stage 1
-    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening):
+    def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening,
+                    vocabulary: Vocabulary | None = None):
         from distributed import wait
 
         settings, wh = config.to_settings(), whitening.to_arrays()
+        voc = None
+        if vocabulary is not None and todo:
+            [voc] = self.client.scatter([vocabulary.to_array()], broadcast=True, hash=False)
+            self._futures.add(voc)
         by_path = self.image_transport == "path" and isinstance(source, FolderSource)
         meta: dict[int, tuple] = {}
         ready: dict[int, dict] = {}
@@ -296,7 +364,7 @@ class DaskEngine:
                     png = encode_png(img.bgr, image_name(iid))
                     item = {"image_id": iid, "png": png}
                     meta[iid] = (png, img.K, img.K_source, img.source, img.T_world_cam)
-                fut = self.client.submit(extract_task, item, settings, wh, pure=False)
+                fut = self.client.submit(extract_task, item, settings, wh, voc, pure=False)
                 self._futures.add(fut)
                 pending.add(fut)
                 n_submitted += 1
@@ -308,8 +376,9 @@ class DaskEngine:
                     png = r["png"]
                     K, K_source = source.camera(r["width"], r["height"])
                 n_yielded += 1
+                words = None if r["words"] is None else np.asarray(r["words"], np.int64)
                 yield ImageUnit(iid, png, r["width"], r["height"], K, K_source, name, T,
-                                features_from_arrays(r["features"]))
+                                features_from_arrays(r["features"]), words)
             if n_yielded < len(order):
                 done, pending = wait(pending, return_when="FIRST_COMPLETED")
                 for fut in done:
@@ -319,7 +388,45 @@ class DaskEngine:
                     ready[r["image_id"]] = r
         self._futures.clear()
 
-    # stage 2
+    # stage 2 (vocabulary builds)
+    def candidate_pairs_words(self, ids: list[int], words: list[np.ndarray], vocabulary_size: int,
+                              config: BuildConfig, progress: bool) -> dict:
+        settings = config.to_settings()
+        workers = sorted(self.client.scheduler_info().get("workers", {}))
+        n_shards = max(1, min(len(workers), len(ids)))
+        bounds = np.linspace(0, len(ids), n_shards + 1).round().astype(int)
+        futs = []
+        token = f"shards-{time.monotonic_ns()}"
+        for s in range(n_shards):
+            a, b = bounds[s], bounds[s + 1]
+            shard = words_payload(ids[a:b], [w[:, :1] for w in words[a:b]])
+            where = [workers[s]] if workers else None
+            [shard_f] = self.client.scatter([shard], workers=where, hash=False)
+            self._futures.add(shard_f)
+            for c in range(0, len(ids), self.query_chunk):
+                q = words_payload(ids[c:c + self.query_chunk], words[c:c + self.query_chunk])
+                futs.append(self.client.submit(retrieve_words_task, f"{token}-{s}", shard_f, vocabulary_size,
+                                               settings, q, pure=False, workers=where,
+                                               allow_other_workers=where is None))
+        self._futures.update(futs)
+        per_query: dict[int, list] = {}
+        for fut in _completed(futs):
+            r = fut.result()
+            self._futures.discard(fut)
+            self.stats["retrieval"].add(len(r["hits"]), r)
+            for iid, hits in r["hits"]:
+                per_query.setdefault(iid, []).append(hits)
+        del futs
+        self.client.run(clear_worker_cache)
+        self._futures.clear()
+        pairs: dict[tuple[int, int], float] = {}
+        for iid in sorted(per_query):
+            for jid, votes in merge_top(per_query[iid], config.top_k):
+                key = (min(iid, jid), max(iid, jid))
+                pairs[key] = max(pairs.get(key, 0.0), votes)  # order-free
+        return pairs
+
+    # stage 2 (kd-tree builds)
     def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
                         projection: np.ndarray, config: BuildConfig, progress: bool) -> dict:
         settings = config.to_settings()

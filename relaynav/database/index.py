@@ -1,27 +1,45 @@
-"""Retrieval of database images by voting of whitened invariants through a kd-tree.
+"""Retrieval of database images: an inverted file over a visual vocabulary (the default),
+or the exact voting of whitened invariants through a kd-tree (databases of schema 1).
 
-Each descriptor of a query image looks up its ``n_neighbors`` nearest database
-descriptors (Euclidean on whitened invariants = Mahalanobis) and gives one vote to every
-database image owning one of them (at most one vote per image per query descriptor).
-Images are ranked by votes. Optionally (``semi_local``, Schmid & Mohr 1997, section 4)
-a vote ``(a, b)`` only counts if at least ``semi_local_min_support`` of the
-``semi_local_neighbors`` spatial neighbours of ``a`` in the query also vote for one of
-the spatial neighbours of ``b`` in the same database image (angle and length-ratio
-tests are left out). It re-ranks the ``semi_local_candidates`` best images by raw votes.
+**Inverted file** (``IndexConfig.method = "vocabulary"``, :class:`InvertedIndex`). A
+:class:`Vocabulary` of ``K`` visual words (k-means centroids of whitened invariants,
+learnt once from synthetic images, :mod:`relaynav.database.make_vocabulary`, and copied
+into each database) quantizes every descriptor to its ``query_words`` nearest words
+(:meth:`Vocabulary.nearest_words`, shape (n, w), nearest first). A database image is
+indexed by the nearest word of each of its descriptors; a query descriptor gives one vote
+to every database image holding ANY of its ``w`` words (at most one vote per image per
+query descriptor, as the kd-tree voting below). Images are ranked by votes, ties by id.
+The words of an image depend on that image alone, so the index is built incrementally
+(each image's words are computed with its features, on whichever worker extracted them,
+and stored with them) and it shards exactly: a shard holds the postings of some images,
+scores them without any other image, and the merge of the shards' top lists is the top
+list of the whole (:func:`merge_top`). A query costs the quantization (``K`` distances per
+descriptor, independent of the database size) plus the postings of its words (about
+``n_descriptors * w * N * n_distinct / K``: linear in the database size ``N`` with a
+small constant; ``tools/bench_index.py`` prints it per size). Measured on a 300-view sweep
+of poster-wall (``tools/eval_database.py``): precision@5 at footprint IoU > 0.5 of 0.99
+against 0.93 for the kd-tree voting below.
 
-Index: ``scipy.spatial.cKDTree`` over the descriptors projected on their first
-``n_components`` principal axes (the whitening makes the matching noise isotropic, so the
-axes of largest variance are the most discriminative). Why cKDTree: the project's notes
-measure it exact and fastest to build for 9-D up to 1e6 vectors; for the 24-D whitened
-descriptors a full-dimension tree degenerates towards brute force (measured here on
-2.4e5 real descriptors: 2.0 ms per 5-NN query in 24-D, 0.11 ms in 12-D, 0.07 ms in 8-D),
-which is why it is built on 12 principal components. ``tools/bench_index.py`` and
-``tools/eval_database.py`` measure the speed and the precision.
+**kd-tree voting** (``method = "kdtree"``, :class:`RetrievalIndex`; every database built
+with schema 1). Each descriptor of a query image looks up its ``n_neighbors`` nearest
+database descriptors (Euclidean on whitened invariants = Mahalanobis) and gives one vote
+to every database image owning one of them. Optionally (``semi_local``, Schmid & Mohr
+1997, section 4) a vote ``(a, b)`` only counts if at least ``semi_local_min_support`` of
+the ``semi_local_neighbors`` spatial neighbours of ``a`` in the query also vote for one of
+the spatial neighbours of ``b`` in the same database image (angle and length-ratio tests
+are left out). It re-ranks the ``semi_local_candidates`` best images by raw votes. The
+tree (``scipy.spatial.cKDTree``) is built over the descriptors projected on their first
+``n_components`` principal axes (measured here on 2.4e5 real descriptors: 2.0 ms per 5-NN
+query in 24-D, 0.11 ms in 12-D). It holds every descriptor of the database and its query
+cost grows with it (build retrieval stage ~ n^1.6), which is why it is no longer the
+default.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from scipy import sparse
@@ -31,20 +49,32 @@ from relaynav.errors import DatabaseError, InputError
 from relaynav.features import Features
 
 
+#: ``IndexConfig.method`` values.
+INDEX_METHODS = ("vocabulary", "kdtree")
+
+#: Index settings added with schema 2, with the values every schema-1 build used.
+LEGACY_INDEX_SETTINGS = {"method": "kdtree", "query_words": 2}
+
+
 @dataclass(frozen=True)
 class IndexConfig:
-    """Parameters of :class:`RetrievalIndex`.
+    """Parameters of the retrieval index (see the module doc).
 
     Attributes
     ----------
+    method : {"vocabulary", "kdtree"}
+        Inverted file over the vocabulary (:class:`InvertedIndex`, the default) or the
+        kd-tree voting of schema-1 databases (:class:`RetrievalIndex`).
+    query_words : int
+        ``vocabulary``: nearest words of each query descriptor (multiple assignment).
     n_components : int
-        Principal components of the whitened descriptors kept in the kd-tree (0: all).
+        ``kdtree``: principal components of the whitened descriptors kept in the tree (0: all).
     n_neighbors : int
-        Nearest database descriptors looked up per query descriptor.
+        ``kdtree``: nearest database descriptors looked up per query descriptor.
     eps : float
-        cKDTree approximation (0: exact).
+        ``kdtree``: cKDTree approximation (0: exact).
     semi_local : bool
-        Filter votes by the semi-local constraint (see module doc).
+        ``kdtree``: filter votes by the semi-local constraint (see module doc).
     semi_local_neighbors : int
         Spatial neighbours ``p`` of a keypoint for the constraint.
     semi_local_min_support : int
@@ -53,6 +83,8 @@ class IndexConfig:
         Images (best by raw votes) re-ranked with the constraint.
     """
 
+    method: str = "vocabulary"
+    query_words: int = 2
     n_components: int = 12
     n_neighbors: int = 5
     eps: float = 0.0
@@ -62,11 +94,225 @@ class IndexConfig:
     semi_local_candidates: int = 30
 
     def __post_init__(self) -> None:
+        if self.method not in INDEX_METHODS:
+            raise InputError(f"IndexConfig.method must be one of {INDEX_METHODS}, got {self.method!r}")
+        if self.query_words < 1:
+            raise InputError(f"IndexConfig.query_words must be >= 1, got {self.query_words}")
         if self.n_components < 0 or self.n_neighbors < 1 or self.eps < 0:
             raise InputError(f"IndexConfig needs n_components >= 0, n_neighbors >= 1, eps >= 0; got "
                              f"{self.n_components}, {self.n_neighbors}, {self.eps}")
         if self.semi_local_neighbors < 1 or self.semi_local_min_support < 1 or self.semi_local_candidates < 1:
             raise InputError("semi-local parameters must be >= 1")
+
+
+# ----------------------------------------------------------------------- vocabulary
+
+_BLAS = {"controller": None}
+
+
+def _one_blas_thread():
+    """Context in which BLAS runs in the calling thread only.
+
+    The word-distance product (800 x 24 x 4096 for one image) is large enough for
+    OpenBLAS to wake its threads, which then busy-wait after the call and steal the CPU
+    from the rest of the work (see :meth:`relaynav.features.Whitening.apply`); measured
+    here: 2.4 ms single-threaded, 24 ms (and up to 195 ms in blocks) with the threads
+    under load.
+    """
+    if _BLAS["controller"] is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS["controller"] = ThreadpoolController()
+    return _BLAS["controller"].limit(limits=1, user_api="blas")
+
+#: The vocabulary shipped with the package (``python -m relaynav.database.make_vocabulary``).
+DEFAULT_VOCABULARY_PATH = Path(__file__).with_name("default_vocabulary.npy")
+
+
+@dataclass(frozen=True, eq=False)
+class Vocabulary:
+    """``K`` visual words: centroids of whitened invariant descriptors.
+
+    Attributes
+    ----------
+    centroids : ndarray, shape (K, d), float32
+        Word ``k`` is row ``k``.
+    """
+
+    centroids: np.ndarray
+
+    def __post_init__(self) -> None:
+        C = np.ascontiguousarray(self.centroids, dtype=np.float32)
+        if C.ndim != 2 or len(C) < 2 or not np.all(np.isfinite(C)):
+            raise InputError(f"a vocabulary needs (K >= 2, d) finite centroids, got shape {C.shape}")
+        object.__setattr__(self, "centroids", C)
+        object.__setattr__(self, "_sq_norms", (C.astype(np.float64) ** 2).sum(axis=1).astype(np.float32))
+        object.__setattr__(self, "_CT", np.ascontiguousarray(C.T))
+
+    @property
+    def size(self) -> int:
+        """Number of words K."""
+        return int(self.centroids.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.centroids.shape[1])
+
+    def nearest_words(self, descriptors: np.ndarray, n_words: int) -> np.ndarray:
+        """The ``n_words`` nearest words of each descriptor, nearest first: (n, w) int64.
+
+        Squared distances ``|c|^2 - 2 x.c`` (the ``|x|^2`` term does not change the
+        order) in float32, BLAS in one thread (:func:`_one_blas_thread`, so the
+        products are also the same in every process); the ``w`` nearest by repeated
+        ``argmin``, whose ties go to the smaller word id: the result depends on the
+        descriptors alone.
+        """
+        X = np.ascontiguousarray(descriptors, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.dim:
+            raise InputError(f"expected (n, {self.dim}) descriptors for this vocabulary, got shape {X.shape}")
+        w = int(min(max(1, n_words), self.size))
+        n = len(X)
+        out = np.empty((n, w), dtype=np.int64)
+        if n == 0:
+            return out
+        D = np.empty((n, self.size), dtype=np.float32)
+        with _one_blas_thread():
+            np.matmul(X, self._CT, out=D)
+        D *= -2.0
+        D += self._sq_norms
+        rows = np.arange(n)
+        for k in range(w):
+            out[:, k] = np.argmin(D, axis=1)
+            D[rows, out[:, k]] = np.inf
+        return out
+
+    def to_array(self) -> np.ndarray:
+        """The (K, d) centroids (what the database stores, ``arrays.vocabulary``)."""
+        return self.centroids
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_VOCABULARY_PATH) -> "Vocabulary":
+        """A vocabulary saved by ``numpy.save`` (no pickle: ``allow_pickle=False``)."""
+        try:
+            return cls(np.load(path, allow_pickle=False))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read the vocabulary {path}: {exc}") from None
+
+
+@lru_cache(maxsize=1)
+def default_vocabulary() -> Vocabulary:
+    """The package's vocabulary (learnt from synthetic images, see make_vocabulary)."""
+    return Vocabulary.load(DEFAULT_VOCABULARY_PATH)
+
+
+def merge_top(lists, n_results: int) -> list[tuple[int, float]]:
+    """The ``n_results`` best of several ``[(image_id, votes), ...]`` lists (shards).
+
+    Ranked by votes, ties by the smaller id (the order of one unsharded index).
+    """
+    allv = [t for lst in lists for t in lst]
+    allv.sort(key=lambda t: (-t[1], t[0]))
+    return allv[:n_results]
+
+
+class InvertedIndex:
+    """Inverted file over a vocabulary: votes of query words for database images.
+
+    Parameters
+    ----------
+    vocabulary_size : int
+        Number of words K.
+    config : IndexConfig
+        ``query_words`` is used when :meth:`retrieve` is given features.
+    vocabulary : Vocabulary, optional
+        Needed only to retrieve from :class:`Features` (else pass query words).
+
+    Images are added with :meth:`add` (their nearest word per descriptor, (n,) or the
+    (n, w) array of :meth:`Vocabulary.nearest_words`, of which column 0 is used); the
+    posting matrix is (re)built on the next :meth:`retrieve`. An index over some of the
+    images of a database is a shard (see the module doc).
+    """
+
+    def __init__(self, vocabulary_size: int, config: IndexConfig = IndexConfig(),
+                 vocabulary: Vocabulary | None = None):
+        self.vocabulary_size = int(vocabulary_size)
+        self.config = config
+        self.vocabulary = vocabulary
+        self._ids: list[int] = []
+        self._words: list[np.ndarray] = []
+        self._matrix: sparse.csr_matrix | None = None
+        self._image_ids = np.zeros(0, np.int64)
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @property
+    def image_ids(self) -> np.ndarray:
+        return np.asarray(self._ids, dtype=np.int64)
+
+    def add(self, image_id: int, words: np.ndarray) -> None:
+        """Index one image by the words of its descriptors ((n,) or (n, w): column 0)."""
+        w = np.asarray(words)
+        w = w[:, 0] if w.ndim == 2 else w.reshape(-1)
+        if len(w) and (w.min() < 0 or w.max() >= self.vocabulary_size):
+            raise DatabaseError(f"image {image_id}: word ids outside [0, {self.vocabulary_size})")
+        self._ids.append(int(image_id))
+        self._words.append(np.unique(w.astype(np.int64)))
+        self._matrix = None
+
+    def _postings(self) -> sparse.csr_matrix:
+        """(K, N) 0/1 CSR: row k marks the images (index positions) holding word k."""
+        if self._matrix is None:
+            counts = np.array([len(w) for w in self._words], dtype=np.int64)
+            cols = np.repeat(np.arange(len(self._words)), counts)
+            rows = np.concatenate(self._words) if self._words else np.zeros(0, np.int64)
+            M = sparse.csr_matrix((np.ones(rows.size, np.float32), (rows, cols)),
+                                  shape=(self.vocabulary_size, len(self._words)))
+            M.sum_duplicates()
+            self._matrix = M
+            self._image_ids = np.asarray(self._ids, dtype=np.int64)
+        return self._matrix
+
+    def votes(self, query_words: np.ndarray) -> np.ndarray:
+        """(N,) votes of a query given as (m, w) word ids, in :attr:`image_ids` order."""
+        q = np.asarray(query_words, dtype=np.int64)
+        q = q.reshape(len(q), -1)
+        P = self._postings()
+        if len(q) == 0 or P.shape[1] == 0:
+            return np.zeros(P.shape[1])
+        m, w = q.shape
+        Q = sparse.csr_matrix((np.ones(q.size, np.float32), (np.repeat(np.arange(m), w), q.ravel())),
+                              shape=(m, self.vocabulary_size))
+        hits = (Q @ P).tocsr()  # (m, N): words shared by query descriptor i and image j
+        return np.bincount(hits.indices, minlength=P.shape[1]).astype(np.float64)
+
+    def retrieve(self, query, n_results: int = 10, exclude_image_id: int | None = None
+                 ) -> list[tuple[int, float]]:
+        """The ``n_results`` best images for a query: ``[(image_id, votes), ...]``.
+
+        ``query``: :class:`Features` (quantized with the index's vocabulary and
+        ``config.query_words``) or (m, w) word ids. ``exclude_image_id`` leaves one
+        database image out (a database image queried against its own database).
+        """
+        if isinstance(query, Features):
+            if self.vocabulary is None:
+                raise DatabaseError("this inverted index has no vocabulary: pass query words, not features")
+            if len(query) == 0:
+                return []
+            query = self.vocabulary.nearest_words(query.descriptors, self.config.query_words)
+        v = self.votes(query)
+        ids = self._image_ids
+        if exclude_image_id is not None:
+            v = np.where(ids == int(exclude_image_id), 0.0, v)
+        if not len(v):
+            return []
+        k = min(int(n_results), len(v))
+        cand = np.argpartition(-v, k - 1)[:k] if k < len(v) else np.arange(len(v))
+        # widen to every image tied with the k-th, so that ties go to the smaller id
+        kth = np.min(v[cand])
+        cand = np.nonzero(v >= kth)[0]
+        order = cand[np.lexsort((ids[cand], -v[cand]))]
+        return [(int(ids[j]), float(v[j])) for j in order[:k] if v[j] > 0]
 
 
 def fit_projection(descriptors: np.ndarray, n_components: int) -> tuple[np.ndarray, np.ndarray]:

@@ -25,7 +25,12 @@ import numpy as np
 from relaynav.errors import DatabaseError
 
 #: Version of the layout below; bump it on any change, and teach the reader the old one.
-SCHEMA_VERSION = 1
+#: 2: ``image_words`` (the inverted file's words) and ``arrays.vocabulary``; schema-1
+#: databases are still read (their retrieval is the kd-tree voting they were built with).
+SCHEMA_VERSION = 2
+
+#: Oldest schema this relaynav reads.
+MIN_SCHEMA_VERSION = 1
 
 #: Largest image id (COLMAP's bound: pair ids must fit in a signed 64-bit integer).
 MAX_IMAGE_ID = 2147483647
@@ -89,6 +94,14 @@ CREATE_DESCRIPTORS = """CREATE TABLE IF NOT EXISTS descriptors (
     data     BLOB NOT NULL,
     crc32    INTEGER NOT NULL)"""
 
+CREATE_IMAGE_WORDS = """CREATE TABLE IF NOT EXISTS image_words (
+    image_id INTEGER PRIMARY KEY NOT NULL REFERENCES images(image_id) ON DELETE CASCADE,
+    rows     INTEGER NOT NULL CHECK (rows >= 0),
+    cols     INTEGER NOT NULL CHECK (cols > 0),
+    dtype    TEXT NOT NULL,
+    data     BLOB NOT NULL,
+    crc32    INTEGER NOT NULL)"""  # (n, w) nearest words of each descriptor, nearest first
+
 CREATE_MATCHES = """CREATE TABLE IF NOT EXISTS matches (
     pair_id         INTEGER PRIMARY KEY NOT NULL,
     image_id1       INTEGER NOT NULL REFERENCES images(image_id) ON DELETE CASCADE,
@@ -126,14 +139,14 @@ CREATE_ARRAYS = """CREATE TABLE IF NOT EXISTS arrays (
     cols  INTEGER NOT NULL,
     dtype TEXT NOT NULL,
     data  BLOB NOT NULL,
-    crc32 INTEGER NOT NULL)"""  # whitening_mean, whitening_W, index_mean, index_projection
+    crc32 INTEGER NOT NULL)"""  # whitening_mean, whitening_W, vocabulary; schema 1: index_mean, index_projection
 
 CREATE_ALL = (CREATE_META, CREATE_SETTINGS, CREATE_CAMERAS, CREATE_IMAGES, CREATE_KEYPOINTS,
-              CREATE_DESCRIPTORS, CREATE_MATCHES, CREATE_TWO_VIEW_GEOMETRIES, CREATE_GRAPH_EDGES,
+              CREATE_DESCRIPTORS, CREATE_IMAGE_WORDS, CREATE_MATCHES, CREATE_TWO_VIEW_GEOMETRIES, CREATE_GRAPH_EDGES,
               CREATE_ARRAYS)
 
 #: Tables in dependency order (for dumps and comparisons).
-TABLES = ("meta", "settings", "cameras", "images", "keypoints", "descriptors", "matches",
+TABLES = ("meta", "settings", "cameras", "images", "keypoints", "descriptors", "image_words", "matches",
           "two_view_geometries", "graph_edges", "arrays")
 
 #: The fixed dtype of each blob (little-endian numpy strings).
@@ -142,6 +155,7 @@ BLOB_DTYPES = {
     "images.pose_data": "<f8",         # T_world_cam (4, 4), ground truth, evaluation only
     "keypoints.data": "<f8",           # (n, 4): u_px, v_px, scale, level
     "descriptors.data": "<f4",         # (n, d) whitened invariants
+    "image_words.data": "<u4",         # (n, w) vocabulary words of each descriptor, nearest first
     "two_view_geometries.data": "<u4",  # (m, 2) keypoint indices in image 1, image 2
     "two_view_geometries.H": "<f8",    # (3, 3) x_2 ~ H x_1
     "arrays.data": "<f8",
@@ -205,8 +219,16 @@ def image_ids_from_pair_id(pair_id: int) -> tuple[int, int]:
     return a, b
 
 
-def create_schema(conn: sqlite3.Connection) -> None:
-    """Create every table (idempotent) and stamp the schema version, in one transaction."""
+def create_schema(conn: sqlite3.Connection, path: str = "database") -> None:
+    """Create every table (idempotent) and stamp the schema version, in one transaction.
+
+    Raises :class:`DatabaseError` for a database of an older schema (it is read, never
+    written: a build is not resumed across schema versions).
+    """
+    version = int(conn.execute("PRAGMA user_version").fetchone()[0])
+    if 0 < version < SCHEMA_VERSION:
+        raise DatabaseError(f"{path} has schema version {version}, older than this relaynav writes "
+                            f"({SCHEMA_VERSION}): it can be queried, not resumed; rebuild it into a new --out")
     with conn:
         for sql in CREATE_ALL:
             conn.execute(sql)
@@ -224,7 +246,7 @@ def check_schema_version(conn: sqlite3.Connection, path: str = "database") -> in
     if version > SCHEMA_VERSION:
         raise DatabaseError(f"{path} has schema version {version}, newer than this relaynav "
                             f"supports ({SCHEMA_VERSION}): upgrade relaynav")
-    if version < 1:
+    if version < MIN_SCHEMA_VERSION:
         raise DatabaseError(f"{path} has no relaynav schema (user_version {version}): "
                             "not an image database, or a build that never started")
     return version

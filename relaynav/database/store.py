@@ -1,9 +1,16 @@
 """Low-level reads and writes of the database tables (see :mod:`relaynav.database.schema`).
 
 :class:`DatabaseStore` wraps one ``sqlite3`` connection. Writers take the values of one
-row (or one logical unit: an image with its keypoints and descriptors) and write them in
-ONE transaction, so that a build killed at any point leaves only whole units behind.
-Readers decode blobs with their fixed dtype and checksum and raise
+logical unit (an image with its keypoints, descriptors and words; a tried pair with its
+geometry) and write them together, so that a build killed at any point leaves only whole
+units behind: each unit is its own transaction, or, inside :meth:`DatabaseStore.batch`,
+units accumulate in one transaction that :meth:`DatabaseStore.commit` ends (a unit that
+fails rolls the open batch back, so a batch too is all or nothing). A writer opens the
+file in WAL mode with ``synchronous = NORMAL`` (a commit appends to the WAL file without
+waiting for the disk; still crash-consistent: a crash loses at most the last commits,
+never a unit's half) and :meth:`DatabaseStore.finish_writing` checkpoints it back into
+the single file and returns to the rollback journal, so a finished database is one file
+again. Readers decode blobs with their fixed dtype and checksum and raise
 :class:`~relaynav.errors.DatabaseError` on anything malformed.
 """
 
@@ -12,6 +19,7 @@ from __future__ import annotations
 import json
 import sqlite3
 from dataclasses import dataclass
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -77,14 +85,57 @@ class DatabaseStore:
             raise DatabaseError(f"no image database at {self.db_dir} ({DB_FILENAME} not found)")
         if create:
             self.db_dir.mkdir(parents=True, exist_ok=True)
+        self._batching = False
         try:
             self.conn = sqlite3.connect(str(path))
             self.conn.execute("PRAGMA foreign_keys = ON")
             if create:
-                create_schema(self.conn)
-            check_schema_version(self.conn, str(path))
+                create_schema(self.conn, str(path))
+                self.conn.execute("PRAGMA journal_mode = WAL")
+                self.conn.execute("PRAGMA synchronous = NORMAL")
+            self.schema_version = check_schema_version(self.conn, str(path))
         except sqlite3.DatabaseError as exc:
             raise DatabaseError(f"{path} is not a readable SQLite database: {exc}") from None
+
+    # -------------------------------------------------------------- transactions
+
+    @contextmanager
+    def _unit(self):
+        """One logical unit of writes: its own transaction, or part of the open batch."""
+        if not self._batching:
+            with self.conn:
+                yield
+            return
+        try:
+            yield
+        except BaseException:
+            self.conn.rollback()  # the whole open batch: all or nothing
+            raise
+
+    @contextmanager
+    def batch(self):
+        """Units written inside share transactions, committed by :meth:`commit` (and at
+        the end of the block if it exits normally; an exception rolls back what is not
+        committed yet)."""
+        self._batching = True
+        try:
+            yield self
+            self.conn.commit()
+        except BaseException:
+            self.conn.rollback()
+            raise
+        finally:
+            self._batching = False
+
+    def commit(self) -> None:
+        """Commit the units written since the last commit."""
+        self.conn.commit()
+
+    def finish_writing(self) -> None:
+        """Checkpoint the WAL into the database file and leave WAL mode (one file again)."""
+        self.conn.commit()
+        self.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        self.conn.execute("PRAGMA journal_mode = DELETE")
 
     def close(self) -> None:
         self.conn.close()
@@ -108,7 +159,7 @@ class DatabaseStore:
         return rows[0][0] if rows else default
 
     def set_meta(self, key: str, value: str) -> None:
-        with self.conn:
+        with self._unit():
             self.conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
 
     def settings(self) -> dict:
@@ -119,7 +170,7 @@ class DatabaseStore:
             raise DatabaseError(f"settings table holds invalid JSON: {exc}") from None
 
     def write_settings(self, settings: dict) -> None:
-        with self.conn:
+        with self._unit():
             for k, v in sorted(settings.items()):
                 self.conn.execute("INSERT OR REPLACE INTO settings (key, value) VALUES (?, ?)",
                                   (k, json.dumps(v, sort_keys=True)))
@@ -128,7 +179,7 @@ class DatabaseStore:
 
     def write_array(self, name: str, array: np.ndarray) -> None:
         rows, cols, dt, data, crc = array_to_blob(array, BLOB_DTYPES["arrays.data"])
-        with self.conn:
+        with self._unit():
             self.conn.execute("INSERT OR REPLACE INTO arrays VALUES (?, ?, ?, ?, ?, ?)",
                               (name, rows, cols, dt, data, crc))
 
@@ -156,7 +207,7 @@ class DatabaseStore:
         for cid, w, h, blob in self._q("SELECT camera_id, width, height, data FROM cameras ORDER BY camera_id"):
             if (w, h) == (width, height) and bytes(blob) == data:
                 return int(cid)
-        with self.conn:
+        with self._unit():
             cur = self.conn.execute(
                 "INSERT INTO cameras (width, height, K_source, rows, cols, dtype, data, crc32) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (int(width), int(height), K_source, r, c, dt, data, crc))
@@ -171,8 +222,8 @@ class DatabaseStore:
 
     # -------------------------------------------------------------- images + features
 
-    def add_image(self, record: ImageRecord, features: Features) -> None:
-        """Insert an image row, its keypoints and descriptors in ONE transaction."""
+    def add_image(self, record: ImageRecord, features: Features, words: np.ndarray | None = None) -> None:
+        """Insert an image row, its keypoints, descriptors and (n, w) words as ONE unit."""
         kp = np.column_stack([features.keypoints_px, features.scale, features.level.astype(np.float64)])
         kr, kc, kdt, kdata, kcrc = array_to_blob(kp.reshape(-1, 4), BLOB_DTYPES["keypoints.data"])
         desc = features.descriptors.reshape(len(features), -1)
@@ -180,7 +231,7 @@ class DatabaseStore:
         pose = (None,) * 5
         if record.T_world_cam is not None:
             pose = array_to_blob(np.asarray(record.T_world_cam, float).reshape(4, 4), BLOB_DTYPES["images.pose_data"])
-        with self.conn:
+        with self._unit():
             self.conn.execute(
                 "INSERT INTO images (image_id, name, width, height, camera_id, source, file_sha256, "
                 "pose_rows, pose_cols, pose_dtype, pose_data, pose_crc32) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
@@ -190,6 +241,11 @@ class DatabaseStore:
                               (record.image_id, kr, kc, kdt, kdata, kcrc))
             self.conn.execute("INSERT INTO descriptors VALUES (?, ?, ?, ?, ?, ?)",
                               (record.image_id, dr, max(dc, 1), ddt, ddata, dcrc))
+            if words is not None:
+                w = np.asarray(words).reshape(len(features), -1)
+                wr, wc, wdt, wdata, wcrc = array_to_blob(w, BLOB_DTYPES["image_words.data"])
+                self.conn.execute("INSERT INTO image_words VALUES (?, ?, ?, ?, ?, ?)",
+                                  (record.image_id, wr, max(wc, 1), wdt, wdata, wcrc))
 
     def image_ids(self) -> list[int]:
         return [int(r[0]) for r in self._q("SELECT image_id FROM images ORDER BY image_id")]
@@ -224,6 +280,34 @@ class DatabaseStore:
         return Features(keypoints_px=kp[:, :2].copy(), descriptors=desc, level=kp[:, 3].astype(np.int64),
                         scale=kp[:, 2].copy(), image_size=(int(s[0][0]), int(s[0][1])))
 
+    def read_keypoints(self, image_id: int) -> np.ndarray:
+        """(n, 2) keypoint pixels of one stored image (no descriptors read)."""
+        k = self._q("SELECT rows, cols, dtype, data, crc32 FROM keypoints WHERE image_id = ?", (image_id,))
+        if not k:
+            raise DatabaseError(f"image {image_id}: keypoints missing")
+        kp = blob_to_array(k[0][3], k[0][2], k[0][0], k[0][1], k[0][4], f"keypoints[{image_id}]",
+                           BLOB_DTYPES["keypoints.data"])
+        return kp[:, :2].copy()
+
+    def read_words(self, image_id: int) -> np.ndarray:
+        """(n, w) int64 vocabulary words of one image's descriptors, nearest first."""
+        r = self._q("SELECT rows, cols, dtype, data, crc32 FROM image_words WHERE image_id = ?", (image_id,))
+        if not r:
+            raise DatabaseError(f"image {image_id}: no words in image_words (schema {self.schema_version})")
+        return blob_to_array(r[0][3], r[0][2], r[0][0], r[0][1], r[0][4], f"image_words[{image_id}]",
+                             BLOB_DTYPES["image_words.data"]).astype(np.int64)
+
+    def iter_words(self):
+        """``(image_id, (n, w) int64 words)`` of every image, by id (one query)."""
+        try:
+            cur = self.conn.execute("SELECT image_id, rows, cols, dtype, data, crc32 FROM image_words "
+                                    "ORDER BY image_id")
+            for iid, r, c, dt, data, crc in cur:
+                yield int(iid), blob_to_array(data, dt, r, c, crc, f"image_words[{iid}]",
+                                              BLOB_DTYPES["image_words.data"]).astype(np.int64)
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{db_file(self.db_dir)}: {exc}") from None
+
     # -------------------------------------------------------------- matches / geometry
 
     def tried_pairs(self) -> set[int]:
@@ -235,7 +319,7 @@ class DatabaseStore:
         if image_id1 >= image_id2:
             raise DatabaseError(f"pairs are stored smaller id first, got ({image_id1}, {image_id2})")
         pid = pair_id_from_image_ids(image_id1, image_id2)
-        with self.conn:
+        with self._unit():
             self.conn.execute("INSERT INTO matches VALUES (?, ?, ?, ?, ?, ?, ?)",
                               (pid, image_id1, image_id2, float(votes), int(n_candidates),
                                "verified" if geometry is not None else "rejected", message))
@@ -277,7 +361,7 @@ class DatabaseStore:
     def write_graph_edges(self, edges: list[tuple[int, int, int, float]]) -> None:
         """Replace the graph edges ``(image_id1, image_id2, n_inliers, weight)`` and mark the
         build complete, in ONE transaction."""
-        with self.conn:
+        with self._unit():
             self.conn.execute("DELETE FROM graph_edges")
             for a, b, n, w in edges:
                 self.conn.execute("INSERT INTO graph_edges VALUES (?, ?, ?, ?, ?)",
