@@ -45,6 +45,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
+from relaynav.blas import one_blas_thread
 from relaynav.errors import DatabaseError, InputError
 from relaynav.features import Features
 
@@ -107,24 +108,6 @@ class IndexConfig:
 
 # ----------------------------------------------------------------------- vocabulary
 
-_BLAS = {"controller": None}
-
-
-def _one_blas_thread():
-    """Context in which BLAS runs in the calling thread only.
-
-    The word-distance product (800 x 24 x 4096 for one image) is large enough for
-    OpenBLAS to wake its threads, which then busy-wait after the call and steal the CPU
-    from the rest of the work (see :meth:`relaynav.features.Whitening.apply`); measured
-    here: 2.4 ms single-threaded, 24 ms (and up to 195 ms in blocks) with the threads
-    under load.
-    """
-    if _BLAS["controller"] is None:
-        from threadpoolctl import ThreadpoolController
-
-        _BLAS["controller"] = ThreadpoolController()
-    return _BLAS["controller"].limit(limits=1, user_api="blas")
-
 #: The vocabulary shipped with the package (``python -m relaynav.database.make_vocabulary``).
 DEFAULT_VOCABULARY_PATH = Path(__file__).with_name("default_vocabulary.npy")
 
@@ -162,8 +145,8 @@ class Vocabulary:
         """The ``n_words`` nearest words of each descriptor, nearest first: (n, w) int64.
 
         Squared distances ``|c|^2 - 2 x.c`` (the ``|x|^2`` term does not change the
-        order) in float32, BLAS in one thread (:func:`_one_blas_thread`, so the
-        products are also the same in every process); the ``w`` nearest by repeated
+        order) in float32, BLAS in one thread (:func:`relaynav.blas.one_blas_thread`, so
+        the products are also the same in every process); the ``w`` nearest by repeated
         ``argmin``, whose ties go to the smaller word id: the result depends on the
         descriptors alone.
         """
@@ -176,7 +159,7 @@ class Vocabulary:
         if n == 0:
             return out
         D = np.empty((n, self.size), dtype=np.float32)
-        with _one_blas_thread():
+        with one_blas_thread():
             np.matmul(X, self._CT, out=D)
         D *= -2.0
         D += self._sq_norms

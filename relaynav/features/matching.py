@@ -4,7 +4,8 @@
 :func:`match_images` (two images) return a :class:`PairMatch`:
 
 1. candidate matches: nearest neighbour of each descriptor of A among those of B
-   (Euclidean on whitened invariants = Mahalanobis; ``scipy.spatial.cKDTree``), across
+   (Euclidean on whitened invariants = Mahalanobis; exact, by the full distance matrix
+   in float64, :func:`nearest_descriptors`), across
    all pyramid levels; kept if it passes a ratio test against the nearest neighbour
    lying elsewhere in B (the same corner detected at two adjacent levels does not count
    as an ambiguity) and is mutual (up to the same tolerance on location);
@@ -19,12 +20,14 @@ Convention: ``x_b ~ H_b_a x_a`` in homogeneous pixel coordinates ``(u, v, 1)``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from relaynav.blas import one_blas_thread
 from relaynav.errors import DegenerateGeometryError, InputError
 from relaynav.features.extract import FeatureConfig, Features, extract_features
 from relaynav.features.whitening import Whitening
@@ -141,14 +144,46 @@ def project_points(H_b_a: np.ndarray, x_a_px: np.ndarray) -> np.ndarray:
     return x[:, :2] / x[:, 2:3]
 
 
+def _squared_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(n, m) float64 squared Euclidean distances of the rows of A (n, d) and B (m, d)
+    (``|a|^2 + |b|^2 - 2 a.b``; may be slightly negative for coincident rows)."""
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    D = np.empty((len(A), len(B)))
+    with one_blas_thread():
+        np.matmul(-2.0 * A, B.T, out=D)
+    D += np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :]
+    return D
+
+
+def nearest_descriptors(D2: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(dist (n, k), idx (n, k))``: the k nearest columns of each row of a squared
+    distance matrix (n, m), nearest first (ties to the smaller index), by repeated argmin.
+    ``D2`` is overwritten (the chosen entries become inf).
+
+    The distances of the descriptors of two images (800 x 800) make this exact search
+    faster than a kd-tree, which degenerates in 24-D.
+    """
+    n = D2.shape[0]
+    k = min(int(k), D2.shape[1])
+    rows = np.arange(n)
+    idx = np.empty((n, k), dtype=np.int64)
+    dist = np.empty((n, k))
+    for j in range(k):
+        c = np.argmin(D2, axis=1)
+        idx[:, j] = c
+        dist[:, j] = D2[rows, c]
+        D2[rows, c] = np.inf
+    return np.sqrt(np.maximum(dist, 0.0)), idx
+
+
 def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchConfig()) -> np.ndarray:
     """Ratio-tested (mutual) nearest-neighbour matches, (m, 2) int64 index pairs (A, B)."""
     _check_pair(fa, fb)
     k = min(config.n_neighbors, len(fb))
-    tree_b = cKDTree(fb.descriptors)
-    dist, idx = tree_b.query(fa.descriptors, k=k)
-    if k == 1:
-        dist, idx = dist[:, None], idx[:, None]
+    D2 = _squared_distances(fa.descriptors, fb.descriptors)
+    back_all = np.argmin(D2, axis=0) if config.mutual else None  # nearest A descriptor of each B one
+    dist, idx = nearest_descriptors(D2, k)
     first = idx[:, 0]
     # Nearest neighbour lying elsewhere: skip neighbours at the first one's location.
     gap = np.linalg.norm(fb.keypoints_px[idx] - fb.keypoints_px[first][:, None, :], axis=2)
@@ -161,8 +196,7 @@ def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchCon
     ok = dist[:, 0] < config.ratio * d2
     pairs = np.stack([np.arange(len(fa)), first], axis=1)[ok]
     if config.mutual and len(pairs):
-        tree_a = cKDTree(fa.descriptors)
-        _, back = tree_a.query(fb.descriptors[pairs[:, 1]], k=1)
+        back = back_all[pairs[:, 1]]
         gap_a = np.linalg.norm(fa.keypoints_px[back] - fa.keypoints_px[pairs[:, 0]], axis=1)
         pairs = pairs[gap_a <= config.distinct_radius * fa.scale[pairs[:, 0]]]
     return pairs.astype(np.int64)
@@ -185,7 +219,8 @@ def _fit_homography(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray | None:
     return H / H[2, 2]
 
 
-def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: MatchConfig) -> np.ndarray:
+def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: MatchConfig,
+                    tree_b: cKDTree | None = None) -> np.ndarray:
     """Pairs (A, B) with B within ``guided_radius_px`` of ``H x_a`` and the closest descriptor."""
     proj = project_points(H_b_a, fa.keypoints_px)
     w, h = fb.image_size
@@ -201,14 +236,14 @@ def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: Match
     jx = (project_points(H_b_a, pa + [eps, 0]) - proj[ia]) / eps
     jy = (project_points(H_b_a, pa + [0, eps]) - proj[ia]) / eps
     local_scale = np.sqrt(np.abs(jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]))
-    tree = cKDTree(fb.keypoints_px)
+    tree = cKDTree(fb.keypoints_px) if tree_b is None else tree_b
     near = tree.query_ball_point(proj[ia], r)
-    lengths = np.array([len(c) for c in near])
+    lengths = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
     if lengths.sum() == 0:
         return np.zeros((0, 2), np.int64)
     rep_a = np.repeat(ia, lengths)
     rep_s = np.repeat(local_scale, lengths)
-    cand_b = np.concatenate([np.asarray(c, dtype=np.int64) for c in near if c])
+    cand_b = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64, count=int(lengths.sum()))
     dd = np.linalg.norm(fa.descriptors[rep_a] - fb.descriptors[cand_b], axis=1)
     # Scale consistency: the B level should be the A level zoomed by H (one level slack).
     expected = fa.scale[rep_a] * rep_s
@@ -265,8 +300,9 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
             f"(need {max(4, config.min_inliers)})")
     H, mask = verify_homography(fa.keypoints_px[cand[:, 0]], fb.keypoints_px[cand[:, 1]], config)
     pairs = cand[mask]
+    tree_b = cKDTree(fb.keypoints_px) if config.guided else None
     if config.guided:
-        guided = _guided_matches(fa, fb, H, config)
+        guided = _guided_matches(fa, fb, H, config, tree_b)
         if len(guided) >= len(pairs):
             pairs = guided
     for _ in range(config.refine_iterations):
@@ -279,7 +315,7 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
             break
         H, pairs = H_new, inl
         if config.guided:
-            guided = _guided_matches(fa, fb, H, config)
+            guided = _guided_matches(fa, fb, H, config, tree_b)
             if len(guided) >= len(pairs):
                 pairs = guided
     x_a, x_b = fa.keypoints_px[pairs[:, 0]], fb.keypoints_px[pairs[:, 1]]
