@@ -154,3 +154,90 @@ def test_settings_of_an_older_build_keep_the_values_it_was_built_with():
     old = {**now, "feature": {k: v for k, v in now["feature"].items() if k not in LEGACY_FEATURE_SETTINGS}}
     cfg = BuildConfig.from_settings(old).feature
     assert (cfg.subpix_iterations, cfg.subpix_epsilon) == (10, 0.02)
+
+
+# --------------------------------------------------------------------- batched writer, schema 1
+
+class _KilledSource:
+    """A sweep source whose ``get`` raises KeyboardInterrupt at one index (a kill with no
+    callback: the writer is in its batched mode)."""
+
+    def __init__(self, source, kill_at: int):
+        self._source, self._kill_at = source, kill_at
+
+    def __len__(self):
+        return len(self._source)
+
+    def settings(self):
+        return self._source.settings()
+
+    def get(self, i):
+        if i == self._kill_at:
+            raise KeyboardInterrupt
+        return self._source.get(i)
+
+    def close(self):
+        self._source.close()
+
+
+def test_build_killed_mid_batch_resumes_to_the_same_database(tmp_path, full_db, sim, monkeypatch):
+    import relaynav.database.build as build
+
+    out = tmp_path / "db"
+    with pytest.raises(KeyboardInterrupt):  # images 1..10 committed (two batches of 5), 11..13 lost
+        build_database(_KilledSource(_source(sim), 13), out, CONFIG, progress=False, commit_every=5)
+    with DatabaseStore(out) as st:
+        assert st.image_ids() == list(range(1, 11))
+    calls = {"n": 0}
+    real = build.verify_pair
+
+    def killed_verify(*args):
+        calls["n"] += 1
+        if calls["n"] == 13:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(build, "verify_pair", killed_verify)
+    with pytest.raises(KeyboardInterrupt):  # pairs 1..10 committed, 11 and 12 lost
+        build_database(_source(sim), out, CONFIG, resume=True, progress=False, commit_every=5)
+    monkeypatch.setattr(build, "verify_pair", real)
+    with DatabaseStore(out) as st:
+        assert st.count("images") == COUNT and st.count("matches") == 10
+    rep = build_database(_source(sim), out, CONFIG, resume=True, progress=False, commit_every=5)
+    assert rep.n_images_added == 0 and rep.n_pairs_added == rep.n_pairs_tried - 10
+    a, b = dump_database(full_db[0]), dump_database(out)
+    for table in a:
+        assert a[table] == b[table], f"table {table} differs after resume"
+    # a finished build is one file again (WAL checkpointed, rollback journal)
+    assert not (out / "database.sqlite-wal").exists()
+    conn = sqlite3.connect(str(out / "database.sqlite"))
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
+    conn.close()
+
+
+def test_schema_1_database_is_queried_as_built_and_not_resumed(tmp_path, sim):
+    """A schema-1 database (kd-tree voting, no words, settings without index.method)."""
+    import json
+
+    from relaynav.database import IndexConfig
+
+    out = tmp_path / "v1"
+    cfg = BuildConfig(top_k=TOP_K, index=IndexConfig(method="kdtree"))
+    src = SweepSource("poster-wall", count=12, seed=3, width=320, height=240, simulator=sim)
+    build_database(src, out, cfg, progress=False)
+    conn = sqlite3.connect(str(out / "database.sqlite"))
+    with conn:
+        conn.execute("DROP TABLE image_words")
+        build_settings = json.loads(conn.execute("SELECT value FROM settings WHERE key = 'build'").fetchone()[0])
+        for key in ("method", "query_words"):
+            del build_settings["index"][key]
+        conn.execute("UPDATE settings SET value = ? WHERE key = 'build'", (json.dumps(build_settings, sort_keys=True),))
+        conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    conn.execute("PRAGMA user_version = 1")
+    conn.close()
+    with ImageDatabase.open(out) as db:
+        assert db.config.index.method == "kdtree" and db.vocabulary is None
+        hits = db.index.retrieve(db.features(3), 3, exclude_image_id=3)
+        assert len(hits) == 3 and 3 not in [i for i, _ in hits]
+    with pytest.raises(DatabaseError, match="schema version 1, older.*rebuild"):
+        build_database(src, out, cfg, resume=True, progress=False)

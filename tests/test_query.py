@@ -145,3 +145,15 @@ def test_empty_corrupt_and_incomplete_databases(tmp_path, db_dir, capsys):
     conn.close()
     with pytest.raises(DatabaseError, match="newer than this relaynav supports"):
         ImageDatabase.open(newer)
+
+
+def test_open_is_lazy_and_a_query_reads_only_what_it_verifies(db_dir, start_goal):
+    with ImageDatabase.open(db_dir) as db:
+        assert db._features == {} and db._index is None  # no descriptor read by open
+        chain = db.query(*start_goal)
+        n_read = len(db._features)
+        # the verified candidates (2 per end by default), not the 30 images
+        assert n_read <= 2 * 10 and n_read < db.n_images
+        assert len(chain.start_neighbors) <= 2 and len(chain.goal_neighbors) <= 2
+        full = db.query(*start_goal, n_neighbors=None)  # the exhaustive query agrees here
+        assert full.n_links >= 2 and full.worst_link_inliers >= db.config.min_inliers
