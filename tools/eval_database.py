@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from relaynav.database import ImageDatabase, IndexConfig, RetrievalIndex
+from relaynav.database import ImageDatabase, IndexConfig, InvertedIndex, RetrievalIndex
 from relaynav.database.groundtruth import footprint_masks, overlap_matrix, plane_collineation
 from relaynav.errors import DatabaseError
 from relaynav.geometry.homography import transfer_error_px
@@ -69,7 +69,7 @@ def random_params(scene, rng, n, distance=None):
     return out
 
 
-def run_queries(db, sim, scene, pairs, label, hop_cost=0.0):
+def run_queries(db, sim, scene, pairs, label, hop_cost=0.0, n_neighbors=2):
     W, H = sim.width, sim.height
     got, worst, relays, comp_err, chain_err, times, fails = 0, [], [], [], [], [], []
     xg = np.stack(np.meshgrid(np.linspace(20, W - 20, 8), np.linspace(20, H - 20, 6)), -1).reshape(-1, 2)
@@ -80,7 +80,8 @@ def run_queries(db, sim, scene, pairs, label, hop_cost=0.0):
             imgs.append(np.ascontiguousarray(sim.render().rgb[..., ::-1]))
         t0 = time.perf_counter()
         try:
-            ch = db.query(*imgs, hop_cost=hop_cost)
+            ch = db.query(*imgs, hop_cost=hop_cost, **({} if n_neighbors == "default" else
+                                                       {"n_neighbors": n_neighbors}))
         except DatabaseError as exc:
             fails.append(str(exc)[:90])
             continue
@@ -113,9 +114,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--skip-variants", action="store_true")
     ap.add_argument("--hop-cost", type=float, default=0.0, help="ImageDatabase.query(hop_cost=...)")
+    ap.add_argument("--n-neighbors", default="default",
+                    help="ImageDatabase.query(n_neighbors=...): an integer, 'all' (None), or 'default'")
     ap.add_argument("--variant-images", type=int, default=60,
                     help="images (evenly spaced ids) queried for the index variants (all for the stored one)")
     args = ap.parse_args()
+    nn = args.n_neighbors
+    nn = None if nn == "all" else nn if nn == "default" else int(nn)
     rng = np.random.default_rng(args.seed)
     with ImageDatabase.open(args.db_dir) as db:
         src = db.settings["source"]
@@ -132,26 +137,39 @@ def main() -> None:
         print(f"IoU thresholds {THRESHOLDS}: chance precision {np.round(chance, 3).tolist()}")
         variants = [("stored", db.config.index)]
         if not args.skip_variants:
-            variants += [("8 PCA dims", IndexConfig(n_components=8)), ("24 dims (no PCA)", IndexConfig(n_components=0)),
-                         ("12 dims + semi-local", IndexConfig(semi_local=True)),
-                         ("12 dims, 1 neighbour", IndexConfig(n_neighbors=1))]
-        feats = [db.features(i) for i in ids]
+            kd = IndexConfig(method="kdtree")
+            variants += [("kd-tree voting (schema 1)", kd),
+                         ("kd-tree 8 PCA dims", IndexConfig(method="kdtree", n_components=8)),
+                         ("kd-tree 24 dims (no PCA)", IndexConfig(method="kdtree", n_components=0)),
+                         ("kd-tree 12 dims + semi-local", IndexConfig(method="kdtree", semi_local=True))]
+            if db.vocabulary is not None:
+                variants += [(f"vocabulary, {w} query word(s)", IndexConfig(query_words=w)) for w in (1, 2, 3)
+                             if w != db.config.index.query_words]
+        feats = [db.features(i) for i in ids] if not args.skip_variants else []
         sub = ids[::max(1, len(ids) // args.variant_images)]
         for name, cfg in variants:
-            index = db.index if name == "stored" else RetrievalIndex(ids, feats, cfg)
+            if name == "stored":
+                index = db.index
+            elif cfg.method == "kdtree":
+                index = RetrievalIndex(ids, feats, cfg)
+            else:
+                index = InvertedIndex(db.vocabulary.size, cfg, db.vocabulary)
+                for i, f in zip(ids, feats):
+                    index.add(i, db.vocabulary.nearest_words(f.descriptors, 1))
             for label, q in ((f"all {len(ids)}", ids), (f"{len(sub)} evenly spaced", sub)):
                 if name != "stored" and q is ids:
                     continue
                 p5, orc, tq = precision_at(db, index, iou, q, 5, ids)
-                print(f"precision@5 [{name}: {cfg.n_components or 24} dims, k={cfg.n_neighbors}, "
-                      f"semi_local={cfg.semi_local}; {label} query images]: {np.round(p5, 3).tolist()} "
+                what = (f"{db.vocabulary.size} words, {cfg.query_words} per query descriptor" if cfg.method == "vocabulary"
+                        else f"{cfg.n_components or 24} dims, k={cfg.n_neighbors}, semi_local={cfg.semi_local}")
+                print(f"precision@5 [{name}: {what}; {label} query images]: {np.round(p5, 3).tolist()} "
                       f"(oracle {np.round(orc, 3).tolist()}; {tq * 1e3:.0f} ms per query image)", flush=True)
         sim = Simulator(scene, robot="free", width=src["width"], height=src["height"])
         try:
             pairs = [(sweep_pose(scene, *a), sweep_pose(scene, *b))
                      for a, b in zip(random_params(scene, rng, args.pairs), random_params(scene, rng, args.pairs))]
             run_queries(db, sim, scene, pairs, f"random start/goal views of the sweep region (seed {args.seed})",
-                        args.hop_cost)
+                        args.hop_cost, nn)
             disjoint = []
             while len(disjoint) < args.pairs:
                 a, b = random_params(scene, rng, 2, distance=0.2)
@@ -160,7 +178,7 @@ def main() -> None:
                 if overlap_matrix(m)[0, 1] == 0.0 and m[0].any() and m[1].any():
                     disjoint.append((Ta, Tb))
             run_queries(db, sim, scene, disjoint, "non-overlapping close-up start/goal (IoU = 0, 0.2 m)",
-                        args.hop_cost)
+                        args.hop_cost, nn)
         finally:
             sim.close()
 

@@ -1,0 +1,101 @@
+"""Open time and relay-query latency of an image database, against SIFT extraction.
+
+Usage::
+
+    .venv/bin/python tools/bench_query.py DB_DIR [DB_DIR ...] [--pairs 20] [--seed 0] [--repeat-open 3]
+
+For each database: ``ImageDatabase.open`` (median of ``--repeat-open`` opens, each in
+this process after the imports), then ``--pairs`` random pairs of distinct database
+images (seeded), each queried from its pixels: the time of ``db.query(start_bgr,
+goal_bgr)`` includes the feature extraction of both query images, retrieval,
+verification, the graph search and the chain composition (the PNGs are decoded before
+the clock starts). The first query runs once untimed (warm-up: thread pools, caches).
+Prints median and max query time, links per chain, and, in the same run, OpenCV SIFT's
+extraction time (``detectAndCompute``, default settings, median of 20) on one such image,
+and this process's extraction time alone (median of 20), so the ratios come from one run.
+Works with any relaynav version that has ``ImageDatabase.open`` and ``query``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from relaynav.database import ImageDatabase
+from relaynav.errors import DatabaseError
+
+
+def _median_time(fn, n: int) -> float:
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int) -> None:
+    t_open = []
+    for _ in range(repeat_open):
+        t0 = time.perf_counter()
+        db = ImageDatabase.open(db_dir)
+        t_open.append(time.perf_counter() - t0)
+        if len(t_open) < repeat_open:
+            db.close()
+    try:
+        ids = sorted(db.images)
+        rng = np.random.default_rng(seed)
+        pairs = []
+        while len(pairs) < n_pairs:
+            a, b = (int(v) for v in rng.choice(ids, 2, replace=False))
+            pairs.append((a, b))
+        imgs = {i: cv2.imread(str(db.image_path(i)), cv2.IMREAD_COLOR) for p in pairs for i in p}
+        db.query(imgs[pairs[0][0]], imgs[pairs[0][1]])  # warm-up, untimed
+        times, links, fails = [], [], []
+        for a, b in pairs:
+            t0 = time.perf_counter()
+            try:
+                ch = db.query(imgs[a], imgs[b])
+            except DatabaseError as exc:
+                fails.append(f"({a}, {b}): {str(exc)[:80]}")
+                continue
+            times.append(time.perf_counter() - t0)
+            links.append(len(ch.n_inliers))
+        img = imgs[pairs[0][0]]
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        sift = cv2.SIFT_create()
+        t_sift = _median_time(lambda: sift.detectAndCompute(gray, None), 20)
+        t_ours = _median_time(lambda: db.extract(img), 20)
+        print(f"{db_dir}: {len(ids)} images, load average {os.getloadavg()[0]:.2f}")
+        print(f"  open: median {1e3 * statistics.median(t_open):.0f} ms over {repeat_open} "
+              f"(all: {', '.join(f'{1e3 * t:.0f}' for t in t_open)} ms)")
+        if times:
+            print(f"  query ({len(times)}/{len(pairs)} answered): median {1e3 * statistics.median(times):.0f} ms, "
+                  f"max {1e3 * max(times):.0f} ms; links per chain {np.bincount(links).tolist()} "
+                  "(count of chains with 0, 1, 2... links)")
+        print(f"  one {img.shape[1]}x{img.shape[0]} image: relaynav features {1e3 * t_ours:.1f} ms, "
+              f"OpenCV SIFT {1e3 * t_sift:.1f} ms (medians of 20, this run)")
+        for f in fails[:5]:
+            print(f"  failed {f}")
+    finally:
+        db.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("db_dirs", nargs="+")
+    ap.add_argument("--pairs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat-open", type=int, default=3)
+    args = ap.parse_args()
+    for d in args.db_dirs:
+        bench(d, args.pairs, args.seed, args.repeat_open)
+
+
+if __name__ == "__main__":
+    main()
