@@ -3,6 +3,7 @@
 Usage::
 
     .venv/bin/python tools/bench_query.py DB_DIR [DB_DIR ...] [--pairs 20] [--seed 0] [--repeat-open 3]
+                                          [--n-neighbors default,1,all]
 
 For each database: ``ImageDatabase.open`` (median of ``--repeat-open`` opens, each in
 this process after the imports), then ``--pairs`` random pairs of distinct database
@@ -13,7 +14,9 @@ the clock starts). The first query runs once untimed (warm-up: thread pools, cac
 Prints median and max query time, links per chain, and, in the same run, OpenCV SIFT's
 extraction time (``detectAndCompute``, default settings, median of 20) on one such image,
 and this process's extraction time alone (median of 20), so the ratios come from one run.
-Works with any relaynav version that has ``ImageDatabase.open`` and ``query``.
+``--n-neighbors``: the query's ``n_neighbors`` values to time, in turn, on the same pairs
+(``default``: the argument left out, which also works with relaynav versions that do
+not have it; ``all``: ``None``, every candidate verified).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ def _median_time(fn, n: int) -> float:
     return statistics.median(ts)
 
 
-def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int) -> None:
+def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int, variants: list[str]) -> None:
     t_open = []
     for _ in range(repeat_open):
         t0 = time.perf_counter()
@@ -56,32 +59,35 @@ def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int) -> None:
             pairs.append((a, b))
         imgs = {i: cv2.imread(str(db.image_path(i)), cv2.IMREAD_COLOR) for p in pairs for i in p}
         db.query(imgs[pairs[0][0]], imgs[pairs[0][1]])  # warm-up, untimed
-        times, links, fails = [], [], []
-        for a, b in pairs:
-            t0 = time.perf_counter()
-            try:
-                ch = db.query(imgs[a], imgs[b])
-            except DatabaseError as exc:
-                fails.append(f"({a}, {b}): {str(exc)[:80]}")
-                continue
-            times.append(time.perf_counter() - t0)
-            links.append(len(ch.n_inliers))
+        print(f"{db_dir}: {len(ids)} images, load average {os.getloadavg()[0]:.2f}")
+        print(f"  open: median {1e3 * statistics.median(t_open):.0f} ms over {repeat_open} "
+              f"(all: {', '.join(f'{1e3 * t:.0f}' for t in t_open)} ms)")
+        for v in variants:
+            kw = {} if v == "default" else {"n_neighbors": None if v == "all" else int(v)}
+            times, links, fails = [], [], []
+            for a, b in pairs:
+                t0 = time.perf_counter()
+                try:
+                    ch = db.query(imgs[a], imgs[b], **kw)
+                except DatabaseError as exc:
+                    fails.append(f"({a}, {b}): {str(exc)[:80]}")
+                    continue
+                times.append(time.perf_counter() - t0)
+                links.append(len(ch.n_inliers))
+            if times:
+                print(f"  query [n_neighbors {v}] ({len(times)}/{len(pairs)} answered): median "
+                      f"{1e3 * statistics.median(times):.0f} ms, max {1e3 * max(times):.0f} ms; links per chain "
+                      f"{np.bincount(links).tolist()} (count of chains with 0, 1, 2... links); load "
+                      f"{os.getloadavg()[0]:.2f}")
+            for f in fails[:5]:
+                print(f"  failed {f}")
         img = imgs[pairs[0][0]]
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         sift = cv2.SIFT_create()
         t_sift = _median_time(lambda: sift.detectAndCompute(gray, None), 20)
         t_ours = _median_time(lambda: db.extract(img), 20)
-        print(f"{db_dir}: {len(ids)} images, load average {os.getloadavg()[0]:.2f}")
-        print(f"  open: median {1e3 * statistics.median(t_open):.0f} ms over {repeat_open} "
-              f"(all: {', '.join(f'{1e3 * t:.0f}' for t in t_open)} ms)")
-        if times:
-            print(f"  query ({len(times)}/{len(pairs)} answered): median {1e3 * statistics.median(times):.0f} ms, "
-                  f"max {1e3 * max(times):.0f} ms; links per chain {np.bincount(links).tolist()} "
-                  "(count of chains with 0, 1, 2... links)")
         print(f"  one {img.shape[1]}x{img.shape[0]} image: relaynav features {1e3 * t_ours:.1f} ms, "
               f"OpenCV SIFT {1e3 * t_sift:.1f} ms (medians of 20, this run)")
-        for f in fails[:5]:
-            print(f"  failed {f}")
     finally:
         db.close()
 
@@ -92,9 +98,11 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeat-open", type=int, default=3)
+    ap.add_argument("--n-neighbors", default="default", help="comma-separated: default, an integer, all")
     args = ap.parse_args()
+    variants = [v.strip() for v in args.n_neighbors.split(",") if v.strip()]
     for d in args.db_dirs:
-        bench(d, args.pairs, args.seed, args.repeat_open)
+        bench(d, args.pairs, args.seed, args.repeat_open, variants)
 
 
 if __name__ == "__main__":

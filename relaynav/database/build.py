@@ -46,6 +46,8 @@ import hashlib
 import json
 import os
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -384,8 +386,31 @@ def verify_pair(image_id1: int, image_id2: int, votes: float, fa: Features, fb: 
     return PairResult(image_id1, image_id2, votes, m.n_candidates, geo, "")
 
 
+#: Threads of :class:`SerialEngine` (the cores of this machine, at most 4).
+BUILD_THREADS = max(1, min(4, os.cpu_count() or 1))
+
+
+def _encode_and_extract(image_id: int, img: SourceImage, config: BuildConfig, whitening: Whitening,
+                        vocabulary: Vocabulary | None) -> ImageUnit:
+    png = encode_png(img.bgr, image_name(image_id))
+    return image_unit(image_id, png, config, whitening, vocabulary, img.K, img.K_source, img.source,
+                      img.T_world_cam)
+
+
+def _verify_item(item: tuple, by_id: dict, config: MatchConfig) -> PairResult:
+    _, a, b, votes = item
+    return verify_pair(a, b, votes, by_id[a], by_id[b], config)
+
+
 class SerialEngine:
-    """Computes the three stages in this process, one unit after the other (the default).
+    """Computes the three stages in this process (the default engine).
+
+    ``threads`` > 1: the images are rendered or read in the calling thread (a simulator
+    belongs to the thread that made it) and encoded and extracted on ``threads`` threads,
+    while the next ones render; pairs are verified on ``threads`` threads. Units are
+    handed over in their order, and each depends on its inputs only (OpenCV's RNG is
+    per thread and reseeded before each estimation), so the database is the same for
+    any ``threads``. NumPy, SciPy and OpenCV release the GIL in the heavy parts.
 
     The engine protocol of :func:`run_build`: ``image_units`` yields an
     :class:`ImageUnit` per index of ``todo``, IN THAT ORDER; ``candidate_pairs`` (kd-tree
@@ -394,13 +419,37 @@ class SerialEngine:
     ``close`` releases what the engine holds (called once, also on errors).
     """
 
+    def __init__(self, threads: int = BUILD_THREADS):
+        if int(threads) < 1:
+            raise InputError(f"threads must be >= 1, got {threads}")
+        self.threads = int(threads)
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _executor(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="relaynav-build")
+        return self._pool
+
+    def _ordered(self, submit_all):
+        """Yield the results of the futures ``submit_all`` yields, in that order, with
+        at most ``2 * threads`` in flight."""
+        window: deque = deque()
+        for fut in submit_all:
+            window.append(fut)
+            if len(window) >= 2 * self.threads:
+                yield window.popleft().result()
+        while window:
+            yield window.popleft().result()
+
     def image_units(self, source, todo: list[int], config: BuildConfig, whitening: Whitening,
                     vocabulary: Vocabulary | None = None):
-        for i in todo:
-            img = source.get(i)
-            png = encode_png(img.bgr, image_name(i + 1))
-            yield image_unit(i + 1, png, config, whitening, vocabulary, img.K, img.K_source, img.source,
-                             img.T_world_cam)
+        if self.threads == 1:
+            for i in todo:
+                yield _encode_and_extract(i + 1, source.get(i), config, whitening, vocabulary)
+            return
+        pool = self._executor()
+        yield from self._ordered(pool.submit(_encode_and_extract, i + 1, source.get(i), config, whitening,
+                                             vocabulary) for i in todo)
 
     def candidate_pairs_words(self, ids: list[int], words: list[np.ndarray], vocabulary_size: int,
                               config: BuildConfig, progress: bool) -> dict:
@@ -416,11 +465,17 @@ class SerialEngine:
 
     def verify_pairs(self, todo: list[tuple[int, int, int, float]], by_id: dict[int, Features],
                      config: BuildConfig):
-        for _, a, b, votes in todo:
-            yield verify_pair(a, b, votes, by_id[a], by_id[b], config.match)
+        if self.threads == 1:
+            for item in todo:
+                yield _verify_item(item, by_id, config.match)
+            return
+        pool = self._executor()
+        yield from self._ordered(pool.submit(_verify_item, item, by_id, config.match) for item in todo)
 
     def close(self) -> None:
-        pass
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
@@ -434,7 +489,7 @@ def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
 
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
                    progress: bool = True, callback: Callable[[str, int], None] | None = None,
-                   commit_every: int = COMMIT_EVERY) -> BuildReport:
+                   commit_every: int = COMMIT_EVERY, threads: int = BUILD_THREADS) -> BuildReport:
     """Build (or resume building) an image database in ``out_dir`` (see module doc).
 
     Parameters
@@ -454,6 +509,8 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
         ``k`` units are durable when it runs, a callback makes every unit its own commit.
     commit_every : int
         Units (images, pairs) per transaction without a callback.
+    threads : int
+        Threads of the engine (:class:`SerialEngine`; the database does not depend on it).
 
     Raises
     ------
@@ -466,7 +523,7 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
     relaynav.database.distributed.build_database_distributed : the same build, its
         stages computed on a Dask cluster (same database).
     """
-    return run_build(source, out_dir, config, resume, progress, callback, SerialEngine(), commit_every)
+    return run_build(source, out_dir, config, resume, progress, callback, SerialEngine(threads), commit_every)
 
 
 def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, progress: bool,

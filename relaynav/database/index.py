@@ -145,8 +145,8 @@ class Vocabulary:
         """The ``n_words`` nearest words of each descriptor, nearest first: (n, w) int64.
 
         Squared distances ``|c|^2 - 2 x.c`` (the ``|x|^2`` term does not change the
-        order) in float32, BLAS in one thread (:func:`relaynav.blas.one_blas_thread`, so
-        the products are also the same in every process); the ``w`` nearest by repeated
+        order) in float32, BLAS in one thread (:func:`relaynav.blas.one_blas_thread`);
+        the ``w`` nearest by repeated
         ``argmin``, whose ties go to the smaller word id: the result depends on the
         descriptors alone.
         """
@@ -160,8 +160,7 @@ class Vocabulary:
             return out
         D = np.empty((n, self.size), dtype=np.float32)
         with one_blas_thread():
-            np.matmul(X, self._CT, out=D)
-        D *= -2.0
+            np.matmul(X * np.float32(-2.0), self._CT, out=D)
         D += self._sq_norms
         rows = np.arange(n)
         for k in range(w):

@@ -21,6 +21,8 @@ The ground-truth poses stored with rendered images are never read here.
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -93,6 +95,8 @@ class ImageDatabase:
         self._keypoints: dict[int, np.ndarray] = {}
         self._index = None
         self._graph = None
+        self._lock = threading.RLock()  # the store's connection, shared by the query's threads
+        self._pool: ThreadPoolExecutor | None = None
         edges = store.read_graph_edges()
         self._edges = edges
         n = len(self._ids)
@@ -126,7 +130,15 @@ class ImageDatabase:
         return None if cal is None else cal.K
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         self._store.close()
+
+    def _executor(self) -> ThreadPoolExecutor:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="relaynav-query")
+        return self._pool
 
     def __enter__(self) -> "ImageDatabase":
         return self
@@ -145,6 +157,10 @@ class ImageDatabase:
         """The retrieval index, loaded on first use: an :class:`InvertedIndex` over the
         stored words, or (kd-tree databases) a :class:`RetrievalIndex` over every
         descriptor."""
+        with self._lock:
+            return self._load_index()
+
+    def _load_index(self):
         if self._index is None:
             cfg = self.config.index
             if cfg.method == "vocabulary":
@@ -183,7 +199,8 @@ class ImageDatabase:
         if f is None:
             if image_id not in self.images:
                 raise DatabaseError(f"{self.db_dir}: no image with id {image_id}")
-            f = self._features[image_id] = self._store.read_features(image_id)
+            with self._lock:
+                f = self._features[image_id] = self._store.read_features(image_id)
         return f
 
     def keypoints_px(self, image_id: int) -> np.ndarray:
@@ -192,7 +209,8 @@ class ImageDatabase:
             return self._features[image_id].keypoints_px
         kp = self._keypoints.get(image_id)
         if kp is None:
-            kp = self._keypoints[image_id] = self._store.read_keypoints(image_id)
+            with self._lock:
+                kp = self._keypoints[image_id] = self._store.read_keypoints(image_id)
         return kp
 
     def extract(self, image) -> Features:
@@ -261,14 +279,27 @@ class ImageDatabase:
             No database image verifies against the start (or the goal); start and goal
             neighbours in different components of the graph.
         """
-        f_start = self.extract(start_image) if not isinstance(start_image, Features) else start_image
-        f_goal = self.extract(goal_image) if not isinstance(goal_image, Features) else goal_image
-        K = self.default_K(f_start.image_size) if K is None else check_intrinsics(K)
         if n_neighbors is not None and n_neighbors < 1:
             raise InputError(f"n_neighbors must be >= 1 or None, got {n_neighbors}")
-        nb = {_START: _Neighbours(self, f_start, n_candidates), _GOAL: _Neighbours(self, f_goal, n_candidates)}
+        if K is not None:
+            K = check_intrinsics(K)
+        self.index  # loaded here, not by both threads below
+
+        def prepare(image):  # features, retrieval and first verifications of one end
+            f = image if isinstance(image, Features) else self.extract(image)
+            found = _Neighbours(self, f, n_candidates)
+            found.verify(n_neighbors)
+            return f, found
+
+        # the start's and the goal's are independent: one in a second thread
+        goal_future = self._executor().submit(prepare, goal_image)
+        try:
+            f_start, nb_start = prepare(start_image)
+        finally:
+            f_goal, nb_goal = goal_future.result()
+        K = self.default_K(f_start.image_size) if K is None else K
+        nb = {_START: nb_start, _GOAL: nb_goal}
         for name, f in ((_START, f_start), (_GOAL, f_goal)):
-            nb[name].verify(n_neighbors)
             if not nb[name].verified:
                 raise DatabaseError(
                     f"no database image matches the {name} image: none of its {n_candidates} best retrieved "

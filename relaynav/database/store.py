@@ -87,7 +87,9 @@ class DatabaseStore:
             self.db_dir.mkdir(parents=True, exist_ok=True)
         self._batching = False
         try:
-            self.conn = sqlite3.connect(str(path))
+            # check_same_thread=False: a reader may be used by several threads of one
+            # query, which serialize their calls (ImageDatabase's lock)
+            self.conn = sqlite3.connect(str(path), check_same_thread=False)
             self.conn.execute("PRAGMA foreign_keys = ON")
             if create:
                 create_schema(self.conn, str(path))
