@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python tools/bench_index.py [--sizes 100 300 1000] [--top-k 8] [--width 320 --height 240]
-                                          [--workers 0,1,2]
+                                          [--workers 0,1,2] [--precision-queries 150] [--keep DIR]
 
 For each number of workers (0: the serial build in this process, the default; N: a
 ``LocalCluster`` of N single-threaded processes, started once and reused for every size)
@@ -15,7 +15,15 @@ total; images/s and pairs/s; the pairs verified against the ``n (n - 1) / 2`` of
 exhaustive matching; the speed-up of the whole build over 1 worker of the same size;
 and, with workers, the measured per-task costs (worker CPU milliseconds per image, per
 retrieval query and per pair: CPU, not wall, so that a machine shared with other jobs
-does not inflate them), from which a larger build can be extrapolated.
+does not inflate them), from which a larger build can be extrapolated. For the serial
+builds it then opens the database (``ImageDatabase.open``, timed) and measures the
+retrieval precision@5 of ``--precision-queries`` evenly spaced database images (each left
+out of its own query): the share of their 5 best retrieved images whose footprint IoU
+with them exceeds 0.5 (ground truth from the stored poses, as tools/eval_database.py),
+and the retrieval time per query image. A final line fits the build cost exponent
+``total ~ n^e`` over the sizes (least squares in log-log). ``--keep DIR`` keeps each
+database as ``DIR/db<n>-w<workers>`` instead of deleting it. Runs with any relaynav that
+has ``build_database`` and ``ImageDatabase`` (the baseline too).
 Feature-extraction throughput itself is measured by tools/bench_features.py.
 """
 
@@ -28,7 +36,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from relaynav.database import BuildConfig, SweepSource, build_database
+import numpy as np
+
+from relaynav.database import BuildConfig, ImageDatabase, SweepSource, build_database
+from relaynav.database.groundtruth import footprint_masks, overlap_matrix
 from relaynav.features import FeatureConfig
 from relaynav.sim.scene import load_scene
 from relaynav.sim.simulator import Simulator
@@ -44,6 +55,36 @@ def _parse_workers(spec: str) -> list[int]:
     return out
 
 
+def retrieval_precision(db_dir: Path, scene, n_queries: int, k: int = 5, iou_min: float = 0.5
+                        ) -> tuple[float, float, float]:
+    """``(open seconds, precision@k at IoU > iou_min, retrieval seconds per query)``."""
+    t0 = time.perf_counter()
+    db = ImageDatabase.open(db_dir)
+    t_open = time.perf_counter() - t0
+    try:
+        ids = sorted(db.images)
+        src = db.settings["source"]
+        K = db.cameras[db.images[ids[0]].camera_id]
+        masks = footprint_masks(scene, K, np.stack([db.images[i].T_world_cam for i in ids]),
+                                src["width"], src["height"])
+        q = np.linspace(0, len(ids) - 1, min(n_queries, len(ids))).round().astype(int)
+        iou = np.concatenate([overlap_matrix(masks[q], masks[s:s + 500]) for s in range(0, len(ids), 500)],
+                             axis=1)
+        pos = {i: n for n, i in enumerate(ids)}
+        prec, t_q = [], 0.0
+        for row, j in enumerate(q):
+            iid = ids[j]
+            f = db.features(iid)
+            t1 = time.perf_counter()
+            res = db.index.retrieve(f, k, exclude_image_id=iid)
+            t_q += time.perf_counter() - t1
+            vals = [iou[row, pos[r]] for r, _ in res] + [0.0] * (k - len(res))
+            prec.append(np.mean(np.asarray(vals) > iou_min))
+        return t_open, float(np.mean(prec)), t_q / len(q)
+    finally:
+        db.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 1000])
@@ -52,6 +93,9 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
     ap.add_argument("--workers", default="0", help="comma-separated worker counts; 0 = serial (default 0)")
+    ap.add_argument("--precision-queries", type=int, default=150,
+                    help="query images of the precision measure (serial builds; 0: skip)")
+    ap.add_argument("--keep", metavar="DIR", help="keep the databases in DIR instead of deleting them")
     args = ap.parse_args()
     worker_counts = _parse_workers(args.workers)
     config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints), top_k=args.top_k)
@@ -61,7 +105,7 @@ def main() -> None:
           f"{os.cpu_count()} cores, load average at start {os.getloadavg()[0]:.2f}")
     print(f"{'workers':>7} {'n':>6} {'images s':>9} {'index s':>8} {'pairs s':>8} {'total s':>8} {'img/s':>7} "
           f"{'pairs/s':>8} {'pairs':>7} {'n(n-1)/2':>9} {'ratio':>7} {'edges':>6} {'speedup':>7} "
-          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5}")
+          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5} {'open s':>6} {'P@5':>6} {'ret ms':>6}")
     totals: dict[tuple[int, int], float] = {}
     try:
         for w in worker_counts:
@@ -72,7 +116,12 @@ def main() -> None:
                 cluster, client = start_local_cluster(w)
             try:
                 for n in args.sizes:
-                    tmp = Path(tempfile.mkdtemp(prefix=f"relaynav-bench-{n}-"))
+                    if args.keep:
+                        tmp = Path(args.keep) / f"db{n}-w{w}"
+                        shutil.rmtree(tmp, ignore_errors=True)
+                        tmp.mkdir(parents=True)
+                    else:
+                        tmp = Path(tempfile.mkdtemp(prefix=f"relaynav-bench-{n}-"))
                     try:
                         source = SweepSource(scene, count=n, seed=0, width=args.width, height=args.height,
                                              simulator=sim)
@@ -90,17 +139,27 @@ def main() -> None:
                         totals[(w, n)] = total
                         base = totals.get((1, n), totals.get((worker_counts[0], n)))
                         full = n * (n - 1) // 2
+                        load = os.getloadavg()[0]
+                        extra = ""
+                        if w == 0 and args.precision_queries > 0:
+                            t_open, p5, t_ret = retrieval_precision(tmp / "db", scene, args.precision_queries)
+                            extra = f" {t_open:>6.2f} {p5:>6.3f} {1e3 * t_ret:>6.1f}"
                         print(f"{w if w else 'serial':>7} {n:>6} {rep.time_images_s:>9.1f} {rep.time_index_s:>8.1f} "
                               f"{rep.time_pairs_s:>8.1f} {total:>8.1f} {n / rep.time_images_s:>7.1f} "
                               f"{rep.n_pairs_tried / max(rep.time_pairs_s, 1e-9):>8.1f} {rep.n_pairs_tried:>7} "
                               f"{full:>9} {rep.n_pairs_tried / full:>7.3f} {rep.n_edges:>6} {base / total:>7.2f} "
-                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {os.getloadavg()[0]:>5.2f}", flush=True)
+                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {load:>5.2f}{extra}", flush=True)
                     finally:
-                        shutil.rmtree(tmp, ignore_errors=True)
+                        if not args.keep:
+                            shutil.rmtree(tmp, ignore_errors=True)
             finally:
                 if client is not None:
                     client.close()
                     cluster.close()
+            sizes = [n for n in args.sizes if (w, n) in totals]
+            if len(sizes) >= 2:
+                e = np.polyfit(np.log(sizes), np.log([totals[(w, n)] for n in sizes]), 1)[0]
+                print(f"{w if w else 'serial':>7} build cost exponent over sizes {sizes}: {e:.2f}", flush=True)
     finally:
         sim.close()
 
