@@ -28,13 +28,13 @@ def test_default_vocabulary_fits_the_default_descriptors():
     assert voc.size == 4096 and voc.dim == 24 and np.all(np.isfinite(voc.centroids))
 
 
-def test_votes_count_query_descriptors_not_shared_words():
+def test_votes_count_query_entries_held_by_each_image():
     idx = InvertedIndex(10, IndexConfig(query_words=2))
-    idx.add(1, np.array([0, 1, 2, 2, 2]))
+    idx.add(1, np.array([0, 1, 2, 2, 2]))  # an image is the SET of its descriptors' words
     idx.add(2, np.array([5, 6]))
-    q = np.array([[2, 5], [2, 1], [9, 8]])  # descriptor 0 hits both images; 1 hits image 1 (twice)
-    assert idx.votes(q).tolist() == [2.0, 1.0]
-    assert idx.retrieve(q, 5) == [(1, 2.0), (2, 1.0)]
+    q = np.array([[2, 5], [2, 1], [9, 8]])  # descriptor 0: a vote for each image; 1: two for image 1
+    assert idx.votes(q).tolist() == [3.0, 1.0]
+    assert idx.retrieve(q, 5) == [(1, 3.0), (2, 1.0)]
     assert idx.retrieve(q, 5, exclude_image_id=1) == [(2, 1.0)]
 
 

@@ -152,8 +152,8 @@ def test_open_is_lazy_and_a_query_reads_only_what_it_verifies(db_dir, start_goal
         assert db._features == {} and db._index is None  # no descriptor read by open
         chain = db.query(*start_goal)
         n_read = len(db._features)
-        # the verified candidates (2 per end by default), not the 30 images
+        # the verified candidates (3 per end by default), not the 30 images
         assert n_read <= 2 * 10 and n_read < db.n_images
-        assert len(chain.start_neighbors) <= 2 and len(chain.goal_neighbors) <= 2
+        assert len(chain.start_neighbors) <= 3 and len(chain.goal_neighbors) <= 3
         full = db.query(*start_goal, n_neighbors=None)  # the exhaustive query agrees here
         assert full.n_links >= 2 and full.worst_link_inliers >= db.config.min_inliers

@@ -6,19 +6,23 @@ or the exact voting of whitened invariants through a kd-tree (databases of schem
 learnt once from synthetic images, :mod:`relaynav.database.make_vocabulary`, and copied
 into each database) quantizes every descriptor to its ``query_words`` nearest words
 (:meth:`Vocabulary.nearest_words`, shape (n, w), nearest first). A database image is
-indexed by the nearest word of each of its descriptors; a query descriptor gives one vote
-to every database image holding ANY of its ``w`` words (at most one vote per image per
-query descriptor, as the kd-tree voting below). Images are ranked by votes, ties by id.
+indexed by the set of the nearest words of its descriptors; each (query descriptor,
+word) entry gives one vote to every database image holding that word (so up to ``w``
+votes per image per query descriptor). Images are ranked by votes, ties by id. The votes
+are one sparse product, ``P^T u`` with ``P`` the (K, N) 0/1 word-image matrix and ``u``
+the query's word counts; counting at most one vote per query descriptor (as the kd-tree
+voting below) needs a (descriptors x images) product instead, measured here 6x slower
+at 3000 images (18.3 against 2.9 ms per query) for the same precision (0.989 against
+0.988 precision@5 at IoU > 0.5 on 150 queries of a 3000-view sweep).
 The words of an image depend on that image alone, so the index is built incrementally
 (each image's words are computed with its features, on whichever worker extracted them,
 and stored with them) and it shards exactly: a shard holds the postings of some images,
 scores them without any other image, and the merge of the shards' top lists is the top
 list of the whole (:func:`merge_top`). A query costs the quantization (``K`` distances per
 descriptor, independent of the database size) plus the postings of its words (about
-``n_descriptors * w * N * n_distinct / K``: linear in the database size ``N`` with a
-small constant; ``tools/bench_index.py`` prints it per size). Measured on a 300-view sweep
-of poster-wall (``tools/eval_database.py``): precision@5 at footprint IoU > 0.5 of 0.99
-against 0.93 for the kd-tree voting below.
+``N * n_distinct``, the postings of the whole index, streamed once: linear in the
+database size ``N`` with a constant of a few ns per posting, about 3 ms at 3000 images
+of 640 distinct words; ``tools/bench_index.py`` prints it per size).
 
 **kd-tree voting** (``method = "kdtree"``, :class:`RetrievalIndex`; every database built
 with schema 1). Each descriptor of a query image looks up its ``n_neighbors`` nearest
@@ -243,30 +247,27 @@ class InvertedIndex:
         self._matrix = None
 
     def _postings(self) -> sparse.csr_matrix:
-        """(K, N) 0/1 CSR: row k marks the images (index positions) holding word k."""
+        """(N, K) 0/1 CSR: row j marks the words of image j (index position); its
+        transpose is the inverted file."""
         if self._matrix is None:
             counts = np.array([len(w) for w in self._words], dtype=np.int64)
-            cols = np.repeat(np.arange(len(self._words)), counts)
-            rows = np.concatenate(self._words) if self._words else np.zeros(0, np.int64)
-            M = sparse.csr_matrix((np.ones(rows.size, np.float32), (rows, cols)),
-                                  shape=(self.vocabulary_size, len(self._words)))
-            M.sum_duplicates()
-            self._matrix = M
+            indptr = np.r_[0, np.cumsum(counts)]
+            indices = np.concatenate(self._words) if self._words else np.zeros(0, np.int64)
+            self._matrix = sparse.csr_matrix((np.ones(indices.size, np.float32), indices, indptr),
+                                             shape=(len(self._words), self.vocabulary_size))
             self._image_ids = np.asarray(self._ids, dtype=np.int64)
         return self._matrix
 
     def votes(self, query_words: np.ndarray) -> np.ndarray:
-        """(N,) votes of a query given as (m, w) word ids, in :attr:`image_ids` order."""
-        q = np.asarray(query_words, dtype=np.int64)
-        q = q.reshape(len(q), -1)
+        """(N,) votes of a query given as (m, w) word ids, in :attr:`image_ids` order:
+        for each image, the number of (descriptor, word) entries of the query whose word
+        it holds."""
+        q = np.asarray(query_words, dtype=np.int64).reshape(-1)
         P = self._postings()
-        if len(q) == 0 or P.shape[1] == 0:
-            return np.zeros(P.shape[1])
-        m, w = q.shape
-        Q = sparse.csr_matrix((np.ones(q.size, np.float32), (np.repeat(np.arange(m), w), q.ravel())),
-                              shape=(m, self.vocabulary_size))
-        hits = (Q @ P).tocsr()  # (m, N): words shared by query descriptor i and image j
-        return np.bincount(hits.indices, minlength=P.shape[1]).astype(np.float64)
+        if len(q) == 0 or P.shape[0] == 0:
+            return np.zeros(P.shape[0])
+        u = np.bincount(q, minlength=self.vocabulary_size).astype(np.float32)
+        return (P @ u).astype(np.float64)
 
     def retrieve(self, query, n_results: int = 10, exclude_image_id: int | None = None
                  ) -> list[tuple[int, float]]:

@@ -251,7 +251,7 @@ class ImageDatabase:
         return sorted(out.verified, key=lambda t: (-t[1].n_inliers, t[0]))
 
     def query(self, start_image, goal_image, n_candidates: int = 10, K: np.ndarray | None = None,
-              allow_direct: bool = False, hop_cost: float = 0.0, n_neighbors: int | None = 2) -> RelayChain:
+              allow_direct: bool = False, hop_cost: float = 0.0, n_neighbors: int | None = 3) -> RelayChain:
         """The shortest relay chain from ``start_image`` to ``goal_image`` (see module doc).
 
         Parameters
