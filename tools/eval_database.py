@@ -10,8 +10,9 @@ and the scene's plane; overlap = IoU of the footprints):
 
 1. retrieval precision at 5: for each database image (left out of its own query), the
    share of its 5 best retrieved images whose footprint IoU with it exceeds
-   0.3, 0.5 and 0.7 (with the chance level and the oracle's); for the stored index settings and variants (dimensions of
-   the kd-tree, semi-local constraints) rebuilt in memory from the stored features;
+   0.3, 0.5 and 0.7 (with the chance level and the oracle's); for the stored index settings and variants (the
+   kd-tree voting of schema-1 databases and its dimensions and semi-local constraints; the vocabulary with other
+   numbers of query words) rebuilt in memory from the stored features;
 2. random start/goal views: ``--pairs`` pairs of random poses of the sweep region (a
    seed other than the build's, so off the sweep's poses), rendered and queried: share
    that gets a chain, worst link in inliers, composed collineation vs ground truth;

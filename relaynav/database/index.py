@@ -12,8 +12,9 @@ votes per image per query descriptor). Images are ranked by votes, ties by id. T
 are one sparse product, ``P^T u`` with ``P`` the (K, N) 0/1 word-image matrix and ``u``
 the query's word counts; counting at most one vote per query descriptor (as the kd-tree
 voting below) needs a (descriptors x images) product instead, measured here 6x slower
-at 3000 images (18.3 against 2.9 ms per query) for the same precision (0.989 against
-0.988 precision@5 at IoU > 0.5 on 150 queries of a 3000-view sweep).
+at 3000 images (18.3 against 2.9 ms per query) for the same precision (precision@5 at
+IoU > 0.5 on 150 queries of a 3000-view sweep: 0.988 with these votes, 0.989 with one
+vote per descriptor).
 The words of an image depend on that image alone, so the index is built incrementally
 (each image's words are computed with its features, on whichever worker extracted them,
 and stored with them) and it shards exactly: a shard holds the postings of some images,
