@@ -157,3 +157,23 @@ def test_open_is_lazy_and_a_query_reads_only_what_it_verifies(db_dir, start_goal
         assert len(chain.start_neighbors) <= 3 and len(chain.goal_neighbors) <= 3
         full = db.query(*start_goal, n_neighbors=None)  # the exhaustive query agrees here
         assert full.n_links >= 2 and full.worst_link_inliers >= db.config.min_inliers
+
+
+def test_a_query_routes_around_excluded_images(db_dir, start_goal, sim):
+    """A relay whose link broke the chain check is excluded: the next query avoids it and
+    still composes like the truth (or says that no route avoids it)."""
+    from relaynav.errors import DatabaseError
+
+    with ImageDatabase.open(db_dir) as db:
+        first = db.query(*start_goal)
+        banned = {first.relay_ids[0]}
+        try:
+            other = db.query(*start_goal, exclude_ids=banned)
+        except DatabaseError as exc:
+            assert "avoids" in str(exc) or "not connected" in str(exc)
+            return
+        assert not banned & set(other.relay_ids)
+        poses = [T_START] + [db.images[i].T_world_cam for i in other.relay_ids] + [T_GOAL]
+        for i in range(other.n_links):
+            G_gt = plane_collineation(SCENE, sim.K, poses[i], sim.K, poses[i + 1])
+            assert np.median(transfer_error_px(G_gt, other.x_next_px[i], other.x_prev_px[i])) < 1.5

@@ -251,7 +251,8 @@ class ImageDatabase:
         return sorted(out.verified, key=lambda t: (-t[1].n_inliers, t[0]))
 
     def query(self, start_image, goal_image, n_candidates: int = 10, K: np.ndarray | None = None,
-              allow_direct: bool = False, hop_cost: float = 0.0, n_neighbors: int | None = 3) -> RelayChain:
+              allow_direct: bool = False, hop_cost: float = 0.0, n_neighbors: int | None = 3,
+              exclude_ids=()) -> RelayChain:
         """The shortest relay chain from ``start_image`` to ``goal_image`` (see module doc).
 
         Parameters
@@ -272,6 +273,9 @@ class ImageDatabase:
             each of start and goal (the links the search may use); more are verified
             only if those are not in a common component of the graph. None: verify all
             ``n_candidates`` (the exhaustive query).
+        exclude_ids : iterable of int
+            Database images the chain must not go through (e.g. one whose link broke the
+            chain check: the query then routes around it).
 
         Raises
         ------
@@ -327,7 +331,14 @@ class ImageDatabase:
                 direct = match_features(f_start, f_goal, self.config.match)
             except DegenerateGeometryError:
                 pass
-        path, cost = self._shortest_path(start_nb, goal_nb, direct, hop_cost)
+        exclude = {int(i) for i in exclude_ids}
+        if exclude:
+            start_nb = [(i, m) for i, m in start_nb if i not in exclude]
+            goal_nb = [(i, m) for i, m in goal_nb if i not in exclude]
+            if not start_nb or not goal_nb:
+                raise DatabaseError(f"no chain avoids the images {sorted(exclude)}: the "
+                                    f"{'start' if not start_nb else 'goal'} has no other verified neighbour")
+        path, cost = self._shortest_path(start_nb, goal_nb, direct, hop_cost, exclude)
         start_m, goal_m = dict(start_nb), dict(goal_nb)
         x_prev, x_next = [], []
         for a, b in zip(path[:-1], path[1:]):
@@ -353,7 +364,7 @@ class ImageDatabase:
             goal_neighbors=tuple((i, m.n_inliers) for i, m in sorted(goal_nb, key=lambda t: (-t[1].n_inliers, t[0]))),
             **comp)
 
-    def _shortest_path(self, start_nb, goal_nb, direct, hop_cost: float) -> tuple[list, float]:
+    def _shortest_path(self, start_nb, goal_nb, direct, hop_cost: float, exclude=frozenset()) -> tuple[list, float]:
         """Dijkstra (scipy) from the start to the goal over the graph plus the query links.
 
         Nodes 0..N-1 are the database images (in id order), N the start, N+1 the goal;
@@ -362,9 +373,14 @@ class ImageDatabase:
         """
         n = len(self._ids)
         s_node, g_node = n, n + 1
-        rows = [self._edge_a, self._edge_b]
-        cols = [self._edge_b, self._edge_a]
-        w = 1.0 / self._edge_n + hop_cost
+        keep = np.ones(len(self._edge_n), dtype=bool)
+        if exclude:
+            bad = np.array([self._pos[i] for i in exclude if i in self._pos], dtype=np.int64)
+            keep = ~(np.isin(self._edge_a, bad) | np.isin(self._edge_b, bad))
+        ea, eb = self._edge_a[keep], self._edge_b[keep]
+        rows = [ea, eb]
+        cols = [eb, ea]
+        w = 1.0 / self._edge_n[keep] + hop_cost
         wts = [w, w]
         sp = np.array([self._pos[i] for i, _ in start_nb], dtype=np.int64)
         gp = np.array([self._pos[i] for i, _ in goal_nb], dtype=np.int64)

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, PlanningError, SimulationError
+from relaynav.geometry.relay_chain import ChainInconsistentError
 from relaynav.metrics import RunMetrics
 from relaynav.servo.controllers import ServoGains
 from relaynav.tasks.config import TaskConfig
@@ -29,6 +30,9 @@ from relaynav.tasks.two_view import controller_intrinsics
 
 #: the relay controller's name in logs and metrics.
 RELAY_CONTROLLER = "planned-relay"
+
+#: how many times a query is routed around a link that breaks the chain check
+MAX_REROUTES = 3
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,23 @@ def _check_db_camera(cal, K: np.ndarray, scene, db_dir, sim, W: int, H: int) -> 
 def _same_view(a: np.ndarray, b: np.ndarray, max_mean_diff: float = 1.0) -> bool:
     """Two images of (practically) the same view: mean absolute difference under one grey level."""
     return a.shape == b.shape and float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean()) < max_mean_diff
+
+
+def _relay_images(chain, start_rgb, goal_rgb):
+    """``(images, ids)``: the chain's images (start, relays, goal; RGB) and the relays' ids,
+    without a relay that repeats the previous view or is the goal view itself."""
+    relay_imgs, relay_ids = [start_rgb], []
+    for iid, p in zip(chain.image_ids[1:-1], chain.image_paths[1:-1]):
+        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
+        rgb = bgr[..., ::-1]
+        if _same_view(rgb, goal_rgb) or _same_view(rgb, relay_imgs[-1]):
+            continue  # the goal view itself is a database image (or a relay repeats): no motion to it
+        relay_imgs.append(rgb)
+        relay_ids.append(iid)
+    relay_imgs.append(goal_rgb)
+    return relay_imgs, relay_ids
 
 
 def _feature_truth(ep, db, relay_ids, plan, relay_path: str):
@@ -152,48 +173,47 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                              ep.height_px)
         d_hat = ep.d_true_m * cfg.depth_error
         start_rgb, goal_rgb = ep.start_frame.rgb, ep.goal_frame.rgb
-        # The database works on BGR images (OpenCV's convention); the simulator renders RGB.
-        chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat)
-        relays = chain.n_links - 1
-        chain_info = chain.to_dict()
-
-        def refused(message):
-            return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
-                                   K_hat, None, k_source=used)
-
-        relay_imgs, relay_ids = [start_rgb], []
-        for iid, p in zip(chain.image_ids[1:-1], chain.image_paths[1:-1]):
-            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise SimulationError(f"relay image {p} cannot be read: check the database with `relaynav db info --check`")
-            rgb = bgr[..., ::-1]
-            if _same_view(rgb, goal_rgb) or _same_view(rgb, relay_imgs[-1]):
-                continue  # the goal view itself is a database image (or a relay repeats): no motion to it
-            relay_imgs.append(rgb)
-            relay_ids.append(iid)
-        relay_imgs.append(goal_rgb)
-        relays = len(relay_imgs) - 2
-        # The database chose the images; the servo's own front end (Harris corners matched
-        # through a SIFT homography, the corners its tracker snaps to) gives each link's
-        # points, so that tracked and planned points are the same corners.
-        try:
-            links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
-        except DegenerateGeometryError as exc:
-            return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
-        chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
         gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
         tt = np.linspace(0, 1, 201)
-        try:
-            if cfg.relay_path == "optimal":
-                plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
-                                          image_size=(ep.width_px, ep.height_px),
-                                          max_transfer_error_px=max_chain_error_px)
-            else:
-                plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
-                                  max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max,
-                                  w_max=cfg.plan_w_max)
-        except PlanningError as exc:
-            return refused(f"no plan: {exc}")
+        excluded, reroutes = set(), []
+        while True:
+            # The database works on BGR images (OpenCV's convention); the simulator renders RGB.
+            chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat, exclude_ids=excluded)
+            chain_info = {**chain.to_dict(), "rerouted_around": reroutes}
+            relay_imgs, relay_ids = _relay_images(chain, start_rgb, goal_rgb)
+            relays = len(relay_imgs) - 2
+
+            def refused(message):
+                return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
+                                       K_hat, None, k_source=used)
+
+            # The database chose the images; the servo's own front end (Harris corners
+            # matched through a SIFT homography, the corners its tracker snaps to) gives
+            # each link's points, so that tracked and planned points are the same corners.
+            try:
+                links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
+            except DegenerateGeometryError as exc:
+                return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
+            chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
+            try:
+                if cfg.relay_path == "optimal":
+                    plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                                              image_size=(ep.width_px, ep.height_px),
+                                              max_transfer_error_px=max_chain_error_px)
+                else:
+                    plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
+                                      max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max,
+                                      w_max=cfg.plan_w_max)
+                break
+            except ChainInconsistentError as exc:
+                # route around the relay image(s) of the link that breaks the chain
+                ends = {relay_ids[j - 1] for j in (exc.link - 1, exc.link) if 1 <= j <= len(relay_ids)}
+                if not ends or len(reroutes) >= MAX_REROUTES:
+                    return refused(f"no plan: {exc}" + (f" (after routing around {reroutes})" if reroutes else ""))
+                reroutes.append({"link": exc.link, "error_px": exc.error_px, "excluded": sorted(ends)})
+                excluded |= ends
+            except PlanningError as exc:
+                return refused(f"no plan: {exc}")
         duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
         if cfg.relay_path == "optimal":
             ctrl = WeightedPlannedController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
