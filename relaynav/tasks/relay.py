@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from relaynav.errors import DegenerateGeometryError, PlanningError, SimulationError
+from relaynav.errors import DatabaseError, DegenerateGeometryError, PlanningError, SimulationError
 from relaynav.geometry.relay_chain import ChainInconsistentError
 from relaynav.metrics import RunMetrics
 from relaynav.servo.controllers import ServoGains
@@ -175,10 +175,18 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         start_rgb, goal_rgb = ep.start_frame.rgb, ep.goal_frame.rgb
         gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
         tt = np.linspace(0, 1, 201)
-        excluded, reroutes = set(), []
+        excluded, reroutes, broken = set(), [], None
+        relays, chain_info = 0, {}
         while True:
             # The database works on BGR images (OpenCV's convention); the simulator renders RGB.
-            chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat, exclude_ids=excluded)
+            try:
+                chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat, exclude_ids=excluded)
+            except DatabaseError as exc:
+                if broken is None:
+                    raise
+                # no other route: the refusal of the chain that broke, and why no route avoids it
+                return RelayTaskResult(no_run_metrics(cfg, "no_plan"), f"no plan: {broken} ({exc})", relays, 0,
+                                       chain_info, None, None, K_hat, None, k_source=used)
             chain_info = {**chain.to_dict(), "rerouted_around": reroutes}
             relay_imgs, relay_ids = _relay_images(chain, start_rgb, goal_rgb)
             relays = len(relay_imgs) - 2
@@ -212,6 +220,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                     return refused(f"no plan: {exc}" + (f" (after routing around {reroutes})" if reroutes else ""))
                 reroutes.append({"link": exc.link, "error_px": exc.error_px, "excluded": sorted(ends)})
                 excluded |= ends
+                broken = exc
             except PlanningError as exc:
                 return refused(f"no plan: {exc}")
         duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
