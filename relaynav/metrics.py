@@ -18,7 +18,7 @@ import numpy as np
 
 from relaynav.errors import InputError
 
-__all__ = ["RunMetrics", "TruthErrors", "compute_run_metrics", "truth_errors"]
+__all__ = ["RunMetrics", "TruthErrors", "check_array", "compute_run_metrics", "truth_errors"]
 
 
 #: the metrics against the simulator's truth (absent from ``to_dict`` when unknown)
@@ -101,11 +101,11 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _check(name: str, a, shape: tuple) -> np.ndarray:
-    """float64 array of the given shape (-1 = any), or InputError naming ``name``."""
+def check_array(name: str, a, shape: tuple) -> np.ndarray:
+    """float64 array of the given shape (-1 = any length), or InputError naming ``name``."""
     a = np.asarray(a, dtype=float)
     if a.ndim != len(shape) or any(s not in (-1, d) for s, d in zip(shape, a.shape)):
-        want = "(" + ", ".join("m" if s == -1 else str(s) for s in shape) + ")"
+        want = "(" + ", ".join("any" if s == -1 else str(s) for s in shape) + ")"
         raise InputError(f"{name} must have shape {want}, got {a.shape}")
     return a
 
@@ -173,17 +173,17 @@ def compute_run_metrics(
     InputError
         If a shape is wrong or the run has no step.
     """
-    t_s = _check("t_s", t_s, (-1,))
+    t_s = check_array("t_s", t_s, (-1,))
     m = t_s.shape[0]
     if m == 0:
         raise InputError("cannot compute metrics of a run with no step (t_s is empty)")
-    c_world = _check("c_world", c_world, (m, 3))
-    R_world_cam = _check("R_world_cam", R_world_cam, (m, 3, 3))
-    s_px = _check("s_px", s_px, (m, -1, 2))
+    c_world = check_array("c_world", c_world, (m, 3))
+    R_world_cam = check_array("R_world_cam", R_world_cam, (m, 3, 3))
+    s_px = check_array("s_px", s_px, (m, -1, 2))
     n = s_px.shape[1]
-    s_star_px = _check("s_star_px", s_star_px, (m, n, 2))
-    s_goal_px = _check("s_goal_px", s_goal_px, (n, 2))
-    T_world_goal = _check("T_world_goal", T_world_goal, (4, 4))
+    s_star_px = check_array("s_star_px", s_star_px, (m, n, 2))
+    s_goal_px = check_array("s_goal_px", s_goal_px, (n, 2))
+    T_world_goal = check_array("T_world_goal", T_world_goal, (4, 4))
     if int(width_px) <= 0 or int(height_px) <= 0:
         raise InputError(f"image size must be positive, got {width_px}x{height_px}")
 
@@ -212,7 +212,7 @@ def compute_run_metrics(
     if q_norm is None:
         min_joint = None
     else:
-        q_norm = _check("q_norm", q_norm, (m, -1))
+        q_norm = check_array("q_norm", q_norm, (m, -1))
         jm = 1.0 - np.abs(q_norm)
         min_joint = _finite_or_none(np.nanmin(jm)) if np.any(np.isfinite(jm)) else None
 

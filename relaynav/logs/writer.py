@@ -37,7 +37,7 @@ from relaynav.errors import InputError, LogError
 from relaynav.geometry.camera import T_CAM_CAMERALINK, invert_pose
 from relaynav.logs import schemas as S
 from relaynav.geometry.se3 import quat_xyzw_from_matrix
-from relaynav.metrics import RunMetrics, compute_run_metrics
+from relaynav.metrics import RunMetrics, check_array, compute_run_metrics
 
 __all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "DEFAULT_LIVE_HOST", "DEFAULT_LIVE_PORT",
            "collect_versions", "to_json_value"]
@@ -121,14 +121,6 @@ def collect_versions() -> dict[str, str]:
     return versions
 
 
-def _as_array(name: str, a, shape: tuple) -> np.ndarray:
-    a = np.asarray(a, dtype=float)
-    if a.ndim != len(shape) or any(s not in (-1, d) for s, d in zip(shape, a.shape)):
-        want = "(" + ", ".join("n" if s == -1 else str(s) for s in shape) + ")"
-        raise InputError(f"{name} must have shape {want}, got {a.shape}")
-    return a
-
-
 def _mean_dist(a: np.ndarray, b: np.ndarray) -> float | None:
     d = np.linalg.norm(a - b, axis=-1)
     d = d[np.isfinite(d)]
@@ -210,8 +202,8 @@ class RunLogWriter:
         self.width, self.height = int(width), int(height)
         if self.width <= 0 or self.height <= 0:
             raise InputError(f"image size must be positive, got {width}x{height}")
-        self.T_world_goal = _as_array("T_world_goal", T_world_goal, (4, 4))
-        self.s_goal_px = _as_array("s_goal_px", s_goal_px, (-1, 2))
+        self.T_world_goal = check_array("T_world_goal", T_world_goal, (4, 4))
+        self.s_goal_px = check_array("s_goal_px", s_goal_px, (-1, 2))
         self.n_features = self.s_goal_px.shape[0]
         self.controller, self.features = str(controller), str(features)
         self.robot = None if robot is None else str(robot)
@@ -409,15 +401,15 @@ class RunLogWriter:
             Extra plan summary (criterion, cost...) for the ``relaynav.plan`` metadata.
         """
         self._check_open()
-        T_plan = _as_array("T_world_cam_planned", T_world_cam_planned, (-1, 4, 4))
+        T_plan = check_array("T_world_cam_planned", T_world_cam_planned, (-1, 4, 4))
         p = T_plan.shape[0]
         s_plan = None
         if s_star_px_planned is not None:
-            s_plan = _as_array("s_star_px_planned", s_star_px_planned,
+            s_plan = check_array("s_star_px_planned", s_star_px_planned,
                                (p, self.n_features, 2))
         t_plan = None
         if t_planned_s is not None:
-            t_plan = _as_array("t_planned_s", t_planned_s, (p,))
+            t_plan = check_array("t_planned_s", t_planned_s, (p,))
         c_plan = T_plan[:, :3, 3]
         self._planned_c_world = c_plan
         doc = {"T_world_cam": nan_to_null(T_plan),
@@ -507,16 +499,16 @@ class RunLogWriter:
 
         self._check_open()
         n = self.n_features
-        T_world_cam = _as_array("T_world_cam", T_world_cam, (4, 4))
+        T_world_cam = check_array("T_world_cam", T_world_cam, (4, 4))
         T_world_link6 = (None if T_world_link6 is None
-                         else _as_array("T_world_link6", T_world_link6, (4, 4)))
-        s_px = _as_array("s_px", s_px, (n, 2))
+                         else check_array("T_world_link6", T_world_link6, (4, 4)))
+        s_px = check_array("s_px", s_px, (n, 2))
         s_star_px = (np.full((n, 2), np.nan) if s_star_px is None
-                     else _as_array("s_star_px", s_star_px, (n, 2)))
-        v_cam = _as_array("v_cam", v_cam, (3,))
-        w_cam = _as_array("w_cam", w_cam, (3,))
-        q = None if q is None else _as_array("q", q, (-1,))
-        q_norm = None if q_norm is None else _as_array("q_norm", q_norm, (-1,))
+                     else check_array("s_star_px", s_star_px, (n, 2)))
+        v_cam = check_array("v_cam", v_cam, (3,))
+        w_cam = check_array("w_cam", w_cam, (3,))
+        q = None if q is None else check_array("q", q, (-1,))
+        q_norm = None if q_norm is None else check_array("q_norm", q_norm, (-1,))
         t_s = float(t_s)
         if not np.isfinite(t_s) or t_s < 0:
             raise InputError(f"t_s must be a finite time >= 0, got {t_s}")
@@ -572,7 +564,7 @@ class RunLogWriter:
             "v_cam": nan_to_null(v_cam), "w_cam": nan_to_null(w_cam),
             "q": None if q is None else nan_to_null(q),
             "q_norm": None if q_norm is None else nan_to_null(q_norm),
-            "s_true_px": None if s_true_px is None else nan_to_null(_as_array("s_true_px", s_true_px, (n, 2))),
+            "s_true_px": None if s_true_px is None else nan_to_null(check_array("s_true_px", s_true_px, (n, 2))),
             "status": self._last_status})
 
         self._steps["t_s"].append(t_s)
