@@ -129,6 +129,31 @@ def _feature_truth(ep, db, relay_ids, plan, relay_path: str):
     return FeatureTruth(p, ep.K_true, ep.width_px, ep.height_px)
 
 
+def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relays, d_hat):
+    """``(controller, feature source, diagnostics, log summary)`` of the relay path's plan."""
+    from relaynav.servo.feature_sources import SourceImageFeatures, WeightedPlannedController
+    from relaynav.servo.relay import RelayController, RelayImageFeatures
+
+    if cfg.relay_path == "optimal":
+        ctrl = WeightedPlannedController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
+        feats = SourceImageFeatures(plan, duration, relay_imgs, start_rgb)
+        coverage = [plan.coverage(t) for t in np.linspace(0, 1, 21)]
+        diagnostics = {"path": "optimal", "n_sources": plan.n_sources, "n_features": plan.n_points,
+                       "chain_error_px": [float(e) for e in plan.chain_error_px],
+                       "coverage": [dataclasses.asdict(c) for c in coverage],
+                       "covered_everywhere": all(c.covered for c in coverage),
+                       "theta0_deg": float(np.degrees(plan.theta0_rad)),
+                       "start_distance_m": float(d_hat * np.linalg.norm(plan.c0_scaled))}
+        summary = {"relays": relays, "path": "optimal", "coverage": diagnostics["coverage"]}
+    else:
+        ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
+        feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
+        diagnostics = {"path": "relays", **plan.diagnostics.to_dict()}
+        summary = {"relays": relays, "path": "relays",
+                   "segment_times_s": [t * duration for t in plan.segment_times]}
+    return ctrl, feats, diagnostics, summary
+
+
 def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
                    k_source: str | None = None, max_chain_error_px: float = 3.0,
                    live=None) -> RelayTaskResult:
@@ -149,9 +174,6 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     from relaynav.features.tracking import match_start_goal
     from relaynav.planning.optimal_relay import plan_optimal_relay
     from relaynav.planning.relay import RelayChainData, plan_relay
-    from relaynav.servo.feature_sources import SourceImageFeatures, WeightedPlannedController
-    from relaynav.servo.relay import RelayController, RelayImageFeatures
-
     if cfg.controller != "planned":
         raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")
     if cfg.features != "image":
@@ -224,23 +246,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             except PlanningError as exc:
                 return refused(f"no plan: {exc}")
         duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
-        if cfg.relay_path == "optimal":
-            ctrl = WeightedPlannedController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
-            feats = SourceImageFeatures(plan, duration, relay_imgs, start_rgb)
-            coverage = [plan.coverage(t) for t in np.linspace(0, 1, 21)]
-            diagnostics = {"path": "optimal", "n_sources": plan.n_sources, "n_features": plan.n_points,
-                           "chain_error_px": [float(e) for e in plan.chain_error_px],
-                           "coverage": [dataclasses.asdict(c) for c in coverage],
-                           "covered_everywhere": all(c.covered for c in coverage),
-                           "theta0_deg": float(np.degrees(plan.theta0_rad)),
-                           "start_distance_m": float(d_hat * np.linalg.norm(plan.c0_scaled))}
-            summary = {"relays": relays, "path": "optimal", "coverage": diagnostics["coverage"]}
-        else:
-            ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
-            feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
-            diagnostics = {"path": "relays", **plan.diagnostics.to_dict()}
-            summary = {"relays": relays, "path": "relays",
-                       "segment_times_s": [t * duration for t in plan.segment_times]}
+        ctrl, feats, diagnostics, summary = _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb,
+                                                         relays, d_hat)
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "db": str(db_dir), "k_source_used": used,
                                  **({} if goal is None else {"goal_pose_source": goal.pose_source}),
                                  "relays": relays, "chain": chain_info},
