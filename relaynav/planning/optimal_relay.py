@@ -34,6 +34,7 @@ from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.planning.relay import RelayChainData, localize_chain
+from relaynav.planning.relay_plan import smoothstep
 from relaynav.planning.timing import check_criterion, check_normalized_time, timing_peak, timing_q
 
 #: starting values of spec section 8, to tune, not laws.
@@ -43,12 +44,6 @@ DEFAULT_MAX_SCALE = 2.0
 #: a view is covered when this many features of weight >= 0.5 span COVERAGE_AREA of the image.
 COVERAGE_MIN_FEATURES = 12
 COVERAGE_AREA = 0.10
-
-
-def _ramp(u):
-    """Smoothstep of ``u`` clipped to [0, 1]: 0 below 0, 1 above 1, C1 in between."""
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 @dataclass(frozen=True)
@@ -136,47 +131,47 @@ class OptimalRelayPlan:
         return T[0] if scalar else T
 
     def _cam_points(self, t1):
+        """(m, n, 3) every feature in the planned camera's frame (units of d^f), (m, 3) its centre."""
         R, c = self._poses(t1)
-        return np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :])  # (m, n, 3), units of d^f
+        return np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :]), c
+
+    def _pixels(self, P):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = P @ self.K.T
+            return h[..., :2] / h[..., 2:3]
 
     def points(self, t):
         """Planned pixel positions of every feature: (m_feat, 2) or (m, m_feat, 2)."""
         t1, scalar = check_normalized_time(t)
-        P = self._cam_points(t1)
-        h = P @ self.K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = h[..., :2] / h[..., 2:3]
+        x = self._pixels(self._cam_points(t1)[0])
         return x[0] if scalar else x
 
     def depths(self, t):
         """Planned depths (units of d_goal): (m_feat,) or (m, m_feat)."""
         t1, scalar = check_normalized_time(t)
-        z = self.d_goal * self._cam_points(t1)[..., 2]
+        z = self.d_goal * self._cam_points(t1)[0][..., 2]
         return z[0] if scalar else z
 
     def weights(self, t):
         """Visibility weights in [0, 1] of every feature: (m_feat,) or (m, m_feat) (module doc)."""
         t1, scalar = check_normalized_time(t)
-        R, c = self._poses(t1)
-        P = np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :])
+        P, c = self._cam_points(t1)
         W_img, H_img = self.image_size
-        with np.errstate(divide="ignore", invalid="ignore"):
-            h = P @ self.K.T
-            x = h[..., :2] / h[..., 2:3]
+        x = self._pixels(P)
         border = np.minimum.reduce([x[..., 0] + 0.5, W_img - 0.5 - x[..., 0], x[..., 1] + 0.5, H_img - 0.5 - x[..., 1]])
-        w_img = _ramp(np.nan_to_num(border, nan=-1.0) / self.margin_px)
+        w_img = smoothstep(np.nan_to_num(border, nan=-1.0) / self.margin_px)
         # viewing rays from the source camera and from the planned camera
         ray_r = self.X_goal - self.source_c[self.source_of]
         ray_t = self.X_goal[None] - c[:, None, :]
         cosang = np.einsum("nj,mnj->mn", ray_r, ray_t) / (
             np.linalg.norm(ray_r, axis=1)[None] * np.linalg.norm(ray_t, axis=2))
         ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-        w_ang = _ramp((self.max_angle_deg - ang) / (self.max_angle_deg / 3.0))
+        w_ang = smoothstep((self.max_angle_deg - ang) / (self.max_angle_deg / 3.0))
         z_r = np.einsum("nj,nj->n", self.source_R[self.source_of][:, 2, :], ray_r)
         z_t = P[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             ls = np.abs(np.log(np.where(z_t > 0, z_t / z_r[None], np.nan)) / np.log(self.max_scale))
-        w_scale = _ramp(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
+        w_scale = smoothstep(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
         w = w_img * w_ang * w_scale * (z_t > 0)
         return w[0] if scalar else w
 

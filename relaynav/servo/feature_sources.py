@@ -53,8 +53,9 @@ class WeightedPlannedController:
         self.handovers = 0
         self._primary = 0
 
-    def weights(self, w_plan: np.ndarray, measured: np.ndarray) -> np.ndarray:
-        """The weights the law uses: the plan's visibility weights (m,), times what only the
+    def update_weights(self, w_plan: np.ndarray, measured: np.ndarray) -> np.ndarray:
+        """The weights the law uses this period (the call advances the features' measured ages):
+        the plan's visibility weights (m,), times what only the
         measurement knows (module doc): a feature newly measured ramps in over
         ``ramp_steps`` control periods, and the other sources fade out as the goal image's
         measured features (exact near the goal, where the others carry the chain's error)
@@ -75,7 +76,7 @@ class WeightedPlannedController:
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray) -> ControlOutput:
         s_star, ds, z, w_plan = self.plan.reference(t_s, self.duration_s, self.period_s)
         measured = valid & np.all(np.isfinite(s_px), axis=1)
-        w = self.weights(w_plan, measured)
+        w = self.update_weights(w_plan, measured)
         v = measured & (w > 0) & np.all(np.isfinite(s_star), axis=1) & (z > 0)
         if v.sum() < 4:
             raise RelaynavError(f"fewer than 4 weighted features measured at t = {t_s:.2f} s: the view is not "

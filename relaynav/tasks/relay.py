@@ -107,12 +107,19 @@ def _feature_truth(ep, db, relay_ids, plan, relay_path: str):
     if any(T is None or not np.all(np.isfinite(T)) for T in poses):
         return None
     depths = [ep.start_frame.depth_m]
+    # The relay views are rendered where the camera is about to start: the arm is put back
+    # in the very joints it had, so that evaluating the truth cannot change the run.
+    q0 = ep.sim.joint_positions() if ep.has_arm else None
     for T in poses[1:-1]:
         try:
             ep.sim.set_camera_pose(T)
             depths.append(ep.sim.render().depth_m)
         except _SimError:  # a relay pose the arm cannot reach: its features' truth unknown
             depths.append(None)
+    if q0 is not None:
+        ep.sim.set_joint_positions(q0)
+    else:
+        ep.sim.set_camera_pose(ep.T_world_start)
     depths.append(ep.goal_frame.depth_m)
     if relay_path == "optimal":
         groups = [(np.flatnonzero(plan.source_of == r), r) for r in range(plan.n_sources)]
