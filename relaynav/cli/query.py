@@ -9,9 +9,12 @@ from relaynav.cli.common import K_SOURCE_HELP
 
 DESCRIPTION = """\
 Find a chain of relay images of an image database from a start image to a goal image:
-each image is matched with the database images it retrieves, the shortest path of
-verified pairs joins them, and the collineations along it are composed. Prints each
-link (inliers, RMS errors) and the composed chain's error."""
+each image is matched with the database images it retrieves and localized through
+their stored poses (the database is localized once, on its first query), the path of
+least composed error (a per-link constant plus 1/n_inliers per link) over the links
+that pass the chain check joins them. Prints each link (inliers, RMS errors) and the
+chain's error. Start = goal (the same view) needs no chain; when no consistent chain
+exists the command says why and exits with status 2."""
 
 EPILOG = """\
 examples:
@@ -28,6 +31,12 @@ def register(subparsers) -> None:
     p.add_argument("--start", required=True, metavar="IMG", help="start (current) image, PNG/JPEG")
     p.add_argument("--goal", required=True, metavar="IMG", help="goal (desired) image, PNG/JPEG")
     p.add_argument("--candidates", type=int, default=10, help="retrieved images verified per query image (default 10)")
+    p.add_argument("--direct", action="store_true",
+                   help="also try to match start and goal directly (one more verification): a direct link "
+                        "then competes with the chains")
+    p.add_argument("--link-cost", type=float, default=None, metavar="C",
+                   help="per-link constant of the link cost C + 1/n_inliers (default "
+                        "relaynav.database.localization.DEFAULT_LINK_COST, 0.01; 0: 1/n_inliers alone)")
     p.add_argument("--json", action="store_true", help="print the chain as JSON")
     p.add_argument("--k-source", choices=["auto", "db", "user"], default="auto", help=K_SOURCE_HELP)
     p.set_defaults(func=run)
@@ -42,9 +51,16 @@ def run(args) -> int:
 
         # "user": the K stored with the database's camera for the start image's size.
         K = resolve_intrinsics(args.k_source, db.default_K((start.shape[1], start.shape[0])), args.db).K
-        chain = db.query(start, goal, n_candidates=args.candidates, K=K)
+        from relaynav.database.localization import DEFAULT_LINK_COST
+
+        cost = DEFAULT_LINK_COST if args.link_cost is None else args.link_cost
+        # a refusal (no consistent chain) is a DatabaseError: exit status 2 with its message
+        chain = db.query(start, goal, n_candidates=args.candidates, K=K, allow_direct=args.direct, hop_cost=cost)
     if args.json:
         print(json.dumps(chain.to_dict(), indent=1))
+        return 0
+    if chain.same_view:
+        print(f"no chain: {chain.message}; nothing to move")
         return 0
     print(f"chain of {chain.n_links} link(s), {chain.n_links - 1} relay image(s), cost {chain.path_cost:.4f}")
     for i, (iid, path) in enumerate(zip(chain.image_ids, chain.image_paths)):

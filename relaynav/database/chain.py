@@ -35,8 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import DegenerateGeometryError, PlanningError
-from relaynav.geometry.homography import fit_homography_dlt, transfer_error_px
+from relaynav.errors import DegenerateGeometryError, InputError, PlanningError
+from relaynav.geometry.camera import normalize_points
+from relaynav.geometry.homography import euclidean_homography, fit_homography_dlt, transfer_error_px
 from relaynav.geometry.relay_chain import (ChainLink, chain_errors, choose_normal, compose_homographies,
                                            link_homography)
 
@@ -78,7 +79,20 @@ class RelayChain:
     path_cost : float
         Sum of the link weights ``1 / n_inliers`` (what Dijkstra minimized).
     start_neighbors, goal_neighbors : tuple of (int, int)
-        Verified database neighbours ``(image_id, n_inliers)`` of the start and the goal.
+        Verified database neighbours ``(image_id, n_inliers)`` of the start and the goal
+        that passed the chain check.
+    same_view : bool
+        Start and goal show the same view: N = 0, no link, nothing to plan.
+    message : str
+        Why the chain is what it is (the same view's reason), or "".
+    R_cam_ref, b_cam_ref : ndarray (N + 1, 3, 3), (N + 1, 3), or None
+        Every chain image's pose in the database's reference frame (``X_i = R X_ref + b``,
+        ``b`` over the reference's plane distance): the relays' stored ones
+        (:mod:`relaynav.database.localization`), the start's and the goal's through their links.
+    normal_ref : ndarray (3,) or None
+        The plane normal in the reference frame.
+    reference_id, localization_id : int or None
+        The reference image and the stored localization the poses come from.
     """
 
     image_ids: tuple
@@ -99,6 +113,13 @@ class RelayChain:
     path_cost: float = 0.0
     start_neighbors: tuple = ()
     goal_neighbors: tuple = ()
+    same_view: bool = False
+    message: str = ""
+    R_cam_ref: np.ndarray | None = None
+    b_cam_ref: np.ndarray | None = None
+    normal_ref: np.ndarray | None = None
+    reference_id: int | None = None
+    localization_id: int | None = None
 
     @property
     def n_links(self) -> int:
@@ -112,11 +133,15 @@ class RelayChain:
 
     @property
     def worst_link_inliers(self) -> int:
-        return int(min(self.n_inliers))
+        """Inliers of the weakest link (0 for a chain of no link)."""
+        return int(min(self.n_inliers, default=0))
 
     def to_chain_data(self):
         """The chain as :class:`relaynav.planning.relay.RelayChainData` (for ``plan_relay``)."""
         from relaynav.planning.relay import RelayChainData
+
+        if self.n_links == 0:
+            raise InputError(f"no chain to plan: {self.message or 'start and goal show the same view'}")
 
         return RelayChainData(x_prev=self.x_prev_px, x_next=self.x_next_px, G=self.G_prev_next)
 
@@ -136,6 +161,10 @@ class RelayChain:
             "path_cost": float(self.path_cost),
             "start_neighbors": [list(x) for x in self.start_neighbors],
             "goal_neighbors": [list(x) for x in self.goal_neighbors],
+            "same_view": bool(self.same_view),
+            "message": self.message,
+            "reference_id": self.reference_id,
+            "localization_id": self.localization_id,
         }
 
 
@@ -180,3 +209,45 @@ def compose_relay_chain(x_prev, x_next, K: np.ndarray) -> dict:
             "H_prev_next": tuple(Hp), "H_composed": H, "det_composed": det, "G_start_goal": G_sg,
             "normal_goal": n, "chain_rms_px": tuple(float(v) for v in chain_rms),
             "chain_error_px": float(np.max(chain_rms))}
+
+
+def chain_from_poses(x_prev, x_next, poses, K: np.ndarray) -> dict:
+    """The :class:`RelayChain` fields of a chain whose images are already localized.
+
+    ``poses``: the N + 1 :class:`~relaynav.database.localization.ImagePose` of one reference
+    (the relays' stored ones, the start's and the goal's through their links). Instead of
+    composing and decomposing along the chain (:func:`compose_relay_chain`), the composed
+    homographies are the poses' own, relative to the goal,
+    ``Ĥ_i = Ĥ_{i,ref} Ĥ_{N,ref}^-1`` renormalized by positive factors, and each link's chain
+    check rebuilds its collineation from the two poses (spec section 4, chain error) on its
+    own points. Each link's ``G_prev_next`` is still the normalized DLT on its inliers (for the
+    planner). Also returns ``chain_max_px`` (per link max) and ``chain_error_px_max``.
+    """
+    from relaynav.database.localization import check_link
+
+    K = np.asarray(K, dtype=float)
+    G, Hp, link_rms, ch_max, ch_rms = [], [], [], [], []
+    for i, (xp, xn) in enumerate(zip(x_prev, x_next), start=1):
+        try:
+            g = fit_homography_dlt(xn, xp)
+        except DegenerateGeometryError as exc:
+            raise DegenerateGeometryError(f"link {i} (I_{i - 1} -> I_{i}): {exc}") from None
+        G.append(g / np.linalg.norm(g))
+        link_rms.append(_rms(transfer_error_px(g, xn, xp)))
+        Hp.append(euclidean_homography(g, K, normalize_points(xn, K), normalize_points(xp, K)))
+        mx, rms = check_link(K, poses[i - 1], poses[i], xp, xn)
+        ch_max.append(mx)
+        ch_rms.append(rms)
+    H_goal_inv = np.linalg.inv(poses[-1].H_cam_ref)
+    H = np.array([p.H_cam_ref @ H_goal_inv for p in poses])
+    H = H / np.linalg.svd(H, compute_uv=False)[:, 1][:, None, None]
+    det = np.linalg.det(H)
+    G_sg = K @ H[0] @ np.linalg.inv(K)
+    n_goal = poses[-1].R_cam_ref @ poses[-1].normal_ref
+    return {"G_prev_next": tuple(G), "link_rms_px": tuple(link_rms), "H_prev_next": tuple(Hp),
+            "H_composed": H, "det_composed": det, "G_start_goal": G_sg / np.linalg.norm(G_sg),
+            "normal_goal": n_goal / np.linalg.norm(n_goal), "chain_rms_px": tuple(ch_rms),
+            "chain_error_px": float(max(ch_rms)), "chain_max_px": tuple(ch_max),
+            "chain_error_px_max": float(max(ch_max)),
+            "R_cam_ref": np.array([p.R_cam_ref for p in poses]), "b_cam_ref": np.array([p.b_cam_ref for p in poses]),
+            "normal_ref": np.array(poses[-1].normal_ref)}

@@ -27,7 +27,13 @@ from relaynav.errors import DatabaseError
 #: Version of the layout below; bump it on any change, and teach the reader the old one.
 #: 2: ``image_words`` (the inverted file's words) and ``arrays.vocabulary``; schema-1
 #: databases are still read (their retrieval is the kd-tree voting they were built with).
-SCHEMA_VERSION = 2
+#: 3: ``localizations``, ``image_poses``, ``edge_checks`` (the database localized once,
+#: :mod:`relaynav.database.localization`); a schema-2 database gets them on first use.
+SCHEMA_VERSION = 3
+
+#: Oldest schema that a build resumes or a localization is stored into: schema 3 only adds
+#: tables to schema 2, so a schema-2 file is upgraded in place by adding them.
+MIN_WRITABLE_SCHEMA_VERSION = 2
 
 #: Oldest schema this relaynav reads.
 MIN_SCHEMA_VERSION = 1
@@ -141,13 +147,51 @@ CREATE_ARRAYS = """CREATE TABLE IF NOT EXISTS arrays (
     data  BLOB NOT NULL,
     crc32 INTEGER NOT NULL)"""  # whitening_mean, whitening_W, vocabulary; schema 1: index_mean, index_projection
 
+CREATE_LOCALIZATIONS = """CREATE TABLE IF NOT EXISTS localizations (
+    localization_id INTEGER PRIMARY KEY NOT NULL,
+    K_rows     INTEGER NOT NULL CHECK (K_rows = 3),
+    K_cols     INTEGER NOT NULL CHECK (K_cols = 3),
+    K_dtype    TEXT NOT NULL,
+    K_data     BLOB NOT NULL,
+    K_crc32    INTEGER NOT NULL,
+    bound_px   REAL NOT NULL CHECK (bound_px > 0),
+    link_cost  REAL NOT NULL CHECK (link_cost >= 0),
+    n_images   INTEGER NOT NULL,
+    n_localized INTEGER NOT NULL,
+    message    TEXT NOT NULL)"""  # one per intrinsics K the database was localized with
+
+CREATE_IMAGE_POSES = """CREATE TABLE IF NOT EXISTS image_poses (
+    localization_id INTEGER NOT NULL REFERENCES localizations(localization_id) ON DELETE CASCADE,
+    image_id      INTEGER NOT NULL REFERENCES images(image_id) ON DELETE CASCADE,
+    reference_id  INTEGER NOT NULL,
+    parent_id     INTEGER,
+    hops          INTEGER NOT NULL CHECK (hops >= 0),
+    path_error_px REAL NOT NULL,
+    rows          INTEGER NOT NULL CHECK (rows = 5),
+    cols          INTEGER NOT NULL CHECK (cols = 3),
+    dtype         TEXT NOT NULL,
+    data          BLOB NOT NULL,
+    crc32         INTEGER NOT NULL,
+    PRIMARY KEY (localization_id, image_id),
+    CHECK ((parent_id IS NULL) = (hops = 0)))"""  # (5, 3): R_cam_ref rows 0-2, b_cam_ref row 3, normal_ref row 4
+
+CREATE_EDGE_CHECKS = """CREATE TABLE IF NOT EXISTS edge_checks (
+    localization_id INTEGER NOT NULL REFERENCES localizations(localization_id) ON DELETE CASCADE,
+    pair_id      INTEGER NOT NULL REFERENCES graph_edges(pair_id) ON DELETE CASCADE,
+    error_max_px REAL NOT NULL,
+    error_rms_px REAL NOT NULL,
+    consistent   INTEGER NOT NULL CHECK (consistent IN (0, 1)),
+    PRIMARY KEY (localization_id, pair_id))"""
+
+CREATE_LOCALIZATION = (CREATE_LOCALIZATIONS, CREATE_IMAGE_POSES, CREATE_EDGE_CHECKS)
+
 CREATE_ALL = (CREATE_META, CREATE_SETTINGS, CREATE_CAMERAS, CREATE_IMAGES, CREATE_KEYPOINTS,
               CREATE_DESCRIPTORS, CREATE_IMAGE_WORDS, CREATE_MATCHES, CREATE_TWO_VIEW_GEOMETRIES, CREATE_GRAPH_EDGES,
-              CREATE_ARRAYS)
+              CREATE_ARRAYS) + CREATE_LOCALIZATION
 
 #: Tables in dependency order (for dumps and comparisons).
 TABLES = ("meta", "settings", "cameras", "images", "keypoints", "descriptors", "image_words", "matches",
-          "two_view_geometries", "graph_edges", "arrays")
+          "two_view_geometries", "graph_edges", "arrays", "localizations", "image_poses", "edge_checks")
 
 #: The fixed dtype of each blob (little-endian numpy strings).
 BLOB_DTYPES = {
@@ -159,6 +203,8 @@ BLOB_DTYPES = {
     "two_view_geometries.data": "<u4",  # (m, 2) keypoint indices in image 1, image 2
     "two_view_geometries.H": "<f8",    # (3, 3) x_2 ~ H x_1
     "arrays.data": "<f8",
+    "localizations.K_data": "<f8",     # (3, 3) the K the database was localized with
+    "image_poses.data": "<f8",         # (5, 3): R_cam_ref (3 rows), b_cam_ref (over d_ref), normal_ref
 }
 
 
@@ -222,19 +268,37 @@ def image_ids_from_pair_id(pair_id: int) -> tuple[int, int]:
 def create_schema(conn: sqlite3.Connection, path: str = "database") -> None:
     """Create every table (idempotent) and stamp the schema version, in one transaction.
 
-    Raises :class:`DatabaseError` for a database of an older schema (it is read, never
-    written: a build is not resumed across schema versions).
+    Raises :class:`DatabaseError` for a database older than schema 2 (it is read, never
+    written: a build is not resumed across schema versions). A schema-2 database is
+    upgraded in place: schema 3 only adds tables (:func:`upgrade_schema`).
     """
     version = int(conn.execute("PRAGMA user_version").fetchone()[0])
-    if 0 < version < SCHEMA_VERSION:
+    if 0 < version < MIN_WRITABLE_SCHEMA_VERSION:
         raise DatabaseError(f"{path} has schema version {version}, older than this relaynav writes "
                             f"({SCHEMA_VERSION}): it can be queried, not resumed; rebuild it into a new --out")
+    if 0 < version < SCHEMA_VERSION:
+        upgrade_schema(conn, path)
     with conn:
         for sql in CREATE_ALL:
             conn.execute(sql)
         conn.execute("INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', ?)",
                      (str(SCHEMA_VERSION),))
         conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+
+def upgrade_schema(conn: sqlite3.Connection, path: str = "database") -> int:
+    """Add the tables of schema 3 to a schema-2 database and stamp it 3, in one transaction
+    (nothing else changes). Returns the version after; a schema-1 database is left as it is
+    (returns 1: its localization is then not stored)."""
+    version = check_schema_version(conn, path)
+    if version >= SCHEMA_VERSION or version < MIN_WRITABLE_SCHEMA_VERSION:
+        return version
+    with conn:
+        for sql in CREATE_LOCALIZATION:
+            conn.execute(sql)
+        conn.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    return SCHEMA_VERSION
 
 
 def check_schema_version(conn: sqlite3.Connection, path: str = "database") -> int:

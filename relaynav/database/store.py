@@ -364,6 +364,8 @@ class DatabaseStore:
         """Replace the graph edges ``(image_id1, image_id2, n_inliers, weight)`` and mark the
         build complete, in ONE transaction."""
         with self._unit():
+            # a localization is a function of the graph: a new graph makes it stale
+            self.conn.execute("DELETE FROM localizations")
             self.conn.execute("DELETE FROM graph_edges")
             for a, b, n, w in edges:
                 self.conn.execute("INSERT INTO graph_edges VALUES (?, ?, ?, ?, ?)",
@@ -373,6 +375,90 @@ class DatabaseStore:
     def read_graph_edges(self) -> list[tuple[int, int, int, float]]:
         return [(int(a), int(b), int(n), float(w)) for a, b, n, w in
                 self._q("SELECT image_id1, image_id2, n_inliers, weight FROM graph_edges ORDER BY pair_id")]
+
+    def iter_inlier_pairs(self, pairs):
+        """``(image_id1, image_id2, (m, 2) int64 inlier keypoint indices)`` of the given
+        verified pairs (``image_id1 < image_id2``), in one query."""
+        want = {pair_id_from_image_ids(a, b) for a, b in pairs}
+        try:
+            cur = self.conn.execute("SELECT pair_id, rows, cols, dtype, data, crc32 FROM two_view_geometries "
+                                    "ORDER BY pair_id")
+            for pid, r, c, dt, data, crc in cur:
+                if pid not in want:
+                    continue
+                a, b = image_ids_from_pair_id(pid)
+                yield a, b, blob_to_array(data, dt, r, c, crc, f"two_view_geometries[{a},{b}]",
+                                          BLOB_DTYPES["two_view_geometries.data"]).astype(np.int64)
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{db_file(self.db_dir)}: {exc}") from None
+
+    # -------------------------------------------------------------- localization (schema 3)
+
+    def has_localization_tables(self) -> bool:
+        return bool(self._q("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'image_poses'"))
+
+    def write_localization(self, loc) -> int:
+        """Store a :class:`~relaynav.database.localization.DatabaseLocalization` (its K, every
+        image pose, every edge check) as ONE unit; returns its ``localization_id``. A schema-2
+        file gets the schema-3 tables first (:func:`~relaynav.database.schema.upgrade_schema`)."""
+        from relaynav.database.schema import upgrade_schema
+
+        self.schema_version = upgrade_schema(self.conn, str(db_file(self.db_dir)))
+        if self.schema_version < 3:
+            raise DatabaseError(f"{self.db_dir}: schema {self.schema_version} stores no localization")
+        r, c, dt, data, crc = array_to_blob(np.asarray(loc.K, float).reshape(3, 3), BLOB_DTYPES["localizations.K_data"])
+        with self._unit():
+            cur = self.conn.execute(
+                "INSERT INTO localizations (K_rows, K_cols, K_dtype, K_data, K_crc32, bound_px, link_cost, n_images, "
+                "n_localized, message) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                (r, c, dt, data, crc, float(loc.bound_px), float(loc.link_cost), int(loc.n_images),
+                 int(loc.n_localized), loc.message))
+            lid = int(cur.lastrowid)
+            for i, p in sorted(loc.poses.items()):
+                arr = np.vstack([p.R_cam_ref, p.b_cam_ref, p.normal_ref])
+                pr, pc, pdt, pdata, pcrc = array_to_blob(arr, BLOB_DTYPES["image_poses.data"])
+                self.conn.execute("INSERT INTO image_poses VALUES (?,?,?,?,?,?,?,?,?,?,?)",
+                                  (lid, int(i), int(p.reference_id), p.parent_id, int(p.hops),
+                                   float(p.path_error_px), pr, pc, pdt, pdata, pcrc))
+            self.conn.executemany(
+                "INSERT INTO edge_checks VALUES (?,?,?,?,?)",
+                [(lid, pair_id_from_image_ids(a, b), float(min(e.error_max_px, 1e300)),
+                  float(min(e.error_rms_px, 1e300)), int(e.consistent)) for (a, b), e in sorted(loc.edges.items())])
+        return lid
+
+    def read_localizations(self) -> list:
+        """Every stored :class:`~relaynav.database.localization.DatabaseLocalization`, by id
+        ([] for a database of schema < 3)."""
+        from relaynav.database.localization import DatabaseLocalization, EdgeCheck, ImagePose
+
+        if not self.has_localization_tables():
+            return []
+        n_images = self.count("images")
+        out = []
+        for lid, r, c, dt, data, crc, bound, cost, n_img, n_loc, msg in self._q(
+                "SELECT localization_id, K_rows, K_cols, K_dtype, K_data, K_crc32, bound_px, link_cost, n_images, "
+                "n_localized, message FROM localizations ORDER BY localization_id"):
+            K = blob_to_array(data, dt, r, c, crc, f"localizations[{lid}].K", BLOB_DTYPES["localizations.K_data"])
+            poses = {}
+            for iid, ref, par, hops, err, pr, pc, pdt, pdata, pcrc in self._q(
+                    "SELECT image_id, reference_id, parent_id, hops, path_error_px, rows, cols, dtype, data, crc32 "
+                    "FROM image_poses WHERE localization_id = ?", (lid,)):
+                a = blob_to_array(pdata, pdt, pr, pc, pcrc, f"image_poses[{lid},{iid}]", BLOB_DTYPES["image_poses.data"])
+                poses[int(iid)] = ImagePose(int(iid), int(ref), None if par is None else int(par), int(hops),
+                                            a[:3].copy(), a[3].copy(), a[4].copy(), float(err))
+            if len(poses) != n_loc:
+                raise DatabaseError(f"localizations[{lid}] records {n_loc} localized images, image_poses holds "
+                                    f"{len(poses)}")
+            edges = {}
+            for pid, mx, rms, ok in self._q("SELECT pair_id, error_max_px, error_rms_px, consistent FROM edge_checks "
+                                            "WHERE localization_id = ?", (lid,)):
+                a, b = image_ids_from_pair_id(pid)
+                edges[(a, b)] = EdgeCheck(a, b, float(mx), float(rms), bool(ok))
+            out.append(DatabaseLocalization(K=K, bound_px=float(bound), link_cost=float(cost), poses=poses,
+                                            edges=edges, n_images=int(n_img), localization_id=int(lid), message=msg))
+            if n_img != n_images:
+                raise DatabaseError(f"localizations[{lid}] was made for {n_img} images, the database holds {n_images}")
+        return out
 
     def count(self, table: str) -> int:
         return int(self._q(f"SELECT COUNT(*) FROM {table}")[0][0])
