@@ -26,7 +26,10 @@ Here that work is done once per database and per intrinsics ``K`` and stored
    poses, ``K (R_a + b̄_a n^T)(R_b + b̄_b n^T)^-1 K^-1``, on the edge's own inliers (max
    and RMS transfer error, px). A tree edge over the bound is dropped and the tree
    rebuilt around it (up to :data:`MAX_ROUNDS` times); a non-tree edge over the bound is
-   marked inconsistent, and the query routes around it.
+   marked inconsistent, and the query routes around it. A wrong link that still fits one
+   collineation (repeated texture) passes its own check and shifts everything beyond it
+   in the tree: the other edges across it fail, and a vote over the cycles finds it
+   (:func:`_suspect_tree_edges`).
 
 The stored ground-truth poses (``images.pose_*``) are never read here.
 """
@@ -58,7 +61,7 @@ DEFAULT_LINK_COST = 0.01
 DEFAULT_BOUND_PX = 3.0
 
 #: Times a tree edge that fails the chain check is dropped and the tree rebuilt.
-MAX_ROUNDS = 5
+MAX_ROUNDS = 8
 
 #: ``K`` of a stored localization equals a query's ``K`` within this (relative, absolute).
 K_TOLERANCE = 1e-9
@@ -229,6 +232,42 @@ def _choose_normal(H: dict, points: dict, K: np.ndarray, ref: int) -> tuple[np.n
                f"{min(score):.3g} deg, {other})")
 
 
+def _suspect_tree_edges(poses: dict, checks: dict) -> set:
+    """The tree edges to drop before the next round (module doc, step 5).
+
+    A tree edge that fails the chain check itself is dropped. Otherwise the inconsistent
+    edges are voted on: every non-tree edge closes a cycle through the tree, and each tree
+    edge on that cycle gets its vote (fails or passes); a tree edge is the culprit when more
+    edges across it fail than pass, counting itself as one pass (a wrong link that fits one
+    collineation, e.g. repeated texture, puts everything beyond it at a wrong pose; only the
+    other edges across it show it). One culprit per round: the one with the clearest vote.
+    """
+    parent = {i: p.parent_id for i, p in poses.items()}
+    hops = {i: p.hops for i, p in poses.items()}
+    tree = {(min(i, q), max(i, q)) for i, q in parent.items() if q is not None}
+    bad = {k for k in tree if not checks[k].consistent}
+    if bad:
+        return bad
+    fail, passed = defaultdict(int), defaultdict(int)
+    for (a, b), e in checks.items():
+        if (a, b) in tree or a not in poses or b not in poses or poses[a].reference_id != poses[b].reference_id:
+            continue
+        votes = fail if not e.consistent else passed
+        x, y = a, b
+        while x != y:  # the tree path from a to b, by the child of each tree edge on it
+            if hops[x] >= hops[y]:
+                votes[x] += 1
+                x = parent[x]
+            else:
+                votes[y] += 1
+                y = parent[y]
+    score = {c: fail[c] - passed[c] - 1 for c in fail}
+    if not score:
+        return set()
+    c = max(score, key=lambda c: (score[c], -hops[c], -c))
+    return {(min(c, parent[c]), max(c, parent[c]))} if score[c] > 0 else set()
+
+
 def localize_database(store, K, *, link_cost: float = DEFAULT_LINK_COST,
                       bound_px: float = DEFAULT_BOUND_PX) -> DatabaseLocalization:
     """Localize every image of the database behind ``store`` (module doc). Reads the
@@ -300,8 +339,7 @@ def localize_database(store, K, *, link_cost: float = DEFAULT_LINK_COST,
             mx, rms = check_link(K, pa, pb, xa, xb)
             ok = mx <= bound_px and plane_in_front(pa) and plane_in_front(pb)
             checks[(a, b)] = EdgeCheck(a, b, mx, rms, bool(ok))
-        bad_tree = {(min(i, p.parent_id), max(i, p.parent_id)) for i, p in poses.items()
-                    if p.parent_id is not None and not checks[(min(i, p.parent_id), max(i, p.parent_id))].consistent}
+        bad_tree = _suspect_tree_edges(poses, checks)
         if not bad_tree or rnd == MAX_ROUNDS:
             break
         log.info("localization round %d: %d tree edges fail the chain check, rebuilt without them", rnd, len(bad_tree))
