@@ -177,3 +177,82 @@ def test_a_query_routes_around_excluded_images(db_dir, start_goal, sim):
         for i in range(other.n_links):
             G_gt = plane_collineation(SCENE, sim.K, poses[i], sim.K, poses[i + 1])
             assert np.median(transfer_error_px(G_gt, other.x_next_px[i], other.x_prev_px[i])) < 1.5
+
+
+# ------------------------------------------------------------- the stored localization
+
+def test_stored_poses_match_the_simulators_up_to_the_database_scale(db_dir, start_goal, sim):
+    """Every image's stored pose (relative to the reference view) against the simulator's,
+    the one scale (the reference's plane distance) fitted, and that scale against the truth."""
+    with ImageDatabase.open(db_dir) as db:
+        db.query(*start_goal)  # localizes the database on first use, and stores it
+        loc = db.localization(sim.K)
+        assert loc.localization_id is not None and loc.n_localized == db.n_images
+        truth = {i: r.T_world_cam for i, r in db.images.items()}
+    ref = next(iter(loc.poses.values())).reference_id
+    Twr = truth[ref]
+    rot, c_est, c_true = [], [], []
+    for i, p in loc.poses.items():
+        R_true = truth[i][:3, :3].T @ Twr[:3, :3]  # X_i = R X_ref + b
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(p.R_cam_ref.T @ R_true) - 1) / 2, -1, 1))))
+        c_est.append(p.centre_ref)
+        c_true.append(Twr[:3, :3].T @ (truth[i][:3, 3] - Twr[:3, 3]))
+    c_est, c_true = np.array(c_est), np.array(c_true)
+    scale = float((c_est * c_true).sum() / (c_est * c_est).sum())
+    err_m = np.linalg.norm(scale * c_est - c_true, axis=1)
+    d_ref = abs(SCENE.plane_normal_world @ (Twr[:3, 3] - SCENE.plane_point_world))
+    n_true = Twr[:3, :3].T @ SCENE.plane_normal_world
+    n_true *= np.sign(n_true @ (Twr[:3, :3].T @ (SCENE.plane_point_world - Twr[:3, 3])))
+    n_est = next(iter(loc.poses.values())).normal_ref
+    assert np.median(rot) < 0.5 and max(rot) < 1.0, rot
+    assert np.median(err_m) < 0.003 and max(err_m) < 0.01, err_m
+    assert abs(scale / d_ref - 1) < 0.03, (scale, d_ref)
+    assert np.degrees(np.arccos(np.clip(n_est @ n_true, -1, 1))) < 1.0
+
+
+def test_two_database_images_with_a_direct_edge_give_one_link(db_dir):
+    with ImageDatabase.open(db_dir) as db:
+        a, b, n, _ = max(db._edges, key=lambda e: e[2])
+        img_a = cv2.imread(str(db.image_path(a)))
+        img_b = cv2.imread(str(db.image_path(b)))
+        chain = db.query(img_a, img_b)
+        paper = db.query(img_a, img_b, hop_cost=0.0)
+        K = db.cameras[db.images[a].camera_id]
+        T_a, T_b = db.images[a].T_world_cam, db.images[b].T_world_cam
+    # each end IS its database image (the same view): the stored edge is the one link
+    assert chain.n_links == 1 and chain.n_inliers == (n,) and chain.relay_ids == ()
+    assert paper.n_links >= 1 and chain.chain_error_px < 3.0
+    G_gt = plane_collineation(SCENE, K, T_a, K, T_b)
+    assert np.median(transfer_error_px(G_gt, chain.x_next_px[0], chain.x_prev_px[0])) < 1.5
+
+
+def test_start_equal_goal_needs_no_chain(db_dir, start_goal, tmp_path, capsys):
+    start = start_goal[0]
+    noisy = np.clip(start.astype(np.int16) + np.random.default_rng(1).integers(-1, 2, start.shape), 0, 255)
+    noisy = noisy.astype(np.uint8)  # the same view, another array
+    with ImageDatabase.open(db_dir) as db:
+        for goal in (start.copy(), noisy):
+            chain = db.query(start, goal)
+            assert chain.same_view and chain.n_links == 0 and np.isfinite(chain.chain_error_px)
+    cv2.imwrite(str(tmp_path / "s.png"), start)
+    code = main(["query", "--db", str(db_dir), "--start", str(tmp_path / "s.png"), "--goal", str(tmp_path / "s.png")])
+    out = capsys.readouterr().out
+    assert code == 0 and "no chain" in out and ("same view" in out or "identical" in out)
+    assert "inf" not in out
+
+
+def test_no_consistent_chain_is_refused_with_a_non_zero_exit(db_dir, start_goal, tmp_path, capsys):
+    bad = tmp_path / "db"
+    shutil.copytree(db_dir, bad)
+    with ImageDatabase.open(bad) as db:
+        assert db.query(*start_goal).n_links >= 3  # a chain through stored edges
+    conn = sqlite3.connect(str(bad / "database.sqlite"))
+    with conn:  # the stored chain check now says that no graph edge is consistent
+        conn.execute("UPDATE edge_checks SET consistent = 0")
+    conn.close()
+    for name, img in zip(("s.png", "g.png"), start_goal):
+        cv2.imwrite(str(tmp_path / name), img)
+    code = main(["query", "--db", str(bad), "--start", str(tmp_path / "s.png"), "--goal", str(tmp_path / "g.png")])
+    cap = capsys.readouterr()
+    assert code == 2 and "no consistent chain" in cap.err and "Traceback" not in cap.err
+    assert "inf" not in cap.out + cap.err
