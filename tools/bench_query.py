@@ -9,8 +9,12 @@ For each database: ``ImageDatabase.open`` (median of ``--repeat-open`` opens, ea
 this process after the imports), then ``--pairs`` random pairs of distinct database
 images (seeded), each queried from its pixels: the time of ``db.query(start_bgr,
 goal_bgr)`` includes the feature extraction of both query images, retrieval,
-verification, the graph search and the chain composition (the PNGs are decoded before
-the clock starts). The first query runs once untimed (warm-up: thread pools, caches).
+verification and the localization of both ends through their neighbours' stored poses,
+the graph search and the chain's assembly and check (the PNGs are decoded before the
+clock starts). The first query runs once before the timed ones, and its time is printed
+apart: it loads the retrieval index and the stored localization, or, for a database
+not localized yet (schema 2, or a new K), localizes it and stores the result (once: a
+second run of this benchmark finds it stored).
 Prints median and max query time, links per chain, and, in the same run, OpenCV SIFT's
 extraction time (``detectAndCompute``, default settings, median of 20) on one such image,
 and this process's extraction time alone (median of 20), so the ratios come from one run.
@@ -42,6 +46,14 @@ def _median_time(fn, n: int) -> float:
     return statistics.median(ts)
 
 
+def _stored_localizations(db):
+    """Stored localizations before the first query (None: a relaynav without them)."""
+    store = getattr(db, "_store", None)
+    if store is None or not hasattr(store, "read_localizations"):
+        return None
+    return len(store.read_localizations())
+
+
 def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int, variants: list[str]) -> None:
     t_open = []
     for _ in range(repeat_open):
@@ -58,10 +70,19 @@ def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int, variants: list
             a, b = (int(v) for v in rng.choice(ids, 2, replace=False))
             pairs.append((a, b))
         imgs = {i: cv2.imread(str(db.image_path(i)), cv2.IMREAD_COLOR) for p in pairs for i in p}
-        db.query(imgs[pairs[0][0]], imgs[pairs[0][1]])  # warm-up, untimed
+        stored = _stored_localizations(db)
+        t0 = time.perf_counter()
+        db.query(imgs[pairs[0][0]], imgs[pairs[0][1]])  # warm-up, apart
+        t_first = time.perf_counter() - t0
         print(f"{db_dir}: {len(ids)} images, load average {os.getloadavg()[0]:.2f}")
         print(f"  open: median {1e3 * statistics.median(t_open):.0f} ms over {repeat_open} "
               f"(all: {', '.join(f'{1e3 * t:.0f}' for t in t_open)} ms)")
+        print(f"  first query: {t_first:.2f} s ({'localizations stored: ' + str(stored) if stored is not None else 'no stored localization table'}"
+              f"{'' if stored else '; this one localized the database'})")
+        loc = getattr(db, "localization", None)
+        if loc is not None:
+            K = db.default_K((imgs[pairs[0][0]].shape[1], imgs[pairs[0][0]].shape[0]))
+            print(f"  localization: {loc(K).summary()}")
         for v in variants:
             kw = {} if v == "default" else {"n_neighbors": None if v == "all" else int(v)}
             times, links, fails = [], [], []
