@@ -243,3 +243,20 @@ def test_a_new_graph_drops_the_stale_localization(tmp_path):
         edges = store.read_graph_edges()
         store.write_graph_edges(edges[:1])
         assert store.read_localizations() == []
+
+
+def test_one_localization_per_K_and_a_bounded_number_stored(tmp_path):
+    from relaynav.database.store import MAX_STORED_LOCALIZATIONS, DatabaseStore
+
+    world = S.PlaneWorld((-0.3, 0.4), (-0.25, 0.25))
+    poses = _line_views(3, 0.03)
+    out = S.write_database(tmp_path / "db", world, poses, [(1, 2), (2, 3)])
+    Ks = [S.K * np.array([[f, 1, 1], [1, f, 1], [1, 1, 1]]) for f in (1.0, 1.1, 1.2, 1.3, 1.4, 1.0)]
+    with ImageDatabase.open(out) as db:
+        ids = [db.localization(K).localization_id for K in Ks]
+    assert ids[-1] == ids[0]  # the same K: the same localization, not a new one
+    with DatabaseStore(out) as store:
+        kept = store.read_localizations()
+    assert len(kept) == MAX_STORED_LOCALIZATIONS
+    assert [loc.localization_id for loc in kept] == ids[1:5]
+    assert all(np.allclose(loc.K, K) for loc, K in zip(kept, Ks[1:5]))

@@ -44,6 +44,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from relaynav.blas import one_blas_thread
 from relaynav.errors import DatabaseError, DegenerateGeometryError, InputError
 from relaynav.geometry.camera import check_intrinsics, normalize_points
 from relaynav.geometry.homography import (decompose_homography, decompose_with_normal, euclidean_homography,
@@ -65,6 +66,11 @@ MAX_ROUNDS = 8
 
 #: ``K`` of a stored localization equals a query's ``K`` within this (relative, absolute).
 K_TOLERANCE = 1e-9
+
+
+class NoConsistentChainError(DatabaseError):
+    """A query refused: the start and the goal match database images, but no chain of links
+    that pass the chain check joins them (a wrong K, wrong links, or a gap in the database)."""
 
 
 def link_costs(n_inliers, link_cost: float = DEFAULT_LINK_COST) -> np.ndarray:
@@ -272,6 +278,11 @@ def localize_database(store, K, *, link_cost: float = DEFAULT_LINK_COST,
                       bound_px: float = DEFAULT_BOUND_PX) -> DatabaseLocalization:
     """Localize every image of the database behind ``store`` (module doc). Reads the
     keypoints of the images that have edges and every edge's inliers, once."""
+    with one_blas_thread():  # thousands of small SVDs: OpenBLAS's threads only slow them down
+        return _localize_database(store, K, link_cost, bound_px)
+
+
+def _localize_database(store, K, link_cost: float, bound_px: float) -> DatabaseLocalization:
     K = check_intrinsics(K)
     ids = store.image_ids()
     edges = store.read_graph_edges()
@@ -374,5 +385,6 @@ def component_references(loc: DatabaseLocalization) -> dict:
 
 
 __all__ = ["DEFAULT_BOUND_PX", "DEFAULT_LINK_COST", "DatabaseLocalization", "EdgeCheck", "ImagePose",
+           "NoConsistentChainError",
            "check_link", "component_references", "link_costs", "localize_database", "plane_in_front",
            "pose_through", "rebuilt_collineation"]

@@ -45,9 +45,11 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from relaynav.blas import one_blas_thread
 from relaynav.database.build import BuildConfig
 from relaynav.database.chain import RelayChain, chain_from_poses
-from relaynav.database.localization import (DEFAULT_LINK_COST, DatabaseLocalization, ImagePose, check_link,
+from relaynav.database.localization import (DEFAULT_LINK_COST, DatabaseLocalization, ImagePose,
+                                            NoConsistentChainError, check_link,
                                             link_costs, localize_database, plane_in_front, pose_through,
                                             rebuilt_collineation)
 from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary
@@ -350,6 +352,14 @@ class ImageDatabase:
         """
         if n_neighbors is not None and n_neighbors < 1:
             raise InputError(f"n_neighbors must be >= 1 or None, got {n_neighbors}")
+        # BLAS in the calling threads: OpenBLAS's own threads made a small SVD (the DLT of a
+        # link, 1600 x 9) 70x slower on this loaded 2-core machine (relaynav.blas)
+        with one_blas_thread():
+            return self._query(start_image, goal_image, n_candidates, K, allow_direct, hop_cost, n_neighbors,
+                               exclude_ids)
+
+    def _query(self, start_image, goal_image, n_candidates, K, allow_direct, hop_cost, n_neighbors,
+               exclude_ids) -> RelayChain:
         start_image = start_image if isinstance(start_image, Features) else read_image(start_image, "start image")
         goal_image = goal_image if isinstance(goal_image, Features) else read_image(goal_image, "goal image")
         size = _image_size(start_image)
@@ -390,7 +400,7 @@ class ImageDatabase:
         for name in (_START, _GOAL):
             if not nb[name].accepted:
                 tried = ", ".join(f"{e.image_id}: {e.error_max_px:.3g} px" for e in nb[name].links if e is not None)
-                raise DatabaseError(
+                raise NoConsistentChainError(
                     f"no consistent chain: the {name} image matches database images "
                     f"{[i for i, _ in nb[name].verified]}, but no link to them passes the chain check against "
                     f"their stored poses (bound {loc.bound_px:g} px; {tried or 'none of them is localized'}"
@@ -460,7 +470,7 @@ class ImageDatabase:
         dist, pred = csgraph.dijkstra(M, directed=True, indices=s_node, return_predecessors=True)
         if not np.isfinite(dist[g_node]):
             n_bad = int(np.count_nonzero(~self._consistent_edges(loc)))
-            raise DatabaseError(
+            raise NoConsistentChainError(
                 f"no consistent chain joins the start and the goal: the start's neighbours "
                 f"{[e.image_id for e in start_links]} and the goal's {[e.image_id for e in goal_links]} are not "
                 f"connected by graph edges that pass the chain check ({n_bad} of {len(self._edge_n)} edges fail it"
@@ -527,7 +537,7 @@ class ImageDatabase:
         paths = tuple(None if i is None else str(self.image_path(i)) for i in ids)
         if comp["chain_error_px_max"] > loc.bound_px:
             bad = int(np.argmax(comp["chain_max_px"])) + 1
-            raise DatabaseError(f"no consistent chain: link {bad} of the chain through {ids[1:-1]} fails the "
+            raise NoConsistentChainError(f"no consistent chain: link {bad} of the chain through {ids[1:-1]} fails the "
                                 f"chain check ({comp['chain_max_px'][bad - 1]:.3g} px, bound {loc.bound_px:g} px)")
         del comp["chain_error_px_max"], comp["chain_max_px"]
 

@@ -32,6 +32,10 @@ from relaynav.errors import DatabaseError
 from relaynav.features import Features, Whitening
 
 
+#: Localizations (one per intrinsics K) kept in a database; writing one more drops the oldest.
+MAX_STORED_LOCALIZATIONS = 4
+
+
 @dataclass(frozen=True, eq=False)
 class ImageRecord:
     """One row of ``images``.
@@ -420,6 +424,10 @@ class DatabaseStore:
                 self.conn.execute("INSERT INTO image_poses VALUES (?,?,?,?,?,?,?,?,?,?,?)",
                                   (lid, int(i), int(p.reference_id), p.parent_id, int(p.hops),
                                    float(p.path_error_px), pr, pc, pdt, pdata, pcrc))
+            # one localization per K; the oldest go beyond MAX_STORED_LOCALIZATIONS (a
+            # study over many wrong Ks must not grow the file without bound)
+            self.conn.execute("DELETE FROM localizations WHERE localization_id NOT IN (SELECT localization_id "
+                              "FROM localizations ORDER BY localization_id DESC LIMIT ?)", (MAX_STORED_LOCALIZATIONS,))
             self.conn.executemany(
                 "INSERT INTO edge_checks VALUES (?,?,?,?,?)",
                 [(lid, pair_id_from_image_ids(a, b), float(min(e.error_max_px, 1e300)),

@@ -178,6 +178,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     max_chain_error_px : bound of the chain check (spec section 4).
     """
     from relaynav.database import ImageDatabase
+    from relaynav.database.localization import NoConsistentChainError
     from relaynav.features.tracking import match_start_goal
     from relaynav.planning.optimal_relay import plan_optimal_relay
     from relaynav.planning.relay import RelayChainData, plan_relay
@@ -211,10 +212,12 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             try:
                 chain = db.query(start_rgb[..., ::-1], goal_rgb[..., ::-1], K=K_hat, exclude_ids=excluded)
             except DatabaseError as exc:
-                if broken is None:
+                if broken is None and not isinstance(exc, NoConsistentChainError):
                     raise
-                # no other route: the refusal of the chain that broke, and why no route avoids it
-                return RelayTaskResult(no_run_metrics(cfg, "no_plan"), f"no plan: {broken} ({exc})", relays, 0,
+                # no other route: the refusal of the chain that broke (or the database's own
+                # chain check's), and why no route avoids it
+                why = f"{broken} ({exc})" if broken is not None else f"relay chain refused by the database: {exc}"
+                return RelayTaskResult(no_run_metrics(cfg, "no_plan"), f"no plan: {why}", relays, 0,
                                        chain_info, None, None, K_hat, None, k_source=used)
             chain_info = {**chain.to_dict(), "rerouted_around": reroutes}
             relay_imgs, relay_ids = _relay_images(chain, start_rgb, goal_rgb)
