@@ -15,7 +15,8 @@ clock starts). The first query runs once before the timed ones, and its time is 
 apart: it loads the retrieval index and the stored localization, or, for a database
 not localized yet (schema 2, or a new K), localizes it and stores the result (once: a
 second run of this benchmark finds it stored).
-Prints median and max query time, links per chain, and, in the same run, OpenCV SIFT's
+Prints median and max query time (and the CPU time the query's threads used: on a loaded
+machine the wall time also counts the other processes), links per chain, and, in the same run, OpenCV SIFT's
 extraction time (``detectAndCompute``, default settings, median of 20) on one such image,
 and this process's extraction time alone (median of 20), so the ratios come from one run.
 ``--n-neighbors``: the query's ``n_neighbors`` values to time, in turn, on the same pairs
@@ -78,26 +79,28 @@ def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int, variants: list
         print(f"  open: median {1e3 * statistics.median(t_open):.0f} ms over {repeat_open} "
               f"(all: {', '.join(f'{1e3 * t:.0f}' for t in t_open)} ms)")
         print(f"  first query: {t_first:.2f} s ({'localizations stored: ' + str(stored) if stored is not None else 'no stored localization table'}"
-              f"{'' if stored else '; this one localized the database'})")
+              f"{'; this one localized the database' if stored == 0 else ''})")
         loc = getattr(db, "localization", None)
         if loc is not None:
             K = db.default_K((imgs[pairs[0][0]].shape[1], imgs[pairs[0][0]].shape[0]))
             print(f"  localization: {loc(K).summary()}")
         for v in variants:
             kw = {} if v == "default" else {"n_neighbors": None if v == "all" else int(v)}
-            times, links, fails = [], [], []
+            times, cpu, links, fails = [], [], [], []
             for a, b in pairs:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 try:
                     ch = db.query(imgs[a], imgs[b], **kw)
                 except DatabaseError as exc:
                     fails.append(f"({a}, {b}): {str(exc)[:80]}")
                     continue
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 links.append(len(ch.n_inliers))
             if times:
                 print(f"  query [n_neighbors {v}] ({len(times)}/{len(pairs)} answered): median "
-                      f"{1e3 * statistics.median(times):.0f} ms, max {1e3 * max(times):.0f} ms; links per chain "
+                      f"{1e3 * statistics.median(times):.0f} ms, max {1e3 * max(times):.0f} ms (CPU time of "
+                      f"this process, both threads: median {1e3 * statistics.median(cpu):.0f} ms); links per chain "
                       f"{np.bincount(links).tolist()} (count of chains with 0, 1, 2... links); load "
                       f"{os.getloadavg()[0]:.2f}")
             for f in fails[:5]:
