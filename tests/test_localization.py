@@ -260,3 +260,20 @@ def test_one_localization_per_K_and_a_bounded_number_stored(tmp_path):
     assert len(kept) == MAX_STORED_LOCALIZATIONS
     assert [loc.localization_id for loc in kept] == ids[1:5]
     assert all(np.allclose(loc.K, K) for loc, K in zip(kept, Ks[1:5]))
+
+
+def test_two_processes_that_localize_at_once_store_it_once(tmp_path):
+    """Two openings of one database (as two processes would) localize with the same K, the
+    second not knowing of the first's: one row is stored, and both use its id."""
+    world = S.PlaneWorld((-0.3, 0.4), (-0.25, 0.25))
+    out = S.write_database(tmp_path / "db", world, _line_views(3, 0.03), [(1, 2), (2, 3)])
+    K2 = S.K * 1.1
+    K2[2, 2] = 1.0
+    with ImageDatabase.open(out) as late, ImageDatabase.open(out) as early:
+        late.localization(K2)  # reads the (empty) stored list now
+        first = early.localization(S.K)
+        second = late.localization(S.K)  # computed again here, stored by the other already
+    assert first.localization_id == second.localization_id
+    conn = sqlite3.connect(str(out / "database.sqlite"))
+    assert conn.execute("SELECT COUNT(*) FROM localizations").fetchone()[0] == 2
+    conn.close()

@@ -412,6 +412,13 @@ class DatabaseStore:
             raise DatabaseError(f"{self.db_dir}: schema {self.schema_version} stores no localization")
         r, c, dt, data, crc = array_to_blob(np.asarray(loc.K, float).reshape(3, 3), BLOB_DTYPES["localizations.K_data"])
         with self._unit():
+            # the write lock first (BEGIN IMMEDIATE), then look: two processes that localized
+            # the same database at once store it once (the second finds the first's)
+            if not self.conn.in_transaction:
+                self.conn.execute("BEGIN IMMEDIATE")
+            for lid, kdata in self.conn.execute("SELECT localization_id, K_data FROM localizations"):
+                if bytes(kdata) == data:
+                    return int(lid)
             cur = self.conn.execute(
                 "INSERT INTO localizations (K_rows, K_cols, K_dtype, K_data, K_crc32, bound_px, link_cost, n_images, "
                 "n_localized, message) VALUES (?,?,?,?,?,?,?,?,?,?)",
