@@ -73,11 +73,14 @@ class RelayChain:
     chain_rms_px : tuple of float, length N
         Transfer RMS of each link's collineation rebuilt from the chain poses (step 5).
     chain_error_px : float
-        ``max(chain_rms_px)`` (inf if the normal could not be decided).
+        ``max(chain_rms_px)`` (0 for a chain of no link). A query never returns a chain whose
+        links' max error exceeds the chain check's bound: it refuses instead
+        (:class:`~relaynav.database.localization.NoConsistentChainError`).
     K : ndarray (3, 3)
         Intrinsics used for steps 2-5.
     path_cost : float
-        Sum of the link weights ``1 / n_inliers`` (what Dijkstra minimized).
+        Sum of the link costs ``hop_cost + 1 / n_inliers`` (what Dijkstra minimized; an end
+        that shows the same view as its database image adds nothing).
     start_neighbors, goal_neighbors : tuple of (int, int)
         Verified database neighbours ``(image_id, n_inliers)`` of the start and the goal
         that passed the chain check.
