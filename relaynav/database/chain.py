@@ -224,7 +224,7 @@ def chain_from_poses(x_prev, x_next, poses, K: np.ndarray) -> dict:
     ``Ĥ_i = Ĥ_{i,ref} Ĥ_{N,ref}^-1`` renormalized by positive factors, and each link's chain
     check rebuilds its collineation from the two poses (spec section 4, chain error) on its
     own points. Each link's ``G_prev_next`` is still the normalized DLT on its inliers (for the
-    planner). Also returns ``chain_max_px`` (per link max) and ``chain_error_px_max``.
+    planner). Also returns ``chain_max_px`` (each link's max error, px).
     """
     from relaynav.database.localization import check_link
 
@@ -251,6 +251,5 @@ def chain_from_poses(x_prev, x_next, poses, K: np.ndarray) -> dict:
             "H_composed": H, "det_composed": det, "G_start_goal": G_sg / np.linalg.norm(G_sg),
             "normal_goal": n_goal / np.linalg.norm(n_goal), "chain_rms_px": tuple(ch_rms),
             "chain_error_px": float(max(ch_rms)), "chain_max_px": tuple(ch_max),
-            "chain_error_px_max": float(max(ch_max)),
             "R_cam_ref": np.array([p.R_cam_ref for p in poses]), "b_cam_ref": np.array([p.b_cam_ref for p in poses]),
             "normal_ref": np.array(poses[-1].normal_ref)}

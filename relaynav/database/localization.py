@@ -24,9 +24,10 @@ Here that work is done once per database and per intrinsics ``K`` and stored
    (``X_i = R_i X_ref + b_i``, ``b̄_i = b_i / d_ref``).
 5. **Chain check** of EVERY graph edge (tree or not): its collineation rebuilt from the two
    poses, ``K (R_a + b̄_a n^T)(R_b + b̄_b n^T)^-1 K^-1``, on the edge's own inliers (max
-   and RMS transfer error, px). A tree edge over the bound is dropped and the tree
-   rebuilt around it (up to :data:`MAX_ROUNDS` times); a non-tree edge over the bound is
-   marked inconsistent, and the query routes around it. A wrong link that still fits one
+   and RMS transfer error, px; the bound :data:`DEFAULT_BOUND_PX` is on the RMS). A tree
+   edge over the bound is dropped and the tree rebuilt around it (up to :data:`MAX_ROUNDS`
+   times); a non-tree edge over the bound is marked inconsistent, and the query routes
+   around it. A wrong link that still fits one
    collineation (repeated texture) passes its own check and shifts everything beyond it
    in the tree: the other edges across it fail, and a vote over the cycles finds it
    (:func:`_suspect_tree_edges`).
@@ -58,7 +59,11 @@ log = logging.getLogger(__name__)
 #: costs as much as two perfect ones, and a direct link of 250 beats any chain of 2.
 DEFAULT_LINK_COST = 0.01
 
-#: Bound of the chain check (max transfer error of an edge rebuilt from the stored poses, px).
+#: Bound of the chain check: RMS transfer error (px) of an edge's collineation rebuilt from
+#: the stored poses, on its inliers. RMS, not max: a chain whose poses are all a little off
+#: (a guessed K, a zooming camera) spreads pixels of error over every edge, and a bound on
+#: the max then cut such a database into pieces; a wrong link is off by far more (the
+#: relay planner keeps its own max bound on the servo's points).
 DEFAULT_BOUND_PX = 3.0
 
 #: Times a tree edge that fails the chain check is dropped and the tree rebuilt.
@@ -348,7 +353,7 @@ def _localize_database(store, K, link_cost: float, bound_px: float) -> DatabaseL
                 checks[(a, b)] = EdgeCheck(a, b, np.inf, np.inf, False)
                 continue
             mx, rms = check_link(K, pa, pb, xa, xb)
-            ok = mx <= bound_px and plane_in_front(pa) and plane_in_front(pb)
+            ok = rms <= bound_px and plane_in_front(pa) and plane_in_front(pb)
             checks[(a, b)] = EdgeCheck(a, b, mx, rms, bool(ok))
         bad_tree = _suspect_tree_edges(poses, checks)
         if not bad_tree or rnd == MAX_ROUNDS:

@@ -307,7 +307,7 @@ class ImageDatabase:
         except (DegenerateGeometryError, np.linalg.LinAlgError):
             return None
         err_max, err_rms = check_link(K, pose, via, m.x_a_px, m.x_b_px)
-        ok = err_max <= loc.bound_px and plane_in_front(pose)
+        ok = err_rms <= loc.bound_px and plane_in_front(pose)
         return _EndLink(int(image_id), m, pose, err_max, err_rms, bool(ok),
                         _same_view(m.H_b_a, image_size))
 
@@ -399,7 +399,7 @@ class ImageDatabase:
             nb[_GOAL].verify(None)
         for name in (_START, _GOAL):
             if not nb[name].accepted:
-                tried = ", ".join(f"{e.image_id}: {e.error_max_px:.3g} px" for e in nb[name].links if e is not None)
+                tried = ", ".join(f"{e.image_id}: rms {e.error_rms_px:.3g} px" for e in nb[name].links if e is not None)
                 raise NoConsistentChainError(
                     f"no consistent chain: the {name} image matches database images "
                     f"{[i for i, _ in nb[name].verified]}, but no link to them passes the chain check against "
@@ -408,6 +408,12 @@ class ImageDatabase:
         if not (refs(_START) & refs(_GOAL)):
             cs = {self.component_of(e.image_id) for e in nb[_START].accepted}
             cg = {self.component_of(e.image_id) for e in nb[_GOAL].accepted}
+            if cs & cg:
+                raise NoConsistentChainError(
+                    f"no consistent chain: the start's neighbours {[e.image_id for e in nb[_START].accepted]} and "
+                    f"the goal's {[e.image_id for e in nb[_GOAL].accepted]} are in one component of the image graph, "
+                    f"but the chain check splits it (localized relative to reference image(s) "
+                    f"{sorted(refs(_START))} and {sorted(refs(_GOAL))}; {loc.summary()})")
             raise DatabaseError(
                 f"start and goal are in different components of the image graph ({self._n_components} "
                 f"components): the start's neighbours {[e.image_id for e in nb[_START].accepted]} lie in "
@@ -431,7 +437,7 @@ class ImageDatabase:
         if direct is not None and allow_direct:
             ps = start_links[0].pose
             gp = next((e.pose for e in goal_links if e.pose.reference_id == ps.reference_id), None)
-            if gp is not None and check_link(K, ps, gp, direct.x_a_px, direct.x_b_px)[0] <= loc.bound_px:
+            if gp is not None and check_link(K, ps, gp, direct.x_a_px, direct.x_b_px)[1] <= loc.bound_px:
                 direct_link = direct
         path, cost, s_end, g_end = self._shortest_path(loc, start_links, goal_links, direct_link, hop_cost, exclude)
         return self._assemble(loc, K, path, cost, s_end, g_end, direct_link, start_links, goal_links)
@@ -535,11 +541,12 @@ class ImageDatabase:
         ids = [None if p in (_START, _GOAL) else int(p) for p in nodes]
         ids[0] = ids[-1] = None
         paths = tuple(None if i is None else str(self.image_path(i)) for i in ids)
-        if comp["chain_error_px_max"] > loc.bound_px:
-            bad = int(np.argmax(comp["chain_max_px"])) + 1
+        if comp["chain_error_px"] > loc.bound_px:
+            bad = int(np.argmax(comp["chain_rms_px"])) + 1
             raise NoConsistentChainError(f"no consistent chain: link {bad} of the chain through {ids[1:-1]} fails the "
-                                f"chain check ({comp['chain_max_px'][bad - 1]:.3g} px, bound {loc.bound_px:g} px)")
-        del comp["chain_error_px_max"], comp["chain_max_px"]
+                                         f"chain check (rms {comp['chain_rms_px'][bad - 1]:.3g} px, bound "
+                                         f"{loc.bound_px:g} px)")
+        del comp["chain_max_px"]
 
         def nbs(links):
             return tuple((e.image_id, e.match.n_inliers) for e in sorted(links, key=lambda e: (-e.match.n_inliers,
