@@ -1,6 +1,7 @@
 """Distributed builds (Dask): the same database as the serial build, resumable, optional.
 
-One LocalCluster of 2 single-threaded worker processes is shared by the module; the
+One LocalCluster of 2 single-threaded worker processes is shared by the module (and one
+real `dask scheduler` + `dask worker` pair is started for the --scheduler test); the
 sweep is 20 views at 320x240 (as tests/test_database.py), top_k 4.
 """
 
@@ -45,6 +46,15 @@ def serial_db(tmp_path_factory, sim):
     return out
 
 
+@pytest.fixture(scope="module")
+def folder_db(tmp_path_factory, serial_db):
+    """The serial build of the serial database's own images as a folder: (folder, database)."""
+    folder = serial_db / "images"
+    out = tmp_path_factory.mktemp("folder") / "db"
+    build_database(FolderSource(folder), out, CONFIG, progress=False)
+    return folder, out
+
+
 def _assert_same_database(a_dir, b_dir):
     a, b = dump_database(a_dir), dump_database(b_dir)
     for table in a:
@@ -83,14 +93,13 @@ def test_interrupted_build_resumes_with_workers(tmp_path, serial_db, sim, client
     _assert_same_database(serial_db, out)
 
 
-def test_cli_workers_on_a_folder_by_paths(tmp_path, serial_db, capsys):
+def test_cli_workers_on_a_folder_by_paths(tmp_path, folder_db, capsys):
     """``--workers 2`` on ``--images``: a LocalCluster started here, images sent as paths."""
-    folder = serial_db / "images"
-    build_database(FolderSource(folder), tmp_path / "serial", CONFIG, progress=False)
+    folder, serial = folder_db
     assert main(["build-db", "--images", str(folder), "--out", str(tmp_path / "dask"), "--top-k", str(TOP_K),
                  "--workers", "2", "--quiet"]) == 0
     assert "dask: 2 workers" in capsys.readouterr().out
-    _assert_same_database(tmp_path / "serial", tmp_path / "dask")
+    _assert_same_database(serial, tmp_path / "dask")
 
 
 def test_missing_dask_names_the_install(monkeypatch, tmp_path, capsys):
@@ -107,3 +116,43 @@ def test_relaynav_imports_without_dask():
     code = ("import sys; sys.modules['dask'] = sys.modules['distributed'] = None; "
             "import relaynav.database, relaynav.database.distributed, relaynav.cli.build_db")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _start(args, log_path):
+    log = open(log_path, "wb")
+    return subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT), log
+
+
+def test_cli_on_a_real_scheduler_and_worker_started_here(tmp_path, folder_db, capsys):
+    """``--scheduler ADDRESS`` against a ``dask scheduler`` and a ``dask worker`` started as
+    their own processes (the deployment on a cluster): the same database as the serial build."""
+    import json
+    import time
+
+    folder, serial = folder_db
+    info = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(_start(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", str(info)], tmp_path / "scheduler.log"))
+        deadline = time.monotonic() + 60
+        while not info.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert info.exists(), (tmp_path / "scheduler.log").read_text()
+        procs.append(_start(["distributed.cli.dask_worker", "--scheduler-file", str(info), "--nthreads", "1",
+                             "--nworkers", "1", "--no-dashboard"], tmp_path / "worker.log"))
+        address = json.loads(info.read_text())["address"]
+        with import_distributed().Client(address) as probe:  # the worker has joined before the build
+            probe.wait_for_workers(1, timeout=60)
+        assert main(["build-db", "--images", str(folder), "--out", str(tmp_path / "dask"), "--top-k", str(TOP_K),
+                     "--scheduler", address, "--quiet"]) == 0, capsys.readouterr().err
+        assert "dask: 1 workers" in capsys.readouterr().out
+    finally:
+        for proc, log in reversed(procs):
+            proc.terminate()
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            log.close()
+    _assert_same_database(serial, tmp_path / "dask")
