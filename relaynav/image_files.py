@@ -23,8 +23,8 @@ import numpy as np
 
 from relaynav.errors import InputError
 
-__all__ = ["IMAGE_SUFFIXES", "POSE_KEYWORD", "ImagePose", "read_image_bgr", "read_image_pose",
-           "write_image"]
+__all__ = ["IMAGE_SUFFIXES", "POSE_KEYWORD", "ImagePose", "image_problem", "read_image_bgr",
+           "read_image_pose", "write_image"]
 
 #: File suffixes of the formats OpenCV's ``imread`` reads (lower case).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".jpe", ".jp2", ".bmp", ".dib", ".pgm", ".ppm", ".pbm",
@@ -71,6 +71,26 @@ def read_image_bgr(path, what: str = "image") -> np.ndarray:
     elif img.shape[2] == 1:
         img = cv2.cvtColor(img[..., 0], cv2.COLOR_GRAY2BGR)
     return np.ascontiguousarray(img)
+
+
+def image_problem(path) -> str | None:
+    """Why :func:`read_image_bgr` cannot read ``path`` (``"empty file"``, ``"not an image
+    OpenCV can decode"``...), or None when it can: the same decoder is run, so a file this
+    passes is one a build reads."""
+    import cv2
+
+    path = Path(path)
+    try:
+        if path.is_file() and path.stat().st_size == 0:
+            return "empty file"
+        read_image_bgr(path)
+    except InputError as exc:
+        return "missing" if "does not exist" in str(exc) else "not an image OpenCV can decode"
+    except OSError as exc:
+        return f"cannot be opened ({exc.strerror or exc})"
+    except cv2.error:  # a decoder's own error on a damaged file
+        return "not an image OpenCV can decode"
+    return None
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:

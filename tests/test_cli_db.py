@@ -50,7 +50,8 @@ def db_dir(renders, tmp_path_factory):
 def test_db_info_prints_counts_components_settings(db_dir, capsys):
     assert main(["db", "info", str(db_dir)]) == 0
     out = capsys.readouterr().out
-    assert "images         6 (2 camera(s))" in out and "component(s)" in out and "'kind': 'folder'" in out
+    assert "images         6 (2 camera(s))" in out and "component(s)" in out and "image folder" in out
+    assert "{" not in out and "'" not in out   # readable lines, no Python dict reprs
     assert main(["db", "info", str(db_dir), "--check"]) == 0
     assert "check: ok" in capsys.readouterr().out
 

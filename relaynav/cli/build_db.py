@@ -10,7 +10,11 @@ Two image sources:
   their intrinsics, else a 60 degree vertical fov guess).
 
 Then: features, retrieval index, verification of each image with its ``--top-k``
-retrieved images, graph. ``--resume`` continues an interrupted build in ``--out``.
+retrieved images, graph. ``--resume`` continues an interrupted build in ``--out`` with
+the settings it stored (options given again must agree with them), ``--overwrite``
+replaces a database (finished or not); without either an existing database is never
+touched. Unreadable files of ``--images`` are skipped with a warning (``--strict``: an
+error). Ctrl-C leaves a valid, resumable database and exits with status 130.
 
 ``--workers N`` computes the stages (features, retrieval, pair verification) on a local
 Dask cluster of N single-threaded processes, ``--scheduler ADDRESS`` on an existing one
@@ -24,7 +28,7 @@ from __future__ import annotations
 import sys
 
 from relaynav.cli.common import parse_intrinsics
-from relaynav.errors import InputError
+from relaynav.errors import DatabaseError, InputError, RelaynavError
 
 
 DESCRIPTION = """\
@@ -40,7 +44,13 @@ Build (or resume) an image database. Two image sources:
 
 Then: the features of each image, a retrieval index, the verification of each image
 with its --top-k retrieved images (a collineation with at least --min-inliers
-inliers), and the graph of verified pairs. --resume continues an interrupted build.
+inliers), and the graph of verified pairs.
+
+--resume continues an interrupted or failed build in --out with the settings it stored
+(no other option is needed; one given again must agree with them); --overwrite replaces
+the database in --out, finished or not; without either, an existing database is never
+touched. Files of --images that cannot be read are skipped with a warning (--strict:
+stop instead). Ctrl-C (or a kill) leaves a valid database that --resume continues.
 
 --workers N computes the stages on a local Dask cluster of N single-threaded processes,
 --scheduler ADDRESS on an existing one (pip install "relaynav[dask]"); this process
@@ -51,8 +61,24 @@ examples:
   relaynav build-db --scene poster-wall --out db/poster          # 300 views
   relaynav build-db --scene poster-wall --count 50 --out db/small --quiet
   relaynav build-db --images my_photos/ --K 1000,1000,640,360 --out db/photos
-  relaynav build-db --scene poster-wall --out db/poster --resume  # after an interruption
+  relaynav build-db --out db/poster --resume                      # after an interruption
+  relaynav build-db --scene poster-wall --count 50 --out db/small --overwrite
   relaynav build-db --scene relief-blocks --out db/blocks --workers 2"""
+
+
+#: Options stored in the database's settings: (option, attribute, path in the settings, default).
+#: Their defaults are applied here, not by argparse, so that a resume knows which were given.
+SETTING_OPTIONS = (
+    ("--count", "count", ("source", "count"), 300),
+    ("--seed", "seed", ("source", "seed"), 0),
+    ("--width", "width", ("source", "width"), 320),
+    ("--height", "height", ("source", "height"), 240),
+    ("--top-k", "top_k", ("build", "top_k"), 8),
+    ("--min-inliers", "min_inliers", ("build", "match", "min_inliers"), 30),
+    ("--max-keypoints", "max_keypoints", ("build", "feature", "max_keypoints"), 800),
+    ("--semi-local", "semi_local", ("build", "index", "semi_local"), False),
+)
+SWEEP_ONLY = ("--count", "--seed", "--width", "--height")
 
 
 def register(subparsers) -> None:
@@ -61,20 +87,28 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("build-db", help="build an image database (sweep of a scene or a folder of images)",
                               description=DESCRIPTION, epilog=EPILOG,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    src = p.add_mutually_exclusive_group(required=True)
+    src = p.add_mutually_exclusive_group()
     src.add_argument("--scene", help="render a sweep of this scene: a built-in name (poster-wall, relief-blocks) or a scene file")
     src.add_argument("--images", metavar="DIR", help="index the images of DIR instead (any format OpenCV reads; copies keep their names)")
     p.add_argument("--out", required=True, metavar="DB_DIR", help="database directory to create")
-    p.add_argument("--count", type=int, default=300, help="sweep views to render (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sweep (default 0)")
-    p.add_argument("--width", type=int, default=320, help="sweep render width, px (default 320)")
-    p.add_argument("--height", type=int, default=240, help="sweep render height, px (default 240)")
-    p.add_argument("--top-k", type=int, default=8, help="retrieved images verified per image (default 8)")
-    p.add_argument("--min-inliers", type=int, default=30, help="inliers for a graph edge (default 30)")
-    p.add_argument("--max-keypoints", type=int, default=800, help="Harris budget per image (default 800)")
-    p.add_argument("--semi-local", action="store_true", help="semi-local constraints in retrieval votes")
-    p.add_argument("--K", metavar="FX,FY,CX,CY", help="intrinsics of the --images camera, px")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted build in --out")
+    p.add_argument("--count", type=int, help="sweep views to render (default 300)")
+    p.add_argument("--seed", type=int, help="seed of the sweep (default 0)")
+    p.add_argument("--width", type=int, help="sweep render width, px (default 320)")
+    p.add_argument("--height", type=int, help="sweep render height, px (default 240)")
+    p.add_argument("--top-k", type=int, help="retrieved images verified per image (default 8)")
+    p.add_argument("--min-inliers", type=int, help="inliers for a graph edge (default 30)")
+    p.add_argument("--max-keypoints", type=int, help="Harris budget per image (default 800)")
+    p.add_argument("--semi-local", action="store_true", default=None,
+                   help="semi-local constraints in retrieval votes")
+    p.add_argument("--K", metavar="FX,FY,CX,CY",
+                   help="intrinsics of the --images camera, px (a --scene sweep's come from the renderer)")
+    p.add_argument("--strict", action="store_true",
+                   help="stop on an unreadable file of --images (default: skip it with a warning)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="continue the interrupted or failed build in --out with its stored settings")
+    again.add_argument("--overwrite", action="store_true",
+                       help="replace the database in --out (finished or not) by a new build")
     p.add_argument("--quiet", action="store_true",
                    help="no progress bars (they are shown only when standard error is a terminal)")
     dist = p.add_mutually_exclusive_group()
@@ -88,12 +122,140 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from relaynav.database import BuildConfig, FolderSource, IndexConfig, SweepSource, build_database
+def _setting(settings: dict, path: tuple):
+    for key in path:
+        if not isinstance(settings, dict) or key not in settings:
+            return None
+        settings = settings[key]
+    return settings
+
+
+def _check_options(args) -> None:
+    """Options that do not apply to the source (one meaning per option, nothing ignored)."""
+    if args.scene is not None and args.K is not None:
+        raise InputError(f"--K does not apply to --scene {args.scene}: a simulated sweep's intrinsics come "
+                         "from the renderer (they are stored with each view); --K is for --images")
+    if args.images is not None:
+        given = [opt for opt, attr, _, _ in SETTING_OPTIONS if opt in SWEEP_ONLY and getattr(args, attr) is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to --scene sweeps "
+                             f"only, not to --images {args.images}")
+    if args.strict and args.scene is not None:
+        raise InputError("--strict applies to --images folders only (a sweep renders every view)")
+    for opt, attr, _, _ in SETTING_OPTIONS:
+        v = getattr(args, attr)
+        if isinstance(v, int) and not isinstance(v, bool) and v < (2 if opt == "--count" else 1):
+            raise InputError(f"{opt} must be >= {2 if opt == '--count' else 1}, got {v}")
+
+
+def _resume_sources(args, existing):
+    """``(source, config)`` of a resume, from the stored settings; the options given must
+    agree with them (else :class:`InputError` naming each option that differs)."""
+    import numpy as np
+
+    from relaynav.database import BuildConfig, FolderSource, SweepSource
+    from relaynav.database.build import SCHEMA_VERSION
+
+    out, stored = args.out, existing.settings
+    if stored.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{out} was begun by another relaynav version (database schema "
+                         f"{stored.get('schema_version')}, this one writes {SCHEMA_VERSION}): it cannot be "
+                         "resumed; pass --overwrite to build it anew")
+    kind = _setting(stored, ("source", "kind"))
+    diffs = []
+    if kind == "sweep":
+        if args.images is not None:
+            diffs.append(f"--images {args.images} (the database is a sweep of --scene {stored['source']['scene']})")
+        if args.K is not None:
+            diffs.append("--K (a sweep's intrinsics come from the renderer)")
+    elif kind == "folder":
+        if args.scene is not None:
+            diffs.append(f"--scene {args.scene} (the database is of --images {stored['source']['folder']})")
+        for opt in SWEEP_ONLY:
+            attr = opt.lstrip("-")
+            if getattr(args, attr) is not None:
+                diffs.append(f"{opt} (a sweep option; the database is of --images {stored['source']['folder']})")
+    else:
+        raise InputError(f"{out}: its stored settings name no known image source ({kind!r}); "
+                         "pass --overwrite to build it anew")
+    for opt, attr, path, _ in SETTING_OPTIONS:
+        given, have = getattr(args, attr), _setting(stored, path)
+        if given is not None and (kind == "sweep" or opt not in SWEEP_ONLY) and given != have:
+            diffs.append(f"{opt} {given} (built with {have})")
+    if kind == "sweep":
+        scene = existing.scene_file or stored["source"]["scene"]
+        source = SweepSource(scene, count=stored["source"]["count"], seed=stored["source"]["seed"],
+                             width=stored["source"]["width"], height=stored["source"]["height"])
+        if args.scene is not None:
+            asked = SweepSource(args.scene, count=2)
+            if (asked.scene.name, asked.scene_file) != (source.scene.name, source.scene_file):
+                diffs.append(f"--scene {args.scene} (built from {scene})")
+    else:
+        from pathlib import Path
+
+        folder = stored["source"]["folder"]
+        if args.images is not None and Path(args.images).resolve() != Path(folder):
+            diffs.append(f"--images {args.images} (built from {folder})")
+        K_stored = stored["source"].get("K")
+        if args.K is not None:
+            K = parse_intrinsics(args.K)
+            if K_stored is None or not np.allclose(K, np.array(K_stored), rtol=0, atol=1e-9):
+                diffs.append(f"--K {args.K} (built with " +
+                             ("the 60-degree field-of-view guess)" if K_stored is None else
+                              f"fx,fy,cx,cy {K_stored[0][0]:g},{K_stored[1][1]:g},{K_stored[0][2]:g},"
+                              f"{K_stored[1][2]:g})"))
+        source = None if diffs else FolderSource(folder, K=None if K_stored is None else np.array(K_stored),
+                                                 strict=args.strict)
+    if diffs:
+        if source is not None:
+            source.close()
+        raise InputError(f"cannot resume {out} with other settings than it was begun with: {'; '.join(diffs)}. "
+                         "Leave these options out to resume it as it was begun, or pass --overwrite to "
+                         "build it anew with them")
+    return source, BuildConfig.from_settings(stored["build"])
+
+
+def _new_sources(args):
+    from relaynav.database import BuildConfig, FolderSource, IndexConfig, SweepSource
     from relaynav.features import FeatureConfig, MatchConfig
 
-    if args.count < 1 or args.top_k < 1:
-        raise InputError(f"--count and --top-k must be >= 1, got {args.count}, {args.top_k}")
+    v = {attr: (default if getattr(args, attr) is None else getattr(args, attr))
+         for _, attr, _, default in SETTING_OPTIONS}
+    config = BuildConfig(feature=FeatureConfig(max_keypoints=v["max_keypoints"]),
+                         match=MatchConfig(min_inliers=v["min_inliers"]),
+                         index=IndexConfig(semi_local=v["semi_local"]), top_k=v["top_k"])
+    if args.scene:
+        source = SweepSource(args.scene, count=v["count"], seed=v["seed"], width=v["width"], height=v["height"])
+    else:
+        source = FolderSource(args.images, K=None if args.K is None else parse_intrinsics(args.K),
+                              strict=args.strict)
+    return source, config
+
+
+def _interrupted(out) -> str:
+    """What a Ctrl-C left in ``out`` and how to go on."""
+    from relaynav.database.build import existing_build
+
+    try:
+        existing = existing_build(out)
+    except RelaynavError:
+        existing = None
+    if existing is None or existing.state == "not started":
+        return (f"interrupted before the build began; nothing to resume in {out} "
+                "(run the command again, with --overwrite if it says the database exists)")
+    if existing.state == "complete":
+        return f"interrupted after the build finished: {out} is complete"
+    return (f"interrupted: {out} keeps the {existing.n_images} images and {existing.n_pairs_tried} pairs "
+            f"done so far and stays valid; continue it with `relaynav build-db --out {out} --resume`")
+
+
+def run(args) -> int:
+    from relaynav.database.build import (
+        FolderSource, build_database, existing_build, format_skipped, refuse_existing, remove_database,
+    )
+    from relaynav.database.store import db_file
+
+    _check_options(args)
     progress = not args.quiet and sys.stderr.isatty()
     distributed = args.workers is not None or args.scheduler is not None
     if distributed:
@@ -104,27 +266,54 @@ def run(args) -> int:
         import_distributed()  # fail before rendering anything if Dask is missing
     elif args.image_transport != "auto":
         raise InputError("--image-transport needs --workers or --scheduler")
-    config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints),
-                         match=MatchConfig(min_inliers=args.min_inliers),
-                         index=IndexConfig(semi_local=args.semi_local), top_k=args.top_k)
-    if args.scene:
-        source = SweepSource(args.scene, count=args.count, seed=args.seed, width=args.width, height=args.height)
+    try:
+        existing = existing_build(args.out)
+    except DatabaseError as exc:
+        if not args.overwrite:
+            raise DatabaseError(f"{exc}; --overwrite replaces it") from None
+        existing = None  # unreadable: replaced below all the same
+    if args.resume and existing is not None and existing.state == "complete":
+        print(f"database {args.out} is already complete ({existing.n_images} images): nothing to resume "
+              "(--overwrite builds it anew)")
+        return 0
+    if args.resume and existing is not None and existing.state == "unfinished":
+        source, config = _resume_sources(args, existing)
+    elif args.scene is None and args.images is None:
+        if args.resume:
+            raise InputError(f"nothing to resume in {args.out}: " + (
+                "it holds no image database" if existing is None else
+                "its build was interrupted before its settings were stored") +
+                "; build one with --scene NAME or --images DIR" + ("" if existing is None else " and --overwrite"))
+        raise InputError("give the images: --scene NAME (a sweep of a scene) or --images DIR (a folder)")
     else:
-        source = FolderSource(args.images, K=None if args.K is None else parse_intrinsics(args.K))
-    if distributed:
-        rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=progress,
-                                         workers=args.workers, scheduler=args.scheduler,
-                                         image_transport=args.image_transport)
-        print(f"dask: {rep.n_workers} workers; worker compute: images {rep.image_task_s:.1f} s, "
-              f"retrieval {rep.retrieval_task_s:.1f} s, pairs {rep.pair_task_s:.1f} s")
-    else:
-        rep = build_database(source, args.out, config, resume=args.resume, progress=progress)
+        if existing is not None and not args.resume and not args.overwrite:
+            refuse_existing(args.out, existing)
+        source, config = _new_sources(args)
+    if args.overwrite and db_file(args.out).is_file():
+        remove_database(args.out)
+    skipped = getattr(source, "skipped", ())
+    if skipped:
+        print(f"warning: skipped {len(skipped)} unreadable file(s) of {source.folder} "
+              f"({format_skipped(skipped)}); {len(source)} image(s) used (--strict to stop instead)",
+              file=sys.stderr)
+    try:
+        if distributed:
+            rep = build_database_distributed(source, args.out, config, resume=args.resume, progress=progress,
+                                             workers=args.workers, scheduler=args.scheduler,
+                                             image_transport=args.image_transport)
+            print(f"dask: {rep.n_workers} workers; worker compute: images {rep.image_task_s:.1f} s, "
+                  f"retrieval {rep.retrieval_task_s:.1f} s, pairs {rep.pair_task_s:.1f} s")
+        else:
+            rep = build_database(source, args.out, config, resume=args.resume, progress=progress)
+    except KeyboardInterrupt:
+        print(f"relaynav build-db: {_interrupted(args.out)}", file=sys.stderr)
+        return 130
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")
-    if not args.scene:
+    if isinstance(source, FolderSource):
         print(f"images: PNG copies under your file names in {rep.db_dir / 'images'} (a non-PNG file's "
-              f"copy is NAME.EXT.png); the originals in {args.images} are untouched")
+              f"copy is NAME.EXT.png); the originals in {source.folder} are untouched")
     print(f"time: images {rep.time_images_s:.1f} s, index {rep.time_index_s:.1f} s, "
           f"pairs {rep.time_pairs_s:.1f} s, total {rep.time_total_s:.1f} s")
     return 0

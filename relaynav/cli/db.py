@@ -1,4 +1,4 @@
-"""``relaynav db info DB_DIR [--check]``: summary and integrity check of an image database;
+"""``relaynav db info DB_DIR [--check] [--json]``: summary and integrity check of an image database;
 ``relaynav db calibrate DB_DIR``: estimate the camera's K from the database (planar
 self-calibration) and store it for ``relaynav run --db`` and ``relaynav query``."""
 
@@ -18,15 +18,18 @@ examples:
   relaynav db calibrate DB_DIR"""
 
 INFO_DESCRIPTION = """\
-Summary of an image database: numbers of images, verified pairs and graph edges, the
-graph's connected components, the cameras and the build settings. With --check, also
-decode and checksum every stored blob and check every image file (exit status 1 and a
-line per problem on standard error if any)."""
+Summary of an image database: its state (complete, or unfinished and how to resume it),
+numbers of images, verified pairs and graph edges, the graph's connected components, the
+cameras, the self-calibrated K with its standard deviation (after db calibrate) and the
+build settings. --json prints all of it as one JSON object. With --check, also decode
+and checksum every stored blob and check every image file (exit status 1 and a line per
+problem on standard error if any; with --json, the problems are in the object too)."""
 
 INFO_EPILOG = """\
 examples:
   relaynav db info DB_DIR
-  relaynav db info DB_DIR --check"""
+  relaynav db info DB_DIR --check
+  relaynav db info DB_DIR --json"""
 
 CALIBRATE_DESCRIPTION = """\
 Estimate the camera's intrinsics K from the database alone: planar self-calibration
@@ -49,6 +52,8 @@ def register(subparsers) -> None:
     info.add_argument("db_dir", metavar="DB_DIR", help="the image database directory")
     info.add_argument("--check", action="store_true",
                       help="decode and checksum every blob, check every image file (exit 1 on a problem)")
+    info.add_argument("--json", action="store_true",
+                      help="print the summary as JSON: state, counts, cameras, calibrated K, settings")
     info.set_defaults(func=run_info)
     cal = sub.add_parser("calibrate", help="estimate K from the verified collineations and store it",
                          description=CALIBRATE_DESCRIPTION, epilog=CALIBRATE_EPILOG,
@@ -81,16 +86,32 @@ def run_calibrate(args) -> int:
 
 
 def run_info(args) -> int:
-    from relaynav.database import check_database, database_info
+    import json
 
-    if args.check:
-        problems = check_database(args.db_dir)
-        if problems:
-            for msg in problems:
-                print(f"problem: {msg}", file=sys.stderr)
-            print(f"check: {len(problems)} problem(s) in {args.db_dir}", file=sys.stderr)
+    from relaynav.database import check_database, database_info
+    from relaynav.errors import DatabaseError
+
+    problems = check_database(args.db_dir) if args.check else []
+    for msg in problems:
+        print(f"problem: {msg}", file=sys.stderr)
+    if problems:
+        print(f"check: {len(problems)} problem(s) in {args.db_dir}", file=sys.stderr)
+        if not args.json:
             return 1
-    for line in database_info(args.db_dir).lines():
+    try:
+        info = database_info(args.db_dir)
+    except DatabaseError:
+        if not problems:
+            raise
+        print(json.dumps({"db_dir": str(args.db_dir), "problems": problems}, indent=1))  # too damaged to sum up
+        return 1
+    if args.json:
+        doc = info.to_dict()
+        if args.check:
+            doc["problems"] = problems
+        print(json.dumps(doc, indent=1))
+        return 1 if problems else 0
+    for line in info.lines():
         print(line)
     if args.check:
         print("check: ok (every blob decodes with its checksum, every image file present and unchanged)")

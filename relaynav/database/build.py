@@ -169,6 +169,19 @@ class SweepSource:
         return {"kind": "sweep", "scene": self.scene.name, "count": self.count, "seed": self.seed,
                 "width": self.width, "height": self.height}
 
+    def describe(self) -> str:
+        return f"the sweep of {self.scene.name} (--count {self.count})"
+
+    @property
+    def scene_file(self) -> str | None:
+        """The absolute path of the scene's file when it is not a built-in scene (a resume
+        finds the scene there; a built-in one is found by its name)."""
+        from relaynav.sim.scene import SCENES_DIR
+
+        path = Path(self.scene.path).resolve()
+        builtin = path.parent == Path(SCENES_DIR).resolve() and path.stem == self.scene.name
+        return None if builtin else str(path)
+
     def __len__(self) -> int:
         return self.count
 
@@ -192,6 +205,23 @@ class SweepSource:
             self._sim = None
 
 
+def _in_a_database(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is a database's stored copy (``DB/images/...`` next to
+    ``DB/database.sqlite``) inside ``folder``: a database built inside its own image folder
+    does not read its copies back on a resume."""
+    for parent in list(path.relative_to(folder).parents)[:-1]:  # below the folder ("." excluded)
+        d = folder / parent
+        if d.name == IMAGES_DIRNAME and db_file(d.parent).is_file():
+            return True
+    return False
+
+
+def format_skipped(skipped, limit: int = 5) -> str:
+    """``a.png (empty file), b.jpg (...)``: the first ``limit`` skipped files and a count of the rest."""
+    shown = ", ".join(f"{name} ({why})" for name, why in list(skipped)[:limit])
+    return shown + (f" and {len(skipped) - limit} more" if len(skipped) > limit else "")
+
+
 class FolderSource:
     """The images of a folder in any format OpenCV reads (PNG, JPEG, PGM/PPM, TIFF, BMP,
     WebP...; recursively, sorted by relative path). The database stores a PNG copy of
@@ -200,17 +230,49 @@ class FolderSource:
     ``K`` (3, 3) applies to every image; without it each image size gets the guess of a
     60 degree vertical field of view centred at ``((W-1)/2, (H-1)/2)`` (stored with
     ``K_source = "guess:vfov60"``).
+
+    Every file is decoded once when the source is made: the unreadable ones (empty,
+    damaged, not an image) are left out and listed in ``skipped`` (``(relative name,
+    reason)``), so that one bad file among many does not stop a build; ``strict`` raises
+    :class:`InputError` naming them instead. ``files`` and the image indices are those of
+    the readable files, whatever engine reads them later. The copies of a database built
+    inside the folder (``DB/images/``) are not images of the folder.
     """
 
-    def __init__(self, folder: str | Path, K: np.ndarray | None = None):
+    def __init__(self, folder: str | Path, K: np.ndarray | None = None, strict: bool = False):
+        from relaynav.image_files import image_problem
+
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise InputError(f"image folder {self.folder} does not exist")
-        self.files = sorted(p for p in self.folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
-        if not self.files:
+        candidates = sorted(p for p in self.folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+                            and not _in_a_database(p, self.folder))
+        if not candidates:
             raise InputError(f"no images in {self.folder} (looked for the formats OpenCV reads: "
                              f"{', '.join(s.lstrip('.') for s in IMAGE_SUFFIXES)})")
+        from relaynav.sim.native_output import native_output_quiet
+
+        files, skipped = [], []
+        with native_output_quiet():  # a damaged file's decoder prints on fd 2 (libpng): the reason is ours
+            for path in candidates:
+                problem = image_problem(path)
+                if problem is None:
+                    files.append(path)
+                else:
+                    skipped.append((str(path.relative_to(self.folder)), problem))
+        self.files, self.skipped = files, tuple(skipped)
+        if skipped and strict:
+            raise InputError(f"{len(skipped)} unreadable image file(s) in {self.folder}: "
+                             f"{format_skipped(self.skipped)} (without --strict they are skipped)")
+        if not files:
+            raise InputError(f"no readable images in {self.folder}: {format_skipped(self.skipped)}")
         self.K = None if K is None else np.asarray(K, float).reshape(3, 3)
+
+    def describe(self) -> str:
+        text = f"the image folder {self.folder}"
+        if self.skipped:
+            text += f" ({len(self.skipped)} unreadable file(s) skipped: {format_skipped(self.skipped)})"
+        return text
 
     def settings(self) -> dict:
         return {"kind": "folder", "folder": str(self.folder.resolve()), "count": len(self.files),
@@ -261,6 +323,81 @@ class BuildReport:
     time_index_s: float
     time_pairs_s: float
     time_total_s: float
+    skipped: tuple = ()   # (name, reason) of the source's unreadable files, left out
+
+
+#: ``meta`` key of a sweep's scene file (absent for a built-in scene): where a resume finds it.
+SCENE_FILE_META = "sweep_scene_file"
+
+
+@dataclass(frozen=True)
+class ExistingBuild:
+    """What a database directory already holds (:func:`existing_build`).
+
+    ``state``: ``"complete"`` (the graph is written), ``"unfinished"`` (interrupted or
+    failed: resumable), ``"not started"`` (the file exists but its build settings were
+    never committed). ``settings``: the stored build settings ({} when not started);
+    ``scene_file``: a sweep's scene file, if not a built-in scene.
+    """
+
+    db_dir: Path
+    state: str
+    n_images: int
+    n_pairs_tried: int
+    settings: dict
+    scene_file: str | None
+
+    def summary(self) -> str:
+        if self.state == "complete":
+            return f"a finished database of {self.n_images} images"
+        if self.state == "unfinished":
+            return (f"an unfinished build ({self.n_images} images, {self.n_pairs_tried} pairs tried so far; "
+                    f"continue it with `relaynav build-db --out {self.db_dir} --resume`)")
+        return "a build interrupted before its settings were stored (nothing to resume)"
+
+
+def existing_build(db_dir: str | Path) -> ExistingBuild | None:
+    """The build in ``db_dir``, or None when it holds no database file."""
+    db_dir = Path(db_dir)
+    if not db_file(db_dir).is_file():
+        return None
+    with DatabaseStore(db_dir) as st:
+        settings = st.settings()
+        state = st.get_meta("build_state")
+        return ExistingBuild(
+            db_dir, "not started" if not settings else "complete" if state == "complete" else "unfinished",
+            st.count("images"), st.count("matches"), settings, st.get_meta(SCENE_FILE_META))
+
+
+def refuse_existing(db_dir, existing: ExistingBuild) -> None:
+    """Raise the :class:`DatabaseError` of a new build asked where a database exists
+    (it is never clobbered): what it holds and which option to use."""
+    how = ("pass --overwrite to replace it" if existing.state == "complete" else
+           "pass --resume to continue it (its stored settings are used), --overwrite to start "
+           "again" if existing.state == "unfinished" else "pass --overwrite to start again")
+    raise DatabaseError(f"{db_dir} already holds a database, {existing.summary()}: {how}, or choose another --out")
+
+
+def remove_database(db_dir: str | Path) -> None:
+    """Delete the database in ``db_dir``: its SQLite file (and WAL files) and ``images/``.
+
+    Nothing else of the directory is touched; a directory without a database file is
+    left as it is (raises :class:`DatabaseError`: it may be anything).
+    """
+    import shutil
+
+    db_dir = Path(db_dir)
+    path = db_file(db_dir)
+    if not path.is_file():
+        raise DatabaseError(f"{db_dir} holds no image database ({path.name} not found): nothing to overwrite")
+    # the images first: a database file without its images is still a database to overwrite
+    if (db_dir / IMAGES_DIRNAME).is_dir():
+        shutil.rmtree(db_dir / IMAGES_DIRNAME)
+    for suffix in ("-wal", "-shm", "-journal"):
+        side = path.with_name(path.name + suffix)
+        if side.exists():
+            side.unlink()
+    path.unlink()
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -505,7 +642,8 @@ def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
 
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
                    progress: bool = True, callback: Callable[[str, int], None] | None = None,
-                   commit_every: int = COMMIT_EVERY, threads: int = BUILD_THREADS) -> BuildReport:
+                   commit_every: int = COMMIT_EVERY, threads: int = BUILD_THREADS,
+                   overwrite: bool = False) -> BuildReport:
     """Build (or resume building) an image database in ``out_dir`` (see module doc).
 
     Parameters
@@ -527,18 +665,29 @@ def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfi
         Units (images, pairs) per transaction without a callback.
     threads : int
         Threads of the engine (:class:`SerialEngine`; the database does not depend on it).
+    overwrite : bool
+        Replace the database ``out_dir`` holds (finished or not) by a new build
+        (:func:`remove_database`); not with ``resume``.
 
     Raises
     ------
+    InputError
+        The source has fewer than 2 images (nothing is created), ``resume`` with ``overwrite``.
     DatabaseError
-        ``out_dir`` already holds a database and ``resume`` is False; settings differ
-        from the interrupted build's; the database cannot be written.
+        ``out_dir`` already holds a database and neither ``resume`` nor ``overwrite`` is
+        given; settings differ from the interrupted build's; the database cannot be written.
 
     See Also
     --------
     relaynav.database.distributed.build_database_distributed : the same build, its
         stages computed on a Dask cluster (same database).
     """
+    if overwrite:
+        if resume:
+            raise InputError("resume and overwrite exclude each other: resume continues the database, "
+                             "overwrite replaces it")
+        if db_file(out_dir).is_file():
+            remove_database(out_dir)
     return run_build(source, out_dir, config, resume, progress, callback, SerialEngine(threads), commit_every)
 
 
@@ -556,10 +705,13 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
     every = 1 if callback is not None else int(commit_every)
     out_dir = Path(out_dir)
     try:
-        exists = db_file(out_dir).is_file()
-        if exists and not resume:
-            raise DatabaseError(f"{out_dir} already holds a database: pass --resume to continue it, "
-                                "or choose another --out")
+        if len(source) < 2:  # before anything is created: no half-built database is left
+            describe = getattr(source, "describe", None)
+            raise InputError(f"a database needs at least 2 images, "
+                             f"{describe() if describe else 'the source'} has {len(source)}")
+        existing = existing_build(out_dir)
+        if existing is not None and not resume:
+            refuse_existing(out_dir, existing)
         settings = json.loads(json.dumps(
             {"build": config.to_settings(), "source": source.settings(), "schema_version": SCHEMA_VERSION}))
         whitening = default_whitening()
@@ -578,6 +730,9 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                     if fo.get(k) != fn.get(k)]
             raise DatabaseError(f"cannot resume {out_dir}: its build settings differ ({'; '.join(diff)})")
         if not old:  # settings last: their presence means the set-up committed
+            scene_file = getattr(source, "scene_file", None)
+            if scene_file is not None:
+                store.set_meta(SCENE_FILE_META, scene_file)
             store.write_whitening(whitening)
             if vocabulary is not None:
                 store.write_array("vocabulary", vocabulary.to_array())
@@ -595,6 +750,15 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         # 1. images
         t_img = time.perf_counter()
         have = set(store.image_ids())
+        name_of = getattr(source, "name", None)
+        if name_of is not None and have:
+            # a folder whose readable files changed would shift the ids: refuse, do not mix
+            for rec in store.read_images():
+                now = name_of(rec.image_id - 1) if rec.image_id <= len(source) else None
+                if now != rec.source:
+                    raise DatabaseError(f"cannot resume {out_dir}: its image {rec.image_id} is {rec.source}, "
+                                        f"the folder's image {rec.image_id} is now {now or '(none)'}; the folder "
+                                        "changed since the build began: pass --overwrite to build it anew")
         todo = [i for i in range(len(source)) if i + 1 not in have]
         added = 0
         try:
@@ -615,7 +779,8 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         t_idx = time.perf_counter()
         ids = store.image_ids()
         if len(ids) < 2:
-            raise DatabaseError(f"a database needs at least 2 images, {out_dir} has {len(ids)}")
+            raise DatabaseError(f"a database needs at least 2 images, only {len(ids)} of the source's "
+                                f"{len(source)} were stored in {out_dir}")
         if vocabulary is not None:
             words = dict(store.iter_words())
             if sorted(words) != ids:
@@ -656,7 +821,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         store.finish_writing()
         return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
-                           time.perf_counter() - t0)
+                           time.perf_counter() - t0, tuple(getattr(source, "skipped", ())))
     finally:
         try:
             engine.close()

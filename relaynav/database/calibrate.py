@@ -52,7 +52,8 @@ def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_in
     :func:`~relaynav.geometry.self_calibration.all_pairs.refine_intrinsics_all_pairs`), which
     keeps no chain of collineations at all. ``K_init``: the start (default the stored camera K,
     for a folder of user images a guess). Raises :class:`DegenerateGeometryError` when no
-    reference's views determine K, :class:`DatabaseError` for several cameras or no pairs.
+    reference's views determine K, :class:`DatabaseError` for an unfinished build, several
+    cameras or no pairs.
     """
     from relaynav.database.store import DatabaseStore
     from relaynav.errors import DegenerateGeometryError
@@ -61,9 +62,17 @@ def calibrate_database(db_dir, *, n_references: int = 5, max_hops: int = 2, K_in
     from relaynav.geometry.self_calibration.view_graph import collineations_to_reference
 
     with DatabaseStore(db_dir) as st:
+        if st.get_meta("build_state") != "complete":
+            # its cameras and pairs are those of the images done so far (none, maybe)
+            raise DatabaseError(f"{db_dir} is an unfinished build ({st.count('images')} images, "
+                                f"{st.count('matches')} pairs tried so far): finish it with "
+                                f"`relaynav build-db --out {db_dir} --resume`, then calibrate")
         cams = st.read_cameras()
         if len(cams) != 1:
-            raise DatabaseError(f"{db_dir}: self-calibration needs one camera, the database has {len(cams)}")
+            sizes = ", ".join(f"{w}x{h}" for w, h in st.conn.execute(
+                "SELECT width, height FROM cameras ORDER BY camera_id"))
+            raise DatabaseError(f"{db_dir}: self-calibration needs the images of one camera (one size and K), "
+                                f"the database has {len(cams)} cameras ({sizes or 'none'})")
         K_nom = np.array(next(iter(cams.values())))
         images = st.read_images()
         size = (images[0].width, images[0].height)

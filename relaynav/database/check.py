@@ -24,8 +24,29 @@ from relaynav.errors import DatabaseError
 
 
 @dataclass(frozen=True)
+class CameraInfo:
+    """One row of ``cameras``: image size (px), ``K`` (3, 3) px and where K came from
+    (``user``, ``guess:vfov60``, ``simulator:<renderer>``)."""
+
+    camera_id: int
+    width: int
+    height: int
+    K: np.ndarray
+    K_source: str
+
+    def to_dict(self) -> dict:
+        return {"camera_id": self.camera_id, "width": self.width, "height": self.height,
+                "K": self.K.tolist(), "K_source": self.K_source}
+
+
+@dataclass(frozen=True)
 class DatabaseInfo:
-    """Summary of a database (``relaynav db info``)."""
+    """Summary of a database (``relaynav db info``).
+
+    ``state``: ``complete``, ``unfinished`` (interrupted or failed: resumable) or ``not
+    started`` (no settings stored); ``build_state`` the raw ``meta`` value.
+    ``calibration``: the stored self-calibration (``relaynav db calibrate``), or None.
+    """
 
     db_dir: Path
     schema_version: int
@@ -38,40 +59,126 @@ class DatabaseInfo:
     n_edges: int
     component_sizes: tuple
     settings: dict = field(default_factory=dict)
+    cameras: tuple = ()
+    calibration: object = None   # DatabaseCalibration | None
+
+    @property
+    def state(self) -> str:
+        if not self.settings:
+            return "not started"
+        return "complete" if self.build_state == "complete" else "unfinished"
+
+    def to_dict(self) -> dict:
+        """JSON-able summary (``relaynav db info --json``)."""
+        cal = self.calibration
+        return {
+            "db_dir": str(self.db_dir), "schema_version": self.schema_version, "state": self.state,
+            "build_state": self.build_state,
+            "resume": f"relaynav build-db --out {self.db_dir} --resume" if self.state == "unfinished" else None,
+            "n_images": self.n_images, "n_keypoints": self.n_keypoints, "n_pairs_tried": self.n_pairs_tried,
+            "n_pairs_verified": self.n_pairs_verified, "n_edges": self.n_edges,
+            "component_sizes": list(self.component_sizes),
+            "cameras": [c.to_dict() for c in self.cameras],
+            "calibration": None if cal is None else {
+                "K": cal.K.tolist(), "fx": cal.K[0, 0], "fy": cal.K[1, 1], "cx": cal.K[0, 2], "cy": cal.K[1, 2],
+                "std_px": dict(zip(("fx", "fy", "cx", "cy"), map(float, cal.std_px))), "n_views": cal.n_views,
+                "reference_image_id": cal.reference_image_id, "message": cal.message},
+            "settings": self.settings,
+        }
 
     def lines(self) -> list[str]:
         comps = self.component_sizes
         shown = ", ".join(map(str, comps[:10])) + (" ..." if len(comps) > 10 else "")
-        s = self.settings
+        state = {"complete": "complete",
+                 "unfinished": f"unfinished ({self.build_state}): continue it with "
+                               f"`relaynav build-db --out {self.db_dir} --resume`",
+                 "not started": "not started (no build settings stored): build it anew with "
+                                "relaynav build-db ... --overwrite"}[self.state]
         out = [f"database       {self.db_dir}",
                f"schema         {self.schema_version} (this relaynav reads <= {SCHEMA_VERSION})",
-               f"build state    {self.build_state}",
-               f"images         {self.n_images} ({self.n_cameras} camera(s)), {self.n_keypoints} keypoints",
-               f"pairs          {self.n_pairs_tried} tried, {self.n_pairs_verified} verified",
-               f"graph          {self.n_edges} edges, {len(comps)} component(s) of size {shown}"]
-        for key in ("source", "build"):
-            if key in s:
-                out.append(f"{key:<14} {s[key]}")
+               f"state          {state}",
+               f"images         {self.n_images} ({self.n_cameras} camera(s)), {self.n_keypoints} keypoints"]
+        for k, c in enumerate(self.cameras):
+            K = c.K
+            out.append(f"{'cameras' if k == 0 else '':<14} {c.camera_id}: {c.width}x{c.height}  fx {K[0, 0]:.2f}  "
+                       f"fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f} px  (K from {_k_source(c.K_source)})")
+        cal = self.calibration
+        if cal is None:
+            out.append(f"calibrated K   none (relaynav db calibrate {self.db_dir})")
+        else:
+            K, s = cal.K, cal.std_px
+            out.append(f"calibrated K   fx {K[0, 0]:.2f} +- {s[0]:.2f}  fy {K[1, 1]:.2f} +- {s[1]:.2f}  "
+                       f"cx {K[0, 2]:.2f} +- {s[2]:.2f}  cy {K[1, 2]:.2f} +- {s[3]:.2f} px  "
+                       f"(from {cal.n_views} views)")
+        out += [f"pairs          {self.n_pairs_tried} tried, {self.n_pairs_verified} verified",
+                f"graph          {self.n_edges} edges, {len(comps)} component(s) of size {shown}"]
+        src = self.settings.get("source")
+        if isinstance(src, dict):
+            out.append(f"source         {_describe_source(src)}")
+        build = self.settings.get("build")
+        if isinstance(build, dict):
+            out.append(f"build          {_describe_build(build)}")
+        if self.settings:
+            out.append("               (every setting: relaynav db info --json)")
         return out
 
 
+def _k_source(K_source: str) -> str:
+    if K_source == "user":
+        return "the user (--K)"
+    if K_source.startswith("guess:vfov"):
+        return f"a guess: {K_source.split('vfov', 1)[1]} degree vertical field of view"
+    if K_source.startswith("simulator:"):
+        return f"the simulator ({K_source.split(':', 1)[1]} renderer)"
+    return K_source
+
+
+def _describe_source(src: dict) -> str:
+    kind = src.get("kind")
+    if kind == "sweep":
+        return (f"sweep of the scene {src.get('scene')}: {src.get('count')} views, seed {src.get('seed')}, "
+                f"{src.get('width')}x{src.get('height')} px")
+    if kind == "folder":
+        K = src.get("K")
+        k = ("K given: fx,fy,cx,cy " + ",".join(f"{v:g}" for v in (K[0][0], K[1][1], K[0][2], K[1][2]))
+             if K else "K guessed (60 degree vertical field of view)")
+        return f"image folder {src.get('folder')}: {src.get('count')} readable images, {k}"
+    return ", ".join(f"{k} {v}" for k, v in sorted(src.items()))
+
+
+def _describe_build(build: dict) -> str:
+    feat, match, index = build.get("feature", {}), build.get("match", {}), build.get("index", {})
+    parts = [f"top-k {build.get('top_k')}", f"min inliers {match.get('min_inliers')}",
+             f"max keypoints {feat.get('max_keypoints')}",
+             f"retrieval {index.get('method', 'kdtree')}" + (", semi-local" if index.get("semi_local") else "")]
+    return ", ".join(parts)
+
+
 def database_info(db_dir: str | Path) -> DatabaseInfo:
-    """Counts, graph components and settings (raises :class:`DatabaseError` if unreadable)."""
+    """Counts, graph components, cameras, calibration and settings (raises
+    :class:`DatabaseError` if unreadable)."""
+    from relaynav.database.calibrate import read_calibrated_K
+
     with DatabaseStore(db_dir) as st:
         try:
             g = nx.Graph()
             g.add_nodes_from(st.image_ids())
             g.add_edges_from((a, b) for a, b, _, _ in st.read_graph_edges())
             n_kp = int(st.conn.execute("SELECT COALESCE(SUM(rows), 0) FROM keypoints").fetchone()[0])
+            Ks = st.read_cameras()
+            cameras = tuple(CameraInfo(int(cid), int(w), int(h), Ks[int(cid)], str(src)) for cid, w, h, src in
+                            st.conn.execute("SELECT camera_id, width, height, K_source FROM cameras "
+                                            "ORDER BY camera_id"))
         except sqlite3.DatabaseError as exc:
             raise DatabaseError(f"{db_dir}: {exc}") from None
-        return DatabaseInfo(
+        info = dict(
             db_dir=Path(db_dir), schema_version=int(st.get_meta("schema_version", "0")),
             build_state=st.get_meta("build_state", "unknown"), n_images=st.count("images"),
             n_cameras=st.count("cameras"), n_keypoints=n_kp, n_pairs_tried=st.count("matches"),
             n_pairs_verified=st.count("two_view_geometries"), n_edges=st.count("graph_edges"),
             component_sizes=tuple(sorted((len(c) for c in nx.connected_components(g)), reverse=True)),
-            settings=st.settings())
+            settings=st.settings(), cameras=cameras)
+    return DatabaseInfo(**info, calibration=read_calibrated_K(db_dir))
 
 
 def _decode(problems: list, what: str, data, dtype, rows, cols, crc, expected):
@@ -99,7 +206,8 @@ def check_database(db_dir: str | Path) -> list[str]:
         except sqlite3.DatabaseError as exc:
             return [f"sqlite: {exc}"]
         if st.get_meta("build_state") != "complete":
-            problems.append(f"build incomplete (state {st.get_meta('build_state')!r}): resume it")
+            problems.append(f"build unfinished (state {st.get_meta('build_state')!r}): continue it with "
+                            f"`relaynav build-db --out {db_dir} --resume`")
         try:
             for row in c.execute("SELECT camera_id, rows, cols, dtype, data, crc32 FROM cameras"):
                 _decode(problems, f"cameras[{row[0]}].K", row[4], row[3], row[1], row[2], row[5],
