@@ -269,3 +269,36 @@ def test_resume_of_a_sweep_from_a_scene_file_needs_no_option(tmp_path, capsys):
     assert main(["build-db", "--out", str(out), "--resume", "--quiet"]) == 0
     assert "3 added" in capsys.readouterr().out
     same_tables(tmp_path / "ref", out)
+
+
+def test_a_failed_build_can_be_resumed_or_overwritten(views, tmp_path, capsys):
+    """A file damaged after the folder was read fails the build half-way: the database is
+    left unfinished and valid, says so, and is resumed (file restored) or replaced."""
+    from relaynav.database import BuildConfig, FolderSource, build_database
+    from relaynav.errors import InputError
+
+    folder = tmp_path / "photos"
+    shutil.copytree(views, folder)
+    out = tmp_path / "db"
+    source = FolderSource(folder)
+    original = (folder / "view07.png").read_bytes()
+    (folder / "view07.png").write_bytes(original[:2000])      # damaged after the scan
+    with pytest.raises(InputError, match="view07.png"):
+        build_database(source, out, BuildConfig(top_k=4), progress=False)
+    code, doc = info_json(out, capsys)
+    assert doc["state"] == "unfinished" and doc["n_images"] == 7   # the 7 views before it are kept
+
+    capsys.readouterr()
+    assert main(["build-db", "--out", str(out), "--resume", "--quiet"]) == 2   # the damaged file is skipped now
+    err = capsys.readouterr().err
+    assert f"now has {N_VIEWS - 1} readable images, the build began with {N_VIEWS}" in err and "--overwrite" in err
+    (folder / "view07.png").write_bytes(original)
+    assert main(["build-db", "--out", str(out), "--resume", "--quiet"]) == 0
+    assert info_json(out, capsys)[1]["n_images"] == N_VIEWS
+
+    (folder / "view07.png").write_bytes(original[:2000])
+    assert main(["build-db", "--images", str(folder), "--out", str(out), "--top-k", "4", "--overwrite",
+                 "--quiet"]) == 0
+    assert "skipped 1 unreadable file(s)" in capsys.readouterr().err
+    code, doc = info_json(out, capsys)
+    assert doc["state"] == "complete" and doc["n_images"] == N_VIEWS - 1

@@ -206,6 +206,10 @@ def _resume_sources(args, existing):
                               f"{K_stored[1][2]:g})"))
         source = None if diffs else FolderSource(folder, K=None if K_stored is None else np.array(K_stored),
                                                  strict=args.strict)
+        if source is not None and len(source) != stored["source"]["count"]:
+            raise InputError(f"cannot resume {out}: its image folder {folder} now has {len(source)} readable "
+                             f"images, the build began with {stored['source']['count']}; the folder changed "
+                             "(restore it to resume, or pass --overwrite to build anew from what it holds now)")
     if diffs:
         if source is not None:
             source.close()
@@ -247,6 +251,25 @@ def _interrupted(out) -> str:
         return f"interrupted after the build finished: {out} is complete"
     return (f"interrupted: {out} keeps the {existing.n_images} images and {existing.n_pairs_tried} pairs "
             f"done so far and stays valid; continue it with `relaynav build-db --out {out} --resume`")
+
+
+def _failed(exc: RelaynavError, out) -> RelaynavError:
+    """``exc`` with what the failed build left in ``out`` and how to go on, when it left
+    an unfinished build (one that began)."""
+    from relaynav.database.build import existing_build
+
+    try:
+        existing = existing_build(out)
+    except RelaynavError:
+        return exc
+    if existing is None or existing.state != "unfinished" or "--overwrite" in str(exc):
+        return exc
+    msg = (f"{exc}; {out} is left unfinished and valid ({existing.n_images} images so far): remove the "
+           f"cause and continue with `relaynav build-db --out {out} --resume`, or start again with --overwrite")
+    try:
+        return type(exc)(msg)
+    except TypeError:
+        return DatabaseError(msg)
 
 
 def run(args) -> int:
@@ -308,6 +331,8 @@ def run(args) -> int:
     except KeyboardInterrupt:
         print(f"relaynav build-db: {_interrupted(args.out)}", file=sys.stderr)
         return 130
+    except RelaynavError as exc:
+        raise _failed(exc, args.out) from None
     print(f"database {rep.db_dir}: {rep.n_images} images ({rep.n_images_added} added), "
           f"{rep.n_pairs_tried} pairs tried ({rep.n_pairs_added} in this run), {rep.n_pairs_verified} verified, "
           f"{rep.n_edges} graph edges")

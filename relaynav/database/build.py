@@ -45,8 +45,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sqlite3
 import time
 from collections import deque
+from contextlib import contextmanager
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -586,10 +588,17 @@ class SerialEngine:
         """Yield the results of the futures ``submit_all`` yields, in that order, with
         at most ``2 * threads`` in flight."""
         window: deque = deque()
-        for fut in submit_all:
-            window.append(fut)
-            if len(window) >= 2 * self.threads:
+        try:
+            for fut in submit_all:
+                window.append(fut)
+                if len(window) >= 2 * self.threads:
+                    yield window.popleft().result()
+        except Exception:
+            # an input that fails (an image file damaged since the scan): the units before
+            # it are stored first, so the failed build keeps all it did
+            while window:
                 yield window.popleft().result()
+            raise
         while window:
             yield window.popleft().result()
 
@@ -638,6 +647,21 @@ def _store_image(store: DatabaseStore, out_dir: Path, u: ImageUnit) -> None:
     cid = store.add_camera(u.width, u.height, u.K, u.K_source)
     store.add_image(ImageRecord(u.image_id, name, u.width, u.height, cid, u.source,
                                 hashlib.sha256(u.png).hexdigest(), u.T_world_cam), u.features, u.words)
+
+
+@contextmanager
+def _keep_done_on_failure(store: DatabaseStore):
+    """Inside a batch: when an input fails (an exception, not an interrupt), commit the
+    whole units written before it, so that the failed build keeps what it did (a unit
+    whose own writes failed was rolled back with the batch by the store)."""
+    try:
+        yield
+    except Exception:
+        try:
+            store.commit()
+        except sqlite3.Error:
+            pass  # the original error is the one to report
+        raise
 
 
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
@@ -763,7 +787,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         added = 0
         try:
             units = engine.image_units(source, todo, config, whitening, vocabulary)
-            with store.batch():
+            with store.batch(), _keep_done_on_failure(store):
                 for u in _progress(units, progress, desc="images", unit="img", total=len(todo)):
                     _store_image(store, out_dir, u)
                     added += 1
@@ -805,7 +829,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                             if pair_id_from_image_ids(a, b) not in tried)
         n_added = 0
         results = engine.verify_pairs(todo_pairs, by_id, config)
-        with store.batch():
+        with store.batch(), _keep_done_on_failure(store):
             for r in _progress(results, progress, desc="pairs", unit="pair", total=len(todo_pairs)):
                 store.add_pair_result(r.image_id1, r.image_id2, r.votes, r.n_candidates, r.geometry, r.message)
                 n_added += 1
