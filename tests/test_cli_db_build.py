@@ -166,6 +166,8 @@ def test_options_that_do_not_apply_are_errors(views, tmp_path, capsys):
     assert "--count applies to --scene sweeps only" in capsys.readouterr().err
     assert main(["build-db", "--out", str(out)]) == 2
     assert "--scene NAME" in capsys.readouterr().err and not out.exists()
+    assert main(["build-db", "--images", str(views), "--out", str(views)]) == 2
+    assert "is the image folder itself" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:   # argparse: one of them
         main(["build-db", "--images", str(views), "--out", str(out), "--resume", "--overwrite"])
     assert exc.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
@@ -302,3 +304,17 @@ def test_a_failed_build_can_be_resumed_or_overwritten(views, tmp_path, capsys):
     assert "skipped 1 unreadable file(s)" in capsys.readouterr().err
     code, doc = info_json(out, capsys)
     assert doc["state"] == "complete" and doc["n_images"] == N_VIEWS - 1
+
+
+def test_a_database_inside_its_image_folder_does_not_read_its_copies(views, tmp_path, capsys):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for k in range(3):
+        shutil.copy(views / f"view{k:02d}.png", folder / f"p{k}.png")
+    out = folder / "db"
+    for extra in ([], ["--overwrite"]):      # the second scan sees db/images/p*.png: not images of the folder
+        assert main(["build-db", "--images", str(folder), "--out", str(out), "--top-k", "2", "--quiet", *extra]) == 0
+        assert info_json(out, capsys)[1]["n_images"] == 3
+    assert main(["build-db", "--images", str(out / "images"), "--out", str(out), "--overwrite"]) == 2
+    assert "which --overwrite deletes" in capsys.readouterr().err
+    assert len(list((out / "images").iterdir())) == 3

@@ -231,6 +231,17 @@ def _new_sources(args):
     if args.scene:
         source = SweepSource(args.scene, count=v["count"], seed=v["seed"], width=v["width"], height=v["height"])
     else:
+        from pathlib import Path
+
+        from relaynav.database.schema import IMAGES_DIRNAME
+
+        out, folder = Path(args.out).resolve(), Path(args.images).resolve()
+        if out == folder:
+            raise InputError(f"--out {args.out} is the image folder itself: the database's {IMAGES_DIRNAME}/ "
+                             "would mix your files with its copies; choose a subfolder or another directory")
+        if args.overwrite and (folder == out / IMAGES_DIRNAME or out / IMAGES_DIRNAME in folder.parents):
+            raise InputError(f"--images {args.images} is inside the {IMAGES_DIRNAME}/ of {args.out}, which "
+                             "--overwrite deletes: copy the images elsewhere first")
         source = FolderSource(args.images, K=None if args.K is None else parse_intrinsics(args.K),
                               strict=args.strict)
     return source, config
