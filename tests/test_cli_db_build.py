@@ -230,7 +230,7 @@ def test_ctrl_c_leaves_a_valid_database_that_resumes_without_options(views, ref_
     assert "unfinished build" in err and resume in err and "camera" not in err
     assert main(["build-db", "--images", str(views), "--out", str(out), *BUILD]) == 2
     err = capsys.readouterr().err
-    assert "an unfinished build" in err and "--resume to continue it" in err and "--overwrite" in err
+    assert "an unfinished build" in err and f"continue it with `{resume}`" in err and "--overwrite" in err
     assert main(["build-db", "--out", str(out), "--resume", "--top-k", "5", "--scene", "poster-wall"]) == 2
     err = capsys.readouterr().err
     assert "--top-k 5 (built with 4)" in err and "--scene poster-wall" in err and "--overwrite" in err

@@ -20,8 +20,13 @@
    WAL is checkpointed into the one database file.
 
 Commits: units are written in batches of ``commit_every`` per transaction (WAL mode,
-``synchronous = NORMAL``: see :mod:`relaynav.database.store`). A kill loses at most the
-open batch, whose units the resumed build recomputes, identically.
+``synchronous = NORMAL``: see :mod:`relaynav.database.store`). A kill or Ctrl-C loses at
+most the open batch, whose units the resumed build recomputes, identically; an input
+that fails (an exception: an image file damaged since it was read) first commits the
+whole units before it. Either way the database is left valid, in state ``building``,
+and resumable. A new build never writes into a directory that holds a database
+(:func:`existing_build`, :func:`refuse_existing`) unless asked to replace it
+(``overwrite``, :func:`remove_database`).
 
 Determinism: the sweep poses come from the seed, rendering and feature extraction are
 deterministic, the projection is fitted on all descriptors in id order, the pairs are
@@ -353,8 +358,7 @@ class ExistingBuild:
         if self.state == "complete":
             return f"a finished database of {self.n_images} images"
         if self.state == "unfinished":
-            return (f"an unfinished build ({self.n_images} images, {self.n_pairs_tried} pairs tried so far; "
-                    f"continue it with `relaynav build-db --out {self.db_dir} --resume`)")
+            return f"an unfinished build ({self.n_images} images, {self.n_pairs_tried} pairs tried so far)"
         return "a build interrupted before its settings were stored (nothing to resume)"
 
 
@@ -375,8 +379,8 @@ def refuse_existing(db_dir, existing: ExistingBuild) -> None:
     """Raise the :class:`DatabaseError` of a new build asked where a database exists
     (it is never clobbered): what it holds and which option to use."""
     how = ("pass --overwrite to replace it" if existing.state == "complete" else
-           "pass --resume to continue it (its stored settings are used), --overwrite to start "
-           "again" if existing.state == "unfinished" else "pass --overwrite to start again")
+           f"continue it with `relaynav build-db --out {db_dir} --resume` (its stored settings are used), "
+           "pass --overwrite to start again" if existing.state == "unfinished" else "pass --overwrite to start again")
     raise DatabaseError(f"{db_dir} already holds a database, {existing.summary()}: {how}, or choose another --out")
 
 
