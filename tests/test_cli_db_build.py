@@ -210,7 +210,11 @@ def test_ctrl_c_leaves_a_valid_database_that_resumes_without_options(views, ref_
     out = tmp_path / "db"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep
                + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "relaynav", "build-db", "--images", str(views),
+    # `python -m relaynav`, with Python's Ctrl-C handler even when this test runs in the
+    # background (a shell's background job inherits SIGINT ignored, and Python keeps that)
+    boot = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "sys.argv = ['relaynav', *sys.argv[1:]]; runpy.run_module('relaynav', run_name='__main__')")
+    proc = subprocess.Popen([sys.executable, "-c", boot, "build-db", "--images", str(views),
                              "--out", str(out), *BUILD], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env)
     t0 = time.monotonic()
