@@ -183,13 +183,16 @@ def _resume_sources(args, existing):
         if given is not None and (kind == "sweep" or opt not in SWEEP_ONLY) and given != have:
             diffs.append(f"{opt} {given} (built with {have})")
     if kind == "sweep":
-        scene = existing.scene_file or stored["source"]["scene"]
+        # the stored scene file, else the built-in scene of the stored name (or the file given
+        # again, for a database begun before scene files were recorded)
+        scene = existing.scene_file or (args.scene if args.scene is not None else stored["source"]["scene"])
         source = SweepSource(scene, count=stored["source"]["count"], seed=stored["source"]["seed"],
                              width=stored["source"]["width"], height=stored["source"]["height"])
         if args.scene is not None:
             asked = SweepSource(args.scene, count=2)
-            if (asked.scene.name, asked.scene_file) != (source.scene.name, source.scene_file):
-                diffs.append(f"--scene {args.scene} (built from {scene})")
+            if (asked.scene.name, asked.scene_file) != (stored["source"]["scene"], existing.scene_file
+                                                        or asked.scene_file):
+                diffs.append(f"--scene {args.scene} (built from {existing.scene_file or stored['source']['scene']})")
     else:
         from pathlib import Path
 

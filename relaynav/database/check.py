@@ -98,10 +98,12 @@ class DatabaseInfo:
                f"schema         {self.schema_version} (this relaynav reads <= {SCHEMA_VERSION})",
                f"state          {state}",
                f"images         {self.n_images} ({self.n_cameras} camera(s)), {self.n_keypoints} keypoints"]
-        for k, c in enumerate(self.cameras):
+        for k, c in enumerate(self.cameras[:5]):
             K = c.K
             out.append(f"{'cameras' if k == 0 else '':<14} {c.camera_id}: {c.width}x{c.height}  fx {K[0, 0]:.2f}  "
                        f"fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f} px  (K from {_k_source(c.K_source)})")
+        if len(self.cameras) > 5:
+            out.append(f"{'':<14} ... and {len(self.cameras) - 5} more (relaynav db info --json)")
         cal = self.calibration
         if cal is None:
             out.append(f"calibrated K   none (relaynav db calibrate {self.db_dir})")
