@@ -107,7 +107,7 @@ def test_db_info_json_reports_state_views_settings_and_the_calibrated_K(ref_db, 
     assert code == 0 and c["K"] == cal["K"] and c["n_views"] == cal["n_views"] >= N_VIEWS - 2
     # the views' true K, far from the guess the build started with
     for name, true in (("fx", 280.0), ("fy", 280.0), ("cx", 160.0), ("cy", 120.0)):
-        assert abs(c[name] - true) < 0.01 * 280, (name, c[name])
+        assert abs(c[name] - true) < 0.005 * 280, (name, c[name])   # measured: 0.03 px on fx, 0.24 on cx
         assert 0 < c["std_px"][name] < 2.0
     assert main(["db", "info", str(db)]) == 0
     out = capsys.readouterr().out
