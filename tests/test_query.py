@@ -34,7 +34,23 @@ def db_dir(tmp_path_factory, sim):
     out = tmp_path_factory.mktemp("q") / "db"
     build_database(SweepSource(SCENE, count=30, seed=5, width=320, height=240, simulator=sim), out,
                    BuildConfig(top_k=5), progress=False)
+    AFTER_BUILD["localization rows"] = _localization_rows(out)
     return out
+
+
+AFTER_BUILD = {}
+
+
+def _localization_rows(db_dir) -> tuple[int, int]:
+    """Rows of the ``localizations`` and ``image_poses`` tables."""
+    import sqlite3
+
+    conn = sqlite3.connect(str(db_dir / "database.sqlite"))
+    try:
+        return (conn.execute("SELECT COUNT(*) FROM localizations").fetchone()[0],
+                conn.execute("SELECT COUNT(*) FROM image_poses").fetchone()[0])
+    finally:
+        conn.close()
 
 
 @pytest.fixture(scope="module")
@@ -256,3 +272,11 @@ def test_no_consistent_chain_is_refused_with_a_non_zero_exit(db_dir, start_goal,
     cap = capsys.readouterr()
     assert code == 2 and "no consistent chain" in cap.err and "Traceback" not in cap.err
     assert "inf" not in cap.out + cap.err
+
+
+def test_the_build_localizes_the_database_once_and_a_query_reuses_it(db_dir, start_goal):
+    # every image of the sweep has its pose when the build returns, before any query
+    assert AFTER_BUILD["localization rows"] == (1, 30)
+    with ImageDatabase.open(db_dir) as db:
+        db.query(*start_goal)
+    assert _localization_rows(db_dir) == (1, 30)  # the query localized only its start and goal

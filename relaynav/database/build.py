@@ -1,6 +1,6 @@
 """Building an image database: acquire images, extract features, index, match, graph.
 
-:func:`build_database` runs four stages, each resumable:
+:func:`build_database` runs five stages, each resumable:
 
 1. **images** (one unit per image: row, keypoints, descriptors and vocabulary words; the
    PNG is written first, atomically, so a row never points at a missing or partial
@@ -17,7 +17,10 @@
    redo them);
 4. **graph**: an edge for every verified pair with at least ``min_inliers`` inliers,
    weight ``1 / n_inliers``, written together with ``build_state = complete``; then the
-   WAL is checkpointed into the one database file.
+   WAL is checkpointed into the one database file;
+5. **localization**: the finished database localized once with its camera's K
+   (:func:`localize_built_database`; a query, which localizes only its start and goal,
+   does it on first use for a database built before or with another K).
 
 Commits: units are written in batches of ``commit_every`` per transaction (WAL mode,
 ``synchronous = NORMAL``: see :mod:`relaynav.database.store`). A kill or Ctrl-C loses at
@@ -49,6 +52,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import sqlite3
 import time
@@ -668,6 +672,22 @@ def _keep_done_on_failure(store: DatabaseStore):
         raise
 
 
+def localize_built_database(out_dir: str | Path) -> None:
+    """Stage 5: localize the finished database once with each of its cameras' K (spec
+    section 8; :meth:`~relaynav.database.query.ImageDatabase.localization`), so that a
+    query localizes only its start and goal. A database that cannot be localized is still a
+    valid database (a query says why it finds no chain): the reason is logged, not raised."""
+    from relaynav.database.query import ImageDatabase
+
+    with ImageDatabase.open(out_dir) as db:
+        for K in db.cameras.values():
+            try:
+                db.localization(K)
+            except DatabaseError as exc:
+                log.warning("%s: not localized with K = %s (%s); a query will say why it finds no chain",
+                            out_dir, np.round(K, 2).tolist(), exc)
+
+
 def build_database(source, out_dir: str | Path, config: BuildConfig = BuildConfig(), resume: bool = False,
                    progress: bool = True, callback: Callable[[str, int], None] | None = None,
                    commit_every: int = COMMIT_EVERY, threads: int = BUILD_THREADS,
@@ -847,6 +867,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         edges = [(a, b, n, 1.0 / n) for a, b, n in store.verified_pairs() if n >= config.min_inliers]
         store.write_graph_edges(edges)
         store.finish_writing()
+        localize_built_database(out_dir)
         return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
                            time.perf_counter() - t0, tuple(getattr(source, "skipped", ())))
