@@ -99,7 +99,7 @@ class ImageDatabase:
         state = store.get_meta("build_state")
         if state != "complete":
             raise DatabaseError(f"{self.db_dir}: the build is incomplete (state {state!r}); "
-                                "finish it with `relaynav build-db ... --resume`")
+                                f"finish it with `relaynav build-db --out {self.db_dir} --resume`")
         settings = store.settings()
         self.settings = settings
         self.config = BuildConfig.from_settings(settings.get("build", {}))
