@@ -5,6 +5,13 @@
     DLT on 60 projected points, exact or with 0.5 px noise; start off by 50 % on each of
     fx, fy, cx, cy. Per (views, noise): median and worst errors over the trials, the share
     within 1 % / 3 px, refusals, and the RMS of error / reported std (1 if honest).
+(c) Excursion: how large a change of orientation to the plane determines K. From the
+    fronto-parallel goal view of ``relaynav run`` (0.45 m above the plane), 10 more views
+    tilted from the plane normal by up to TILT: "one-axis" (tilts 0..TILT about one
+    axis, the views of a path that turns one way) or "cone" (TILT in 10 azimuths around
+    the normal, the views of an excursion); any roll; 60 points, pixel noise 0.5 or 1 px,
+    start 50 % off. Per row: refusals, the median and worst focal-length error of the
+    accepted estimates, the share within 2 %.
 (b) Oxford affine graf and boat (one planar scene per sequence): collineations img1 ->
     imgN (N = 2..6) from OpenCV SIFT + ratio test + relaynav's MAGSAC + DLT refit on the
     inliers, compared with the ground-truth H1toNp; self-calibration on all views and
@@ -13,7 +20,7 @@
 Usage::
 
     .venv/bin/python tools/eval_self_calibration.py [--trials 20] [--skip-synthetic]
-        [--skip-oxford] [--data DIR]
+        [--skip-oxford] [--skip-excursion] [--data DIR]
 """
 
 from __future__ import annotations
@@ -78,6 +85,61 @@ def synthetic_table(views=(5, 10, 50, 200), noises=(0.0, 0.5), trials: int = 20,
                       + f" | {100 * ok:4.0f}% {refused:>3}/{n_trials:<3} {z} {dt:5.2f}")
             else:
                 print(f"{m:>5} {noise:>5.1f} | all {n_trials} refused")
+
+
+# ----------------------------------------------------------------------- excursion
+
+def tilted_pose(tilt_rad: float, azimuth_rad: float, roll_rad: float, distance_m: float = 0.45) -> np.ndarray:
+    """``T_world_cam`` looking at the origin of the plane ``z = 0`` from ``distance_m``, its
+    optical axis tilted by ``tilt_rad`` from the plane normal towards ``azimuth_rad``."""
+    d = np.array([np.sin(tilt_rad) * np.cos(azimuth_rad), np.sin(tilt_rad) * np.sin(azimuth_rad), np.cos(tilt_rad)])
+    z = -d
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    x = np.cos(roll_rad) * x + np.sin(roll_rad) * np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = distance_m * d
+    return T
+
+
+def excursion_views(mode: str, tilt_deg: float, m: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """The fronto-parallel view and ``m`` tilted ones (see the module doc, (c))."""
+    th = np.deg2rad(tilt_deg)
+    if mode == "one-axis":
+        tilts, azs = np.linspace(0.0, th, m + 1), np.full(m + 1, rng.uniform(0, 2 * np.pi))
+    else:
+        tilts = np.r_[0.0, np.full(m, th)]
+        azs = np.r_[0.0, rng.uniform(0, 2 * np.pi) + np.linspace(0, 2 * np.pi, m, endpoint=False)]
+    return [tilted_pose(a, b, c) for a, b, c in zip(tilts, azs, rng.uniform(0, 2 * np.pi, m + 1))]
+
+
+def excursion_table(tilts=(4, 8, 12, 16, 20, 30), noises=(0.5, 1.0), m: int = 10, trials: int = 20,
+                    seed: int = 0) -> None:
+    K = intrinsics_from_fov(*SIZE, 60)
+    print(f"\n(c) excursion: {m} views besides the fronto-parallel one, {trials} trials per row; "
+          f"focal-length error = max(|fx|, |fy|) relative")
+    print(f"{'mode':>8} {'noise':>5} {'tilt':>5} | {'refused':>7} {'median %':>8} {'worst %':>8} {'<= 2 %':>6}")
+    for mode in ("one-axis", "cone"):
+        for noise in noises:
+            for tilt in tilts:
+                errs, refused = [], 0
+                for k in range(trials):
+                    rng = np.random.default_rng([seed, k, int(tilt), int(noise * 10)])
+                    G = plane_collineations(K, SIZE, excursion_views(mode, tilt, m, rng), rng, noise)
+                    K0 = K * np.array([[1.5, 1, 1.5], [1, 0.5, 0.5], [1, 1, 1]])
+                    try:
+                        res = estimate_intrinsics_planar(G, SIZE, K_init=K0)
+                    except RelaynavError:
+                        refused += 1
+                        continue
+                    errs.append(100 * max(abs(res.K[0, 0] / K[0, 0] - 1), abs(res.K[1, 1] / K[1, 1] - 1)))
+                e = np.array(errs)
+                within = np.sum(e <= 2.0) / trials
+                stats = f"{np.median(e):8.2f} {e.max():8.2f}" if len(e) else f"{'-':>8} {'-':>8}"
+                print(f"{mode:>8} {noise:5.1f} {tilt:5.0f} | {refused:>3}/{trials:<3} {stats} {100 * within:5.0f}%",
+                      flush=True)
 
 
 # -------------------------------------------------------------------------- Oxford
@@ -235,10 +297,13 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--skip-oxford", action="store_true")
+    ap.add_argument("--skip-excursion", action="store_true")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     if not args.skip_synthetic:
         synthetic_table(trials=args.trials)
+    if not args.skip_excursion:
+        excursion_table(trials=args.trials)
     if not args.skip_oxford:
         oxford(args.data)
     print(f"\ntotal {time.perf_counter() - t0:.1f} s")

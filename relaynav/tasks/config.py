@@ -76,6 +76,8 @@ class TaskConfig:
     relay_path: str = "optimal"
     goal_image: str | None = None
     start_pose: tuple | None = None
+    # self-calibration on the way (relaynav/tasks/self_calibrating.py): "off", "auto", "explore"
+    calibrate_on_the_way: str = "off"
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
@@ -100,6 +102,8 @@ class TaskConfig:
             raise InputError(f"unknown relay path {self.relay_path!r}; expected one of {', '.join(RELAY_PATHS)}")
         if self.k_source not in K_SOURCES:
             raise InputError(f"unknown k_source {self.k_source!r}; expected one of {', '.join(K_SOURCES)}")
+        if self.calibrate_on_the_way not in ("off", "auto", "explore"):
+            raise InputError(f"unknown calibrate_on_the_way {self.calibrate_on_the_way!r}; expected off, auto or explore")
 
     @property
     def plan_v_max(self) -> float:

@@ -48,12 +48,15 @@ class TaskResult:
     log_path: Path | None = None
     cost_ms: dict = field(default_factory=dict)
     k_source: str = "user"
+    calibration: dict | None = None  # OnlineCalibrationReport.to_dict() of --calibrate-on-the-way
 
     def to_dict(self) -> dict:
         d = self.metrics.to_dict()
         d.update(message=self.message, n_features=self.n_features, plan_duration_s=self.plan_duration_s,
                  k_source=self.k_source, log=str(self.log_path) if self.log_path else None,
                  cost_ms_per_step={k: round(v, 3) for k, v in self.cost_ms.items()})
+        if self.calibration is not None:
+            d["calibration"] = self.calibration
         return d
 
 
@@ -168,6 +171,14 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         if cfg.controller in ("planned", "potential"):
             ctrl = PlannedController(plan, K_hat, gains, duration_s=duration, period_s=cfg.dt_s)
             ctrl.name = cfg.controller
+        calib, plan_end = None, duration if cfg.controller in ("planned", "potential") else 0.0
+        if cfg.calibrate_on_the_way != "off" and cfg.controller == "planned":  # self-calibration on the way
+            from relaynav.tasks.self_calibrating import wrap_with_online_calibration
+
+            ctrl, plan_end, calib = wrap_with_online_calibration(
+                cfg.calibrate_on_the_way, plan, ctrl, xg, K_hat, d_hat, (ep.width_px, ep.height_px),
+                criterion=cfg.criterion, plan_v_max=cfg.plan_v_max, plan_w_max=cfg.plan_w_max, gains=gains,
+                period_s=cfg.dt_s, plan_end_s=plan_end)
         elif cfg.controller in ("ibvs", "ibvs-current"):
             ctrl = IBVSController(xg, plan.depths(1.0), K_hat, gains, at="goal" if cfg.controller == "ibvs" else "current")
         else:
@@ -186,11 +197,12 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
                 K, ep.T_world_goal, ep.goal_frame.depth_m, xg)
             truth = FeatureTruth(p_true, K, ep.width_px, ep.height_px)
         res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
-                                   plan_end_s=duration if cfg.controller in ("planned", "potential") else 0.0,
+                                   plan_end_s=plan_end,
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
                                    render_frames=cfg.features == "image", live=live, truth=truth)
-        return result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
-                      {k: 1e3 * v for k, v in res.cost_s.items()})
+        out = result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
+                     {k: 1e3 * v for k, v in res.cost_s.items()})
+        return out if calib is None else dataclasses.replace(out, calibration=calib.report().to_dict())
 
 
 __all__ = ["TaskResult", "controller_intrinsics", "ideal_points", "run_task"]

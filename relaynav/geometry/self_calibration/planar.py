@@ -35,6 +35,9 @@ _RAYLEIGH_MEDIAN = float(np.sqrt(2.0 * np.log(2.0)))
 #: angle between I_0 and G I_0 exceeds this (reported in refusal messages only).
 MOVE_TOL = 1e-3
 
+#: Bound of the log focal lengths (normalized units) inside the solver.
+_LOG_F_LIMIT = 12.0
+
 
 @dataclass(frozen=True)
 class SelfCalibration:
@@ -122,8 +125,10 @@ class _Model:
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
         """Normalized K and the normal parameters (p, q) from the parameter vector."""
-        fx = np.exp(x[0])
-        fy = fx if self.square else np.exp(x[1])
+        # log f clipped to f in 6e-6 .. 1.6e5 image sizes: a solve that wanders off along
+        # an undetermined direction must not overflow (the refusal rules then judge it).
+        fx = np.exp(np.clip(x[0], -_LOG_F_LIMIT, _LOG_F_LIMIT))
+        fy = fx if self.square else np.exp(np.clip(x[1], -_LOG_F_LIMIT, _LOG_F_LIMIT))
         j = 1 if self.square else 2
         if self.pp_n is None:
             cx, cy = x[j], x[j + 1]
@@ -142,7 +147,11 @@ class _Model:
         def fun(x):
             Kn, p, q = self.unpack(x)
             _, r1, r2 = plane_frame(p, q)
-            return view_residuals(euclidean_homographies(Gn, Kn), r1, r2).ravel()
+            try:
+                r = view_residuals(euclidean_homographies(Gn, Kn), r1, r2).ravel()
+            except np.linalg.LinAlgError:
+                r = np.ones(2 * len(Gn))  # |r| <= 1 (module doc): the worst residual
+            return np.where(np.isfinite(r), r, 1.0)
         return fun
 
 

@@ -1,0 +1,493 @@
+"""Self-calibration on the way: the two-view task with an uncalibrated camera (spec section 9).
+
+The planned controller is wrapped by :class:`SelfCalibratingController`, which
+
+1. keeps views along the path: a frame whose tracked points moved by ``keep_px`` (mean)
+   since the last kept one gives the plane's collineation ``G_k_goal`` (``x_k ~ G x_goal``,
+   robust, from the tracked points);
+2. estimates K from the kept collineations with the planar self-calibration
+   (:func:`relaynav.geometry.self_calibration.estimate_intrinsics_planar`, reference view
+   the goal image), as soon as its refusal rules accept the views;
+3. replans from the current image to the goal with the new K when K changed by more than
+   its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
+   ``max_replans`` times; the switch blends the old and the new controllers' twists with
+   a smoothstep over ``blend_s``, so the command has no jump (both are continuous and the
+   weight's derivative is zero at both ends);
+4. until K is accepted, follows the first plan (made with the user's K) slowly
+   (``slow_speed`` of the plan's speed) for ``slow_fraction`` of it, so the features stay
+   in view on a plan that the wrong K distorts; if K is still refused then, the rest of the
+   path runs at full speed with the user's K, and the report says so.
+
+With ``explore``, the task starts with a calibrating excursion: the camera turns about its
+own centre, out to ``excursion_tilt_deg``, once around that cone and back (the orientation
+to the plane must change in two directions: views whose tilts lie along one axis leave K
+undetermined, ``tools/eval_self_calibration.py`` (c)), then plans from where it is.
+Plans of pure rotations and pure translations do not depend on K (spec section 3): they
+get no calibration and the report says the user's K was kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from relaynav.errors import InputError, RelaynavError
+from relaynav.geometry.homography import estimate_collineation
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
+from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+from relaynav.servo.controllers import ControlOutput, PlannedController, ServoGains, mean_distance_px
+from relaynav.servo.interaction import limit_twist
+
+#: ``--calibrate-on-the-way``: calibrate from the path's views; never; with an excursion first.
+CALIBRATE_MODES = ("auto", "off", "explore")
+
+#: Plans of these motions do not depend on K (spec section 3, special cases).
+K_INDEPENDENT_MOTIONS = ("rotation", "translation", "none")
+
+_log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class OnlineCalibrationSettings:
+    """How views are kept, when K is estimated and trusted, and how the servo switches.
+
+    keep_px : keep a view when the tracked points moved by this much (mean, px) since
+        the last kept view. min_points : fewest tracked points for a view's collineation.
+    max_views : views kept at most. refine_every : after acceptance, estimate again every
+        this many new views.
+    slow_speed : speed of the first plan (fraction of the plan's own) until K is accepted;
+        slow_fraction : the share of that plan run slowly before the user's K is kept.
+    blend_s : duration of the smooth switch between two plans (s).
+    max_replans : replans for a new K, at most.
+    std_floor_rel : the standard deviation a change of K is compared with is at least this
+        fraction of the focal length: exact views give a std of ~0 and a replan for a K
+        that changed by 0.1 % moves the plan by less than a pixel.
+    excursion_tilt_deg : tilt of the calibrating excursion (``explore``): 16 deg around a
+        cone determine K to 2 % in 20 of 20 trials at 0.5 px of noise (worst 1.5 %), 20 deg
+        at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
+        determine K even at 30 deg (``tools/eval_self_calibration.py`` (c)).
+    excursion_speed : its angular speed, a fraction of the camera's limit.
+    """
+
+    keep_px: float = 12.0
+    min_points: int = 8
+    max_views: int = 40
+    refine_every: int = 3
+    slow_speed: float = 0.35
+    slow_fraction: float = 0.4
+    blend_s: float = 1.0
+    max_replans: int = 5
+    std_floor_rel: float = 2e-3
+    excursion_tilt_deg: float = 16.0
+    excursion_speed: float = 0.5
+
+    def __post_init__(self):
+        for name in ("keep_px", "blend_s", "std_floor_rel", "excursion_tilt_deg"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("slow_speed", "slow_fraction", "excursion_speed"):
+            if not 0 < getattr(self, name) <= 1:
+                raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
+            raise InputError("min_points >= 4, max_views >= 5, refine_every >= 1 and max_replans >= 0 are needed")
+
+
+def k_params(K: np.ndarray) -> tuple:
+    """``(fx, fy, cx, cy)`` px of a (3, 3) K, as floats."""
+    return (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+
+@dataclass(frozen=True)
+class CalibrationEvent:
+    """One change of the K the servo uses, or a decision not to change it.
+
+    t_s : time of the run. event : "start", "accepted" (first accepted estimate),
+    "refined", "slow_phase_end", "excursion_end", "kept_user_K", "not_needed",
+    "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
+    1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
+    included); replanned : a new plan starts here; reason : why, in words.
+    """
+
+    t_s: float
+    event: str
+    K_px: tuple
+    std_px: tuple | None
+    n_views: int
+    replanned: bool
+    reason: str
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class OnlineCalibrationReport:
+    """What the online self-calibration did in one run (``relaynav run --json``: ``calibration``).
+
+    mode : the ``--calibrate-on-the-way`` mode. K_user_px, K_final_px : (fx, fy, cx, cy)
+    given and last used; K_final_std_px : the last accepted estimate's 1-sigma, None if
+    none was accepted. accepted_t_s : time of the first accepted estimate. n_replans :
+    replans for a new K; n_plan_switches : every switch of plan (with the retiming at
+    the end of the slow phase and after an excursion). n_views_kept, n_estimates,
+    n_refused : views, estimation attempts and refusals. events : the
+    :class:`CalibrationEvent` list. note : one sentence for the user.
+    """
+
+    mode: str
+    K_user_px: tuple
+    K_final_px: tuple
+    K_final_std_px: tuple | None
+    accepted_t_s: float | None
+    n_replans: int
+    n_plan_switches: int
+    n_views_kept: int
+    n_estimates: int
+    n_refused: int
+    events: tuple
+    note: str
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["events"] = [e.to_dict() for e in self.events]
+        return d
+
+
+def smoothstep(u: float) -> float:
+    """``3u^2 - 2u^3`` on [0, 1] (clipped): zero slope at both ends."""
+    u = min(max(u, 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+class _PlanSegment:
+    """A plan followed from ``t0_s``: the planned controller on the plan's rows of the task's n features."""
+
+    def __init__(self, plan, K, rows: np.ndarray, n: int, gains: ServoGains, duration_s: float, t0_s: float,
+                 period_s: float):
+        self.ctrl = PlannedController(plan, K, gains, duration_s=duration_s, period_s=period_s)
+        self.rows, self.n, self.t0_s, self.duration_s = rows, n, t0_s, duration_s
+
+    def progress(self, t_s: float) -> float:
+        return 1.0 if self.duration_s <= 0 else min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        out = self.ctrl.command(t_s - self.t0_s, s_px[self.rows], valid[self.rows])
+        s_star = np.full((self.n, 2), np.nan)
+        s_star[self.rows] = out.s_star_px
+        return out.twist_cam, s_star
+
+
+class _Excursion:
+    """Open-loop turn about the camera centre: out to ``tilt``, once around the cone, back.
+
+    The rotation vector of the camera relative to its start is ``θ (cos φ, sin φ, 0)``:
+    θ rises 0 -> tilt (φ = 0), φ turns 0 -> 2π, θ falls back to 0, each phase on a
+    smoothstep (zero velocity at every phase boundary, so the command is continuous).
+    """
+
+    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float):
+        self.tilt, self.n, self.dt = tilt_rad, n, period_s
+        self.t_out = 1.5 * tilt_rad / w_rad_s  # peak of the smoothstep's slope: 1.5
+        self.t_around = 1.5 * 2 * np.pi * tilt_rad / w_rad_s
+        self.duration_s = 2 * self.t_out + self.t_around
+
+        self.w = w_rad_s
+        self._return = None  # (t0, rotvec, its rate, duration) once cut short
+
+    def progress(self, t_s: float) -> float:
+        return min(max(t_s / self.duration_s, 0.0), 1.0)
+
+    def return_now(self, t_s: float) -> None:
+        """Go back to the start orientation from here: a cubic from the current rotation vector
+        and its rate to rest at zero (continuous velocity, no jump)."""
+        if self._return is not None:
+            return
+        r0 = self._rotvec(t_s)
+        dr = (self._rotvec(t_s + 1e-3) - self._rotvec(t_s - 1e-3)) / 2e-3
+        T = max(1.5 * float(np.linalg.norm(r0)) / self.w, 3.0 * float(np.linalg.norm(dr)) / self.w * 0.5, self.dt)
+        self._return = (t_s, r0, dr, T)
+        self.duration_s = t_s + T
+
+    def _rotvec(self, t_s: float) -> np.ndarray:
+        if self._return is not None and t_s >= self._return[0]:
+            t0, r0, dr, T = self._return
+            u = min((t_s - t0) / T, 1.0)
+            return (2 * u ** 3 - 3 * u ** 2 + 1) * r0 + (u ** 3 - 2 * u ** 2 + u) * T * dr
+        if t_s < self.t_out:
+            theta, phi = self.tilt * smoothstep(t_s / self.t_out), 0.0
+        elif t_s < self.t_out + self.t_around:
+            theta, phi = self.tilt, 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
+        else:
+            theta, phi = self.tilt * (1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out)), 0.0
+        return theta * np.array([np.cos(phi), np.sin(phi), 0.0])
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        # body angular velocity over the period: log(R(t)^T R(t + dt)) / dt (held over the period)
+        R0 = matrix_from_rotvec(self._rotvec(t_s))
+        R1 = matrix_from_rotvec(self._rotvec(t_s + self.dt))
+        w = rotvec_from_matrix(R0.T @ R1) / self.dt
+        return np.concatenate([np.zeros(3), w]), np.full((self.n, 2), np.nan)
+
+
+class SelfCalibratingController:
+    """The planned controller with self-calibration on the way (see the module doc).
+
+    Parameters
+    ----------
+    plan : the first plan (a :class:`~relaynav.planning.two_view.TwoViewPlan` made with
+        ``K_user`` on the rows the features track); x_goal_px : (n, 2) goal positions of
+        those rows; K_user : (3, 3) the user's K; d_goal : the plane distance given;
+    image_size : (W, H) px; criterion : the plans' timing law; plan_v_max, plan_w_max :
+        the speeds plans are timed at (m/s, rad/s); gains : the control gains and limits;
+    period_s : the loop's period; explore : start with a calibrating excursion;
+    settings : :class:`OnlineCalibrationSettings`; mode : reported only.
+    """
+
+    name = "planned"
+
+    def __init__(self, plan, x_goal_px: np.ndarray, K_user: np.ndarray, d_goal: float, image_size, *,
+                 criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains, period_s: float,
+                 explore: bool = False, settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
+                 mode: str = "auto"):
+        self.s_goal_px = np.asarray(x_goal_px, dtype=float)
+        self.n = len(self.s_goal_px)
+        self.K_user = np.array(K_user, dtype=float)
+        self.K_used, self.std_used = self.K_user.copy(), None
+        self.d_goal, self.image_size = float(d_goal), tuple(int(v) for v in image_size)
+        self.criterion, self.v_plan, self.w_plan = criterion, plan_v_max, plan_w_max
+        self.gains, self.period_s, self.settings, self.mode = gains, period_s, settings, mode
+        self.G_views: list[np.ndarray] = []
+        self._last_kept = None
+        self._views_at_estimate = 0
+        self.n_estimates = self.n_refused = self.n_replans = self.n_switches = 0
+        self.accepted_t_s = None
+        self.last_refusal = ""
+        self.events: list[CalibrationEvent] = []
+        self._blend = None  # (previous segment, start time)
+        self._n_start = None  # points tracked at the first step
+        full = plan.duration(plan_v_max, plan_w_max)
+        if explore:
+            tilt = np.deg2rad(settings.excursion_tilt_deg)
+            self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s)
+            self.phase = "explore"
+            why = (f"calibrating excursion first: {settings.excursion_tilt_deg:g} deg around a cone "
+                   f"({self.seg.duration_s:.1f} s), the user's K until then")
+        else:
+            self.seg = _PlanSegment(plan, self.K_user, np.arange(self.n), self.n, gains, full / settings.slow_speed,
+                                    0.0, period_s)
+            self.phase = "slow"
+            why = (f"the user's K; the first {100 * settings.slow_fraction:.0f} % of the plan at "
+                   f"{100 * settings.slow_speed:.0f} % speed until the path's views determine K")
+        self._event(0.0, "start", None, 0, False, why)
+
+    # ------------------------------------------------------------------ bookkeeping
+    @property
+    def plan_end_s(self) -> float:
+        """0: the loop may declare convergence at any time. The plans change during the run
+        (and the first one, made with the wrong K, has a meaningless duration: 40 s for a
+        5 s motion, measured); the features reach the goal only at a plan's end anyway."""
+        return 0.0
+
+    def _event(self, t_s, event, std, n_views, replanned, reason):
+        e = CalibrationEvent(float(t_s), event, k_params(self.K_used),
+                             None if std is None else tuple(float(v) for v in std), int(n_views), bool(replanned),
+                             reason)
+        self.events.append(e)
+        _log.info("t = %.2f s: %s, K (fx, fy, cx, cy) = (%.1f, %.1f, %.1f, %.1f): %s", t_s, event, *e.K_px, reason)
+
+    def report(self) -> OnlineCalibrationReport:
+        s = self.settings
+        if self.accepted_t_s is None:
+            note = ("the path's views did not determine K: the user's K was kept"
+                    + (f" ({self.last_refusal.split(';')[0]})" if self.last_refusal else ""))
+        else:
+            note = (f"K accepted at t = {self.accepted_t_s:.2f} s from {len(self.G_views) + 1} images, "
+                    f"{self.n_replans} replan(s) (at most {s.max_replans})")
+        return OnlineCalibrationReport(
+            mode=self.mode, K_user_px=k_params(self.K_user), K_final_px=k_params(self.K_used),
+            K_final_std_px=None if self.std_used is None else tuple(float(v) for v in self.std_used),
+            accepted_t_s=self.accepted_t_s, n_replans=self.n_replans, n_plan_switches=self.n_switches,
+            n_views_kept=len(self.G_views), n_estimates=self.n_estimates, n_refused=self.n_refused,
+            events=tuple(self.events), note=note)
+
+    # --------------------------------------------------------------------- views, K
+    def _keep_view(self, s_px: np.ndarray, v: np.ndarray) -> bool:
+        if len(self.G_views) >= self.settings.max_views or v.sum() < self.settings.min_points:
+            return False
+        if self._last_kept is not None:
+            both = v & np.all(np.isfinite(self._last_kept), axis=1)
+            if both.sum() >= self.settings.min_points:
+                moved = float(np.mean(np.linalg.norm(s_px[both] - self._last_kept[both], axis=1)))
+                if moved < self.settings.keep_px:
+                    return False
+        try:
+            est = estimate_collineation(self.s_goal_px[v], s_px[v], threshold_px=1.0)
+        except RelaynavError:
+            return False
+        self.G_views.append(est.G_dst_src)
+        self._last_kept = np.where(v[:, None], s_px, np.nan)
+        return True
+
+    def _estimate(self, t_s: float):
+        """A new accepted estimate ``(K, std)``, or None (refused, or too few views)."""
+        if len(self.G_views) < 4:
+            return None
+        self.n_estimates += 1
+        self._views_at_estimate = len(self.G_views)
+        try:
+            res = estimate_intrinsics_planar(self.G_views, self.image_size, K_init=self.K_used)
+        except RelaynavError as exc:
+            self.n_refused += 1
+            self.last_refusal = str(exc)
+            return None
+        return res
+
+    def _observe(self, t_s: float, s_px: np.ndarray, v: np.ndarray, *, force: bool = False):
+        """Keep the view if it is new; estimate K when due; replan when K changed."""
+        kept = self._keep_view(s_px, v)
+        if self.n_replans >= self.settings.max_replans or self._blend is not None:
+            return
+        new = len(self.G_views) - self._views_at_estimate
+        # before acceptance at every new view; then when the views grew by half (a few
+        # estimates per run: each costs ~0.5 s of CPU)
+        due = kept and (self.accepted_t_s is None or new >= max(self.settings.refine_every,
+                                                                  0.5 * self._views_at_estimate))
+        if not (due or (force and new > 0)):
+            return
+        res = self._estimate(t_s)
+        if res is None:
+            return
+        f = 0.5 * (res.K[0, 0] + res.K[1, 1])
+        std = np.maximum(res.std, self.settings.std_floor_rel * f)
+        change = np.abs(np.array(k_params(res.K)) - np.array(k_params(self.K_used))) / std
+        first = self.accepted_t_s is None
+        if not first and change.max() <= 1.0:
+            self.std_used = std
+            return
+        old = self.K_used
+        self.K_used, self.std_used = res.K, std
+        if first:
+            self.accepted_t_s = float(t_s)
+        reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
+                  f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
+        if self.phase == "explore":
+            # the excursion runs to its end (more views; it ends at rest, where the plan starts)
+            self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
+                        reason + "; the plan starts at the excursion's end")
+            return
+        if self._replan(t_s, s_px, v, "accepted" if first else "refined", std, res.n_views, reason):
+            self.n_replans += 1
+            self.phase = "calibrated"
+
+    # ---------------------------------------------------------------------- replans
+    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
+        from relaynav.planning import plan_two_view
+
+        rows = np.flatnonzero(v)
+        try:
+            plan = plan_two_view(s_px[rows], self.s_goal_px[rows], self.K_used, d_goal=self.d_goal,
+                                 criterion=self.criterion, on_behind="drop")
+        except RelaynavError as exc:
+            self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
+            return False
+        rows = rows[plan.kept_rows]
+        duration = plan.duration(self.v_plan, self.w_plan)
+        self._blend = (self.seg, float(t_s)) if blend else None
+        self.seg = _PlanSegment(plan, self.K_used, rows, self.n, self.gains, duration, float(t_s), self.period_s)
+        self.n_switches += 1
+        self._event(t_s, event, std, n_views, True, f"{reason}; new plan of {duration:.1f} s on {len(rows)} points")
+        return True
+
+    # ---------------------------------------------------------------------- control
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray) -> ControlOutput:
+        s_px = np.asarray(s_px, dtype=float)
+        v = np.asarray(valid, dtype=bool) & np.all(np.isfinite(s_px), axis=1)
+        if self._n_start is None:
+            self._n_start = int(v.sum())
+        stage_over = self._blend is None and self.phase in ("slow", "explore") and (
+            self.seg.progress(t_s) >= (self.settings.slow_fraction if self.phase == "slow" else 1.0))
+        # an excursion that loses half of the points turns back to its start at once
+        if self.phase == "explore" and v.sum() < 0.5 * self._n_start and self.seg._return is None:
+            self.seg.return_now(t_s)
+            self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
+                        f"half of the points left the image at t = {t_s:.2f} s: the excursion turns back")
+        self._observe(t_s, s_px, v, force=stage_over)
+        if stage_over and self.phase == "explore":
+            # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
+            # blend (blending in a plan from rest would only make the features lag its reference).
+            if self.accepted_t_s is not None:
+                why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
+                event = "excursion_end"
+            else:
+                why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
+                event = "kept_user_K"
+            if self._replan(t_s, s_px, v, event, self.std_used, len(self.G_views) + 1, why, blend=False):
+                self.n_replans += self.accepted_t_s is not None
+                self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
+        elif stage_over and self.phase == "slow":
+            # the slow phase ended without an accepted K: full speed, the user's K
+            why = f"K not determined by the slow phase ({len(self.G_views) + 1} images): the user's K is kept"
+            if self._replan(t_s, s_px, v, "kept_user_K", None, 0, why):
+                self.phase = "uncalibrated"
+        twist, s_star = self.seg.command(t_s, s_px, v)
+        if self._blend is not None:
+            old, t0 = self._blend
+            w = smoothstep((t_s - t0) / self.settings.blend_s)
+            if w >= 1.0:
+                self._blend = None
+            else:
+                try:
+                    tw_old, s_old = old.command(t_s, s_px, v)
+                except RelaynavError:  # the old plan's points are gone: the new plan alone
+                    self._blend = None
+                else:
+                    twist = (1.0 - w) * tw_old + w * twist
+                    s_star = np.where(np.isfinite(s_old), (1.0 - w) * s_old + w * s_star, s_star)
+        twist, sat = limit_twist(twist, self.gains.v_max, self.gains.w_max)
+        vs = v & np.all(np.isfinite(s_star), axis=1)
+        return ControlOutput(twist, s_star, mean_distance_px(s_px, s_star, vs),
+                             mean_distance_px(s_px, self.s_goal_px, v), sat)
+
+
+def wrap_with_online_calibration(mode: str, plan, controller, x_goal_px, K_user, d_goal, image_size, *,
+                                 criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains,
+                                 period_s: float, plan_end_s: float,
+                                 settings: OnlineCalibrationSettings = OnlineCalibrationSettings()):
+    """``(controller, plan_end_s, calibration)`` for ``--calibrate-on-the-way MODE``.
+
+    "off" returns the planned controller unchanged and ``calibration`` None. A plan that
+    does not depend on K (pure rotation or translation, spec section 3) is kept too, with a
+    one-event report saying so. Otherwise a :class:`SelfCalibratingController`
+    (``calibration`` is it: its ``report()`` after the run).
+    """
+    if mode not in CALIBRATE_MODES:
+        raise InputError(f"unknown calibrate-on-the-way mode {mode!r}; expected one of {', '.join(CALIBRATE_MODES)}")
+    if mode == "off":
+        return controller, plan_end_s, None
+    motion = plan.diagnostics.motion
+    if motion in K_INDEPENDENT_MOTIONS:
+        return controller, plan_end_s, _NotNeeded(mode, K_user, motion)
+    ctrl = SelfCalibratingController(plan, x_goal_px, K_user, d_goal, image_size, criterion=criterion,
+                                     plan_v_max=plan_v_max, plan_w_max=plan_w_max, gains=gains, period_s=period_s,
+                                     explore=mode == "explore", settings=settings, mode=mode)
+    return ctrl, ctrl.plan_end_s, ctrl
+
+
+class _NotNeeded:
+    """The report of a plan that does not depend on K."""
+
+    def __init__(self, mode, K_user, motion):
+        self.mode, self.K, self.motion = mode, np.array(K_user, float), motion
+
+    def report(self) -> OnlineCalibrationReport:
+        why = (f"the plan is a pure {self.motion}: it does not depend on K (spec section 3), "
+               "no calibration needed; the user's K is kept")
+        e = CalibrationEvent(0.0, "not_needed", k_params(self.K), None, 0, False, why)
+        return OnlineCalibrationReport(self.mode, k_params(self.K), k_params(self.K), None, None, 0, 0, 0, 0, 0,
+                                       (e,), why)
+
+
+__all__ = ["CALIBRATE_MODES", "CalibrationEvent", "OnlineCalibrationReport", "OnlineCalibrationSettings",
+           "SelfCalibratingController", "k_params", "smoothstep", "wrap_with_online_calibration"]
