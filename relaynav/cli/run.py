@@ -105,6 +105,11 @@ def register(sub) -> None:
     p.add_argument("--path", choices=["optimal", "relays"], default="optimal",
                    help="with --db, the camera's path: 'optimal' (default) = straight from start to goal, the "
                         "relay images serving as feature sources; 'relays' = through every relay image's pose")
+    p.add_argument("--calibrate-on-the-way", choices=["off", "auto", "explore"], default="off",
+                   help="planned controller without --db: self-calibrate K from the views along the path and "
+                        "replan (auto: from the path's own views, its first part run slowly; explore: a "
+                        "calibrating turn of the camera first); plans of pure rotations or translations do "
+                        "not depend on K and keep it (default off: the given K)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
     p.add_argument("--features", choices=["image", "ideal"], default="image",
@@ -164,7 +169,8 @@ def run(args) -> int:
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight,
                      k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
-                     k_db=args.db, relay_path=args.path, width_px=size[0], height_px=size[1])
+                     k_db=args.db, relay_path=args.path, width_px=size[0], height_px=size[1],
+                     calibrate_on_the_way=args.calibrate_on_the_way)
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")
@@ -213,6 +219,10 @@ def run(args) -> int:
         print(f"final pose error {fmt(m.final_position_error_m, '.4f')} m, {fmt(m.final_rotation_error_deg, '.3f')} deg; "
               f"path {m.path_length_m:.3f} m, straight-line deviation {fmt(m.straight_line_deviation, '.3f')}")
         print(f"min border margin {fmt(m.min_border_margin_px, '.1f')} px, min joint margin {fmt(m.min_joint_margin, '.2f')}")
+        if getattr(result, "calibration", None):  # --calibrate-on-the-way
+            from relaynav.tasks.self_calibrating import format_calibration
+
+            print(format_calibration(result.calibration))
         if log:
             print(f"log: {log}  (relaynav review {log} --plots DIR)")
     return 0 if result.metrics.status == "converged" else 1

@@ -10,9 +10,9 @@ The planned controller is wrapped by :class:`SelfCalibratingController`, which
    the goal image), as soon as its refusal rules accept the views;
 3. replans from the current image to the goal with the new K when K changed by more than
    its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
-   ``max_replans`` times; the switch blends the old and the new controllers' twists with
-   a smoothstep over ``blend_s``, so the command has no jump (both are continuous and the
-   weight's derivative is zero at both ends);
+   ``max_replans`` times; the switch is bumpless: the new plan's twist plus the difference
+   to the last command, decaying to zero on a smoothstep over ``blend_s``, so the command
+   has no jump;
 4. until K is accepted, follows the first plan (made with the user's K) slowly
    (``slow_speed`` of the plan's speed) for ``slow_fraction`` of it, so the features stay
    in view on a plan that the wrong K distorts; if K is still refused then, the rest of the
@@ -59,8 +59,9 @@ class OnlineCalibrationSettings:
     max_views : views kept at most. refine_every : after acceptance, estimate again every
         this many new views.
     slow_speed : speed of the first plan (fraction of the plan's own) until K is accepted;
-        slow_fraction : the share of that plan run slowly before the user's K is kept.
-    blend_s : duration of the smooth switch between two plans (s).
+        slow_fraction : the share of that plan run slowly before the user's K is kept;
+        slow_gain : the factor on the control gain meanwhile.
+    blend_s : duration of the bumpless switch between two plans (s).
     max_replans : replans for a new K, at most.
     std_floor_rel : the standard deviation a change of K is compared with is at least this
         fraction of the focal length: exact views give a std of ~0 and a replan for a K
@@ -72,11 +73,12 @@ class OnlineCalibrationSettings:
     excursion_speed : its angular speed, a fraction of the camera's limit.
     """
 
-    keep_px: float = 12.0
+    keep_px: float = 6.0
     min_points: int = 8
     max_views: int = 40
     refine_every: int = 3
     slow_speed: float = 0.35
+    slow_gain: float = 1.0
     slow_fraction: float = 0.4
     blend_s: float = 1.0
     max_replans: int = 5
@@ -88,7 +90,7 @@ class OnlineCalibrationSettings:
         for name in ("keep_px", "blend_s", "std_floor_rel", "excursion_tilt_deg"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("slow_speed", "slow_fraction", "excursion_speed"):
+        for name in ("slow_speed", "slow_fraction", "slow_gain", "excursion_speed"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
         if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
@@ -265,7 +267,8 @@ class SelfCalibratingController:
         self.accepted_t_s = None
         self.last_refusal = ""
         self.events: list[CalibrationEvent] = []
-        self._blend = None  # (previous segment, start time)
+        self._blend = None  # (twist offset at the switch, switch time)
+        self._last_twist = np.zeros(6)
         self._n_start = None  # points tracked at the first step
         full = plan.duration(plan_v_max, plan_w_max)
         if explore:
@@ -275,8 +278,9 @@ class SelfCalibratingController:
             why = (f"calibrating excursion first: {settings.excursion_tilt_deg:g} deg around a cone "
                    f"({self.seg.duration_s:.1f} s), the user's K until then")
         else:
-            self.seg = _PlanSegment(plan, self.K_user, np.arange(self.n), self.n, gains, full / settings.slow_speed,
-                                    0.0, period_s)
+            slow_gains = dataclasses.replace(gains, gain=gains.gain * settings.slow_gain)
+            self.seg = _PlanSegment(plan, self.K_user, np.arange(self.n), self.n, slow_gains,
+                                    full / settings.slow_speed, 0.0, period_s)
             self.phase = "slow"
             why = (f"the user's K; the first {100 * settings.slow_fraction:.0f} % of the plan at "
                    f"{100 * settings.slow_speed:.0f} % speed until the path's views determine K")
@@ -303,8 +307,8 @@ class SelfCalibratingController:
             note = ("the path's views did not determine K: the user's K was kept"
                     + (f" ({self.last_refusal.split(';')[0]})" if self.last_refusal else ""))
         else:
-            note = (f"K accepted at t = {self.accepted_t_s:.2f} s from {len(self.G_views) + 1} images, "
-                    f"{self.n_replans} replan(s) (at most {s.max_replans})")
+            note = (f"K accepted at t = {self.accepted_t_s:.2f} s from {self._accepted_views} images "
+                    f"({len(self.G_views) + 1} by the end), {self.n_replans} replan(s) (at most {s.max_replans})")
         return OnlineCalibrationReport(
             mode=self.mode, K_user_px=k_params(self.K_user), K_final_px=k_params(self.K_used),
             K_final_std_px=None if self.std_used is None else tuple(float(v) for v in self.std_used),
@@ -369,7 +373,7 @@ class SelfCalibratingController:
         old = self.K_used
         self.K_used, self.std_used = res.K, std
         if first:
-            self.accepted_t_s = float(t_s)
+            self.accepted_t_s, self._accepted_views = float(t_s), res.n_views
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
         if self.phase == "explore":
@@ -394,7 +398,7 @@ class SelfCalibratingController:
             return False
         rows = rows[plan.kept_rows]
         duration = plan.duration(self.v_plan, self.w_plan)
-        self._blend = (self.seg, float(t_s)) if blend else None
+        self._blend = (None, float(t_s)) if blend else None  # the offset is set at the next command
         self.seg = _PlanSegment(plan, self.K_used, rows, self.n, self.gains, duration, float(t_s), self.period_s)
         self.n_switches += 1
         self._event(t_s, event, std, n_views, True, f"{reason}; new plan of {duration:.1f} s on {len(rows)} points")
@@ -433,22 +437,35 @@ class SelfCalibratingController:
                 self.phase = "uncalibrated"
         twist, s_star = self.seg.command(t_s, s_px, v)
         if self._blend is not None:
-            old, t0 = self._blend
+            # Bumpless transfer: the new plan's twist plus the step it would make, decaying on
+            # a smoothstep (continuous at the switch, zero slope at both ends). The new plan's
+            # feedback stays whole, so it corrects what the decaying offset does to the points
+            # (blending with the old controller instead keeps pulling them to the old,
+            # abandoned reference: 17 px off the new plan at the blend's end, measured).
+            offset, t0 = self._blend
+            if offset is None:
+                offset = self._last_twist - twist
+                self._blend = (offset, t0)
             w = smoothstep((t_s - t0) / self.settings.blend_s)
+            twist = twist + (1.0 - w) * offset
             if w >= 1.0:
                 self._blend = None
-            else:
-                try:
-                    tw_old, s_old = old.command(t_s, s_px, v)
-                except RelaynavError:  # the old plan's points are gone: the new plan alone
-                    self._blend = None
-                else:
-                    twist = (1.0 - w) * tw_old + w * twist
-                    s_star = np.where(np.isfinite(s_old), (1.0 - w) * s_old + w * s_star, s_star)
         twist, sat = limit_twist(twist, self.gains.v_max, self.gains.w_max)
+        self._last_twist = twist
         vs = v & np.all(np.isfinite(s_star), axis=1)
         return ControlOutput(twist, s_star, mean_distance_px(s_px, s_star, vs),
                              mean_distance_px(s_px, self.s_goal_px, v), sat)
+
+
+def format_calibration(report: dict) -> str:
+    """The lines ``relaynav run`` prints for an :meth:`OnlineCalibrationReport.to_dict`."""
+    lines = [f"calibration on the way ({report['mode']}): {report['note']}; replans {report['n_replans']}, "
+             f"views kept {report['n_views_kept']}, estimates {report['n_estimates']} ({report['n_refused']} refused)"]
+    for e in report["events"]:
+        k = ", ".join(f"{v:.1f}" for v in e["K_px"])
+        sd = "" if e["std_px"] is None else " ± (" + ", ".join(f"{v:.2f}" for v in e["std_px"]) + ")"
+        lines.append(f"  t = {e['t_s']:6.2f} s  {e['event']:<14} K (fx, fy, cx, cy) = ({k}){sd}: {e['reason']}")
+    return "\n".join(lines)
 
 
 def wrap_with_online_calibration(mode: str, plan, controller, x_goal_px, K_user, d_goal, image_size, *,
@@ -490,4 +507,4 @@ class _NotNeeded:
 
 
 __all__ = ["CALIBRATE_MODES", "CalibrationEvent", "OnlineCalibrationReport", "OnlineCalibrationSettings",
-           "SelfCalibratingController", "k_params", "smoothstep", "wrap_with_online_calibration"]
+           "SelfCalibratingController", "format_calibration", "k_params", "smoothstep", "wrap_with_online_calibration"]
