@@ -171,6 +171,10 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         if cfg.controller in ("planned", "potential"):
             ctrl = PlannedController(plan, K_hat, gains, duration_s=duration, period_s=cfg.dt_s)
             ctrl.name = cfg.controller
+        elif cfg.controller in ("ibvs", "ibvs-current"):
+            ctrl = IBVSController(xg, plan.depths(1.0), K_hat, gains, at="goal" if cfg.controller == "ibvs" else "current")
+        else:
+            ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         calib, plan_end = None, duration if cfg.controller in ("planned", "potential") else 0.0
         if cfg.calibrate_on_the_way != "off" and cfg.controller == "planned":  # self-calibration on the way
             from relaynav.tasks.self_calibrating import wrap_with_online_calibration
@@ -179,10 +183,6 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
                 cfg.calibrate_on_the_way, plan, ctrl, xg, K_hat, d_hat, (ep.width_px, ep.height_px),
                 criterion=cfg.criterion, plan_v_max=cfg.plan_v_max, plan_w_max=cfg.plan_w_max, gains=gains,
                 period_s=cfg.dt_s, plan_end_s=plan_end)
-        elif cfg.controller in ("ibvs", "ibvs-current"):
-            ctrl = IBVSController(xg, plan.depths(1.0), K_hat, gains, at="goal" if cfg.controller == "ibvs" else "current")
-        else:
-            ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         tt = np.linspace(0, 1, 101)
         extra = {} if goal is None else {"goal_pose_source": goal.pose_source}
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source, **extra}, s_goal_px=xg,
