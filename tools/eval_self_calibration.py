@@ -1,4 +1,4 @@
-"""Evidence for planar self-calibration (issue 9): a synthetic table and the Oxford sequences.
+"""Evidence for planar self-calibration: a synthetic table, the excursion a camera needs, and the Oxford sequences.
 
 (a) Synthetic: relaynav's default camera (640x480, vertical FOV 60 deg) views the plane
     z = 0 from a workspace sweep (0.35-0.55 m, tilt <= 25 deg, any roll); collineations by

@@ -71,6 +71,8 @@ class OnlineCalibrationSettings:
         at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
         determine K even at 30 deg (``tools/eval_self_calibration.py`` (c)).
     excursion_speed : its angular speed, a fraction of the camera's limit.
+    excursion_max_lost : the excursion turns back when this share of the points has left
+        the image.
     """
 
     keep_px: float = 6.0
@@ -85,12 +87,13 @@ class OnlineCalibrationSettings:
     std_floor_rel: float = 2e-3
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
+    excursion_max_lost: float = 0.4
 
     def __post_init__(self):
         for name in ("keep_px", "blend_s", "std_floor_rel", "excursion_tilt_deg"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("slow_speed", "slow_fraction", "slow_gain", "excursion_speed"):
+        for name in ("slow_speed", "slow_fraction", "slow_gain", "excursion_speed", "excursion_max_lost"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
         if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
@@ -412,11 +415,14 @@ class SelfCalibratingController:
             self._n_start = int(v.sum())
         stage_over = self._blend is None and self.phase in ("slow", "explore") and (
             self.seg.progress(t_s) >= (self.settings.slow_fraction if self.phase == "slow" else 1.0))
-        # an excursion that loses half of the points turns back to its start at once
-        if self.phase == "explore" and v.sum() < 0.5 * self._n_start and self.seg._return is None:
+        # An excursion that loses a share of the points turns back to its start at once: an
+        # image tracker does not find a point again once it left the image (measured: 7 of 32
+        # points left after a 16 deg cone cut at half of them, too few to plan on).
+        lost = 1.0 - v.sum() / max(self._n_start, 1)
+        if self.phase == "explore" and lost > self.settings.excursion_max_lost and self.seg._return is None:
             self.seg.return_now(t_s)
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
-                        f"half of the points left the image at t = {t_s:.2f} s: the excursion turns back")
+                        f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
         if stage_over and self.phase == "explore":
             # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
