@@ -14,7 +14,9 @@ ones the simulator reaches.
   needs a joint past its limit shows as a normalized joint beyond ±1 (what a planner
   must see to keep away from the limits);
 - :meth:`ArmKinematics.solve`: best of several seeds within the limits (largest joint
-  margin), as :meth:`Simulator.set_camera_pose` does.
+  margin), as :meth:`Simulator.set_camera_pose` does;
+- :meth:`ArmKinematics.self_contacts`: the non-adjacent links closer than a clearance
+  (PyBullet's collision queries; a whole camera path: :mod:`relaynav.sim.collision`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from relaynav.errors import InputError, SimulationError
 from relaynav.geometry.se3 import check_pose
 from relaynav.sim.arm import (T_LINK6_CAM, XARM6_SEED_Q_RAD, camera_jacobian, link6_pose, load_xarm6,
                               pybullet_ik_start, set_joints)
+from relaynav.sim.collision import link_names, self_contacts
 from relaynav.sim.ik import IKResult, joint_margin, most_centred_solution, normalized_joints, solve_damped_ik
 from relaynav.sim.native_output import pybullet as pb
 
@@ -56,6 +59,7 @@ class ArmKinematics:
         lim.setflags(write=False)
         self._limits = lim
         self._q = None
+        self._link_names = link_names(self._client, self._arm)
 
     # ------------------------------------------------------------------ lifetime
 
@@ -138,6 +142,12 @@ class ArmKinematics:
         return solve_damped_ik(self.fk, self.jacobian, T_target, self._check_q(seed), self._limits,
                                damping=1e-8, limit_policy="clip" if clip_to_limits else "none",
                                iterations=iterations, tol=tol)
+
+    def self_contacts(self, q, clearance_m: float = 0.005) -> tuple:
+        """Pairs of non-adjacent links closer than ``clearance_m`` [m] at joints ``q`` (6,):
+        :class:`~relaynav.sim.collision.LinkContact` tuple, the closest first."""
+        self._set(self._check_q(q))
+        return self_contacts(self._client, self._arm, float(clearance_m), self._link_names)
 
     def solve(self, T_world_cam, seeds=None) -> np.ndarray:
         """Joints within the limits reaching ``T_world_cam``, largest joint margin first.
