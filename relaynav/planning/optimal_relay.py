@@ -77,6 +77,10 @@ class OptimalRelayPlan:
     X_goal : (m, 3) every feature's position in the goal frame, units of d^f.
     source_of : (m,) int. x_source_px : (m, 2). source_R, source_c : per source pose.
     chain_error_px : (N,) the chain check of each link (max px).
+    path : None for the straight path (spec section 3), else a bent path through
+        localized poses (:class:`relaynav.planning.bends.BentPath`: ``poses(q)`` and
+        ``duration``); bends : what the search for it found
+        (:class:`relaynav.planning.bends.BendReport`), or None when it was not searched.
     """
 
     K: np.ndarray
@@ -95,6 +99,8 @@ class OptimalRelayPlan:
     margin_px: float
     max_angle_deg: float
     max_scale: float
+    path: object = None
+    bends: object = None
 
     @property
     def n_sources(self) -> int:
@@ -116,24 +122,40 @@ class OptimalRelayPlan:
     def _poses(self, t1):
         """(m, 3, 3) goal frame seen from the planned camera, (m, 3) its centre / d^f."""
         q = timing_q(t1, self.criterion)
+        if self.path is not None:
+            return self.path.poses(q)
         rv = rotvec_from_matrix(self.R0.T)
         R = np.einsum("ij,mjk->mik", self.R0, matrix_from_rotvec(np.outer(q, rv)).reshape(-1, 3, 3))
         c = (1.0 - q)[:, None] * self.c0_scaled
         return R, c
 
+    @property
+    def is_straight(self) -> bool:
+        """True for the straight start-to-goal path (no bend)."""
+        return self.path is None
+
     def camera_pose(self, t):
         """4x4 ``T_goal_cam`` (units of d_goal); t (m,) gives (m, 4, 4)."""
         t1, scalar = check_normalized_time(t)
-        R, c = self._poses(t1)
-        T = np.tile(np.eye(4), (len(t1), 1, 1))
+        T = self.poses_matrix(*self._poses(t1))
+        return T[0] if scalar else T
+
+    def poses_matrix(self, R, c) -> np.ndarray:
+        """(m, 4, 4) ``T_goal_cam`` (units of d_goal) of poses ``R`` (m, 3, 3) (goal frame
+        seen from the camera) and ``c`` (m, 3) (centres / d^f)."""
+        T = np.tile(np.eye(4), (len(R), 1, 1))
         T[:, :3, :3] = np.transpose(R, (0, 2, 1))
         T[:, :3, 3] = self.d_goal * c
-        return T[0] if scalar else T
+        return T
+
+    def _cam_points_at(self, R, c):
+        """(m, n, 3) every feature in the frame of cameras ``(R, c)`` (units of d^f)."""
+        return np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :])
 
     def _cam_points(self, t1):
         """(m, n, 3) every feature in the planned camera's frame (units of d^f), (m, 3) its centre."""
         R, c = self._poses(t1)
-        return np.einsum("mij,mnj->mni", R, self.X_goal[None] - c[:, None, :]), c
+        return self._cam_points_at(R, c), c
 
     def _pixels(self, P):
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -155,7 +177,14 @@ class OptimalRelayPlan:
     def weights(self, t):
         """Visibility weights in [0, 1] of every feature: (m_feat,) or (m, m_feat) (module doc)."""
         t1, scalar = check_normalized_time(t)
-        P, c = self._cam_points(t1)
+        w = self.weights_at(*self._poses(t1))
+        return w[0] if scalar else w
+
+    def weights_at(self, R, c) -> np.ndarray:
+        """(m, m_feat) visibility weights of every feature seen from cameras ``R`` (m, 3, 3)
+        (goal frame seen from the camera), ``c`` (m, 3) (centres / d^f): any pose, on the
+        path or not (the bends' search tries candidate segments with it)."""
+        P = self._cam_points_at(R, c)
         W_img, H_img = self.image_size
         x = self._pixels(P)
         border = np.minimum.reduce([x[..., 0] + 0.5, W_img - 0.5 - x[..., 0], x[..., 1] + 0.5, H_img - 0.5 - x[..., 1]])
@@ -172,29 +201,40 @@ class OptimalRelayPlan:
         with np.errstate(divide="ignore", invalid="ignore"):
             ls = np.abs(np.log(np.where(z_t > 0, z_t / z_r[None], np.nan)) / np.log(self.max_scale))
         w_scale = smoothstep(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
-        w = w_img * w_ang * w_scale * (z_t > 0)
-        return w[0] if scalar else w
+        return w_img * w_ang * w_scale * (z_t > 0)
+
+    def coverage_at(self, R, c):
+        """``(n_usable (m,), area_fraction (m,), covered (m,))`` of cameras ``(R, c)`` (as
+        :meth:`weights_at`): features of weight >= 0.5, their convex hull over the image
+        area, and both above the section 8 bounds."""
+        import cv2
+
+        w = self.weights_at(R, c)
+        x = self._pixels(self._cam_points_at(R, c))
+        use = w >= 0.5
+        n = use.sum(axis=1)
+        area = np.zeros(len(w))
+        for k in np.flatnonzero(n >= 3):
+            hull = cv2.convexHull(x[k][use[k]].astype(np.float32))
+            area[k] = float(cv2.contourArea(hull)) / (self.image_size[0] * self.image_size[1])
+        return n, area, (n >= COVERAGE_MIN_FEATURES) & (area >= COVERAGE_AREA)
 
     def coverage(self, t) -> CoverageSample:
         """How well the planned view at ``t`` is covered by usable features (spec section 8)."""
-        import cv2
-
-        w = self.weights(float(t))
-        x = self.points(float(t))
-        use = w >= 0.5
-        area = 0.0
-        if use.sum() >= 3:
-            hull = cv2.convexHull(x[use].astype(np.float32))
-            area = float(cv2.contourArea(hull)) / (self.image_size[0] * self.image_size[1])
+        t1, _ = check_normalized_time(float(t))
+        R, c = self._poses(t1)
+        n, area, covered = self.coverage_at(R, c)
+        use = self.weights_at(R, c)[0] >= 0.5
         per = tuple((int(r), int(np.sum(use & (self.source_of == r)))) for r in range(self.n_sources))
-        return CoverageSample(float(t), int(use.sum()), area,
-                              bool(use.sum() >= COVERAGE_MIN_FEATURES and area >= COVERAGE_AREA), per)
+        return CoverageSample(float(t), int(n[0]), float(area[0]), bool(covered[0]), per)
 
     def duration(self, v_max: float, w_max: float) -> float:
         """Seconds so that |v| <= v_max (m/s) and |ω| <= w_max (rad/s) (spec section 3)."""
         for name, val in (("v_max", v_max), ("w_max", w_max)):
             if not np.isfinite(val) or val <= 0:
                 raise InputError(f"{name} must be a positive finite speed, got {val!r}")
+        if self.path is not None:
+            return self.path.duration(self.d_goal, v_max, w_max, self.criterion)
         T = max(self.d_goal * float(np.linalg.norm(self.c0_scaled)) / v_max, self.theta0_rad / w_max)
         return timing_peak(self.criterion) * T
 

@@ -136,6 +136,22 @@ def _feature_truth(ep, db, relay_ids, plan, relay_path: str):
     return FeatureTruth(p, ep.K_true, ep.width_px, ep.height_px)
 
 
+def arm_path_check(kinematics, T_world_goal):
+    """The arm check of the bends' search (:mod:`relaynav.planning.bends`): planned poses
+    ``T_goal_cam`` [m] taken to the world through ``T_world_goal`` and checked by
+    :func:`relaynav.sim.collision.check_arm_path` from the joints the state holds."""
+    from relaynav.planning.bends import ArmVerdict
+    from relaynav.sim.collision import check_arm_path
+
+    T_wg = np.asarray(T_world_goal, dtype=float)
+
+    def check(T_goal_cam, q_rad):
+        chk = check_arm_path(kinematics, T_wg @ T_goal_cam, q_rad)
+        return ArmVerdict(chk.ok, tuple(i.describe() for i in chk.issues), chk.q_end)
+
+    return check
+
+
 def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relays, d_hat):
     """``(controller, feature source, diagnostics, log summary)`` of the relay path's plan."""
     from relaynav.servo.feature_sources import SourceImageFeatures, WeightedPlannedController
@@ -278,4 +294,4 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                                duration, K_hat, Path(log_path) if log_path else None, res, k_source=used)
 
 
-__all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "run_relay_task"]
+__all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "arm_path_check", "run_relay_task"]
