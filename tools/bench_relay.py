@@ -7,10 +7,18 @@ start-to-goal path and/or the paper's path through the relays, on the same pairs
 pair and in summary: success, relays, path length and rotation travelled against the
 straight distance and the geodesic angle, the camera centre's distance from the line,
 the tracking error, the final image error and the final pose error against the
-simulator's ground truth. Every failure is named with its reason.
+simulator's ground truth. Every failure is named with its reason, every bend of an
+optimal path with its own (the interval lacking coverage, the joint near its limit, the
+links touching).
+
+``--hole U V R`` leaves a region of the sweep out of the database: the images whose
+optical axis meets the plane within R m of the plane point (U, V) (offsets along the
+plane's u and v axes from its centre, as the sweep's) are excluded from every query.
+``--no-bends`` keeps the optimal path straight (to compare).
 
     python tools/bench_relay.py --db DB_DIR [--scene poster-wall] [--pairs 30] [--seed 1]
         [--path optimal,relays] [--workers 2] [--k-error 0.3 --k-source db] [--out R.json]
+        [--hole 0 0.025 0.15] [--no-bends]
 """
 
 from __future__ import annotations
@@ -65,9 +73,32 @@ def draw_pairs(n: int, seed: int, scene_name: str = "poster-wall"):
     return out
 
 
+def hole_image_ids(db_dir, scene_name: str, u_m: float, v_m: float, radius_m: float) -> list:
+    """Ids of the database images whose optical axis meets the scene's plane within
+    ``radius_m`` of the plane point at offsets (u_m, v_m) from its centre (their stored,
+    ground-truth poses: the benchmark's side, never the task's)."""
+    from relaynav.database import ImageDatabase
+    from relaynav.sim.scene import load_scene
+
+    sc = load_scene(scene_name)
+    p0, n = sc.plane_point_world, sc.plane_normal_world
+    out = []
+    with ImageDatabase.open(db_dir) as db:
+        for iid, im in db.images.items():
+            T = im.T_world_cam
+            if T is None:
+                continue
+            c, z = T[:3, 3], T[:3, 2]
+            s = float(n @ (p0 - c)) / float(n @ z)
+            p = c + s * z - p0
+            if np.hypot(p @ sc.plane_u_world - u_m, p @ sc.plane_v_world - v_m) < radius_m:
+                out.append(int(iid))
+    return sorted(out)
+
+
 def run_one(job):
     """One relay run (in a worker process): the metrics of the run and its path against the truth."""
-    k, goal, disp, straight, path, db, scene, k_error, k_source = job
+    k, goal, disp, straight, path, db, scene, k_error, k_source, exclude, bends = job
     from scipy.spatial.transform import Rotation
 
     from relaynav.errors import RelaynavError
@@ -75,10 +106,10 @@ def run_one(job):
 
     t0 = time.time()
     cfg = TaskConfig(scene=scene, displacement=disp, goal_pose=goal, features="image", k_error=k_error, seed=k,
-                     max_time_s=60.0, relay_path=path)
+                     max_time_s=60.0, relay_path=path, relay_bends=bends)
     geodesic = float(np.linalg.norm(disp[3:]))
     try:
-        r = run_relay_task(cfg, db, k_source=k_source)
+        r = run_relay_task(cfg, db, k_source=k_source, exclude_image_ids=exclude)
     except RelaynavError as exc:
         return dict(pair=k, path=path, status="error", message=str(exc), straight=straight, geodesic_deg=geodesic,
                     wall_s=time.time() - t0)
@@ -94,6 +125,10 @@ def run_one(job):
         row["rotation_travelled_deg"] = float(np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())))
     if path == "optimal" and r.plan_diagnostics:
         row["covered_everywhere"] = r.plan_diagnostics.get("covered_everywhere")
+        b = r.plan_diagnostics.get("bends")
+        if b is not None:
+            row["bent"] = not b["straight"]
+            row["bends"] = b
     return row
 
 
@@ -113,6 +148,9 @@ def main() -> None:
     ap.add_argument("--k-error", type=float, default=0.0)
     ap.add_argument("--k-source", choices=["auto", "user", "db"], default="user")
     ap.add_argument("--out", help="write the results as JSON")
+    ap.add_argument("--hole", type=float, nargs=3, metavar=("U", "V", "R"),
+                    help="leave out the database images aimed within R m of the plane point (U, V) m")
+    ap.add_argument("--no-bends", action="store_true", help="keep the optimal path straight")
     args = ap.parse_args()
     import multiprocessing as mp
 
@@ -120,8 +158,12 @@ def main() -> None:
     pairs = draw_pairs(args.pairs, args.seed, args.scene)
     print(f"{len(pairs)} start/goal pairs of {args.scene} with no common footprint (seed {args.seed}); "
           f"paths {', '.join(paths)}; {args.workers} worker(s)")
-    jobs = [(k, goal, disp, straight, p, args.db, args.scene, args.k_error, args.k_source)
-            for k, (goal, disp, straight) in enumerate(pairs) for p in paths]
+    exclude = hole_image_ids(args.db, args.scene, *args.hole) if args.hole else []
+    if args.hole:
+        print(f"hole: {len(exclude)} database images left out (aimed within {args.hole[2]} m of "
+              f"({args.hole[0]}, {args.hole[1]}) m on the plane)")
+    jobs = [(k, goal, disp, straight, p, args.db, args.scene, args.k_error, args.k_source, exclude,
+             not args.no_bends) for k, (goal, disp, straight) in enumerate(pairs) for p in paths]
     t_all = time.time()
     rows = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
@@ -136,6 +178,12 @@ def main() -> None:
                   f"rot {f(row.get('rotation_error_deg'), '.3f')} deg  {row['wall_s']:.0f} s", flush=True)
             if row["status"] != "converged":
                 print(f"      {row['message'][:240]}")
+            if row.get("bent"):
+                b = row["bends"]
+                print(f"      bent through {' -> '.join(b['route'])}"
+                      + ("" if b["feasible"] else " (no route keeps every check: the least bad)"))
+                for bend in b["bends"]:
+                    print(f"        at {bend['label']} (instead of {bend['instead_of']}): {'; '.join(bend['reasons'])[:300]}")
     print(f"\ntotal {time.time() - t_all:.0f} s (K error {args.k_error}, k-source {args.k_source})")
     for p in paths:
         rp = [r for r in rows if r["path"] == p]
@@ -144,7 +192,18 @@ def main() -> None:
             r["length_ratio"] = r["path_m"] / r["straight"]
             if r.get("rotation_travelled_deg") is not None:
                 r["rotation_excess_deg"] = r["rotation_travelled_deg"] - r["geodesic_deg"]
-        print(f"{p}: success {len(ok)}/{len(rp)} = {100 * len(ok) / max(len(rp), 1):.0f} %")
+        print(f"{p}: success {len(ok)}/{len(rp)} = {100 * len(ok) / max(len(rp), 1):.0f} %; "
+              f"joint_limit endings {sum(r['status'] == 'joint_limit' for r in rp)}")
+        if p == "optimal":
+            bent = [r for r in rp if r.get("bent")]
+            print(f"  bent paths: {len(bent)} of {len(rp)}")
+            for sub, label in (([r for r in ok if not r.get("bent")], "straight"), ([r for r in ok if r.get("bent")], "bent")):
+                med, mx = _median(sub, "length_ratio")
+                if med is not None:
+                    print(f"  path length / straight distance where {label}: median {med:.4g}, max {mx:.4g} ({len(sub)} runs)")
+            rel = {r["pair"]: r for r in rows if r["path"] == "relays" and r["status"] == "converged"}
+            for r in [r for r in ok if r.get("bent") and r["pair"] in rel]:
+                print(f"  pair {r['pair']}: bent path {r['path_m']:.3f} m, relays path {rel[r['pair']]['path_m']:.3f} m")
         for key, label in (("length_ratio", "path length / straight distance"),
                            ("rotation_excess_deg", "rotation travelled - geodesic angle (deg)"),
                            ("deviation", "camera centre off the line (fraction of the distance)"),

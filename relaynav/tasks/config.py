@@ -46,6 +46,8 @@ class TaskConfig:
     relay_path : a relay task's path: "optimal" (the straight start-to-goal path, the relay
         images as feature sources, spec section 8) or "relays" (the paper's path through
         every relay pose, spec section 4).
+    relay_bends : on the optimal path, bend it where the straight one lacks coverage or the
+        arm cannot follow it (:mod:`relaynav.planning.bends`); False keeps it straight.
     v_max, w_max : camera speed limits, m/s and rad/s.
     """
 
@@ -74,6 +76,7 @@ class TaskConfig:
     k_source: str = "user"
     k_db: str | None = None
     relay_path: str = "optimal"
+    relay_bends: bool = True
     goal_image: str | None = None
     start_pose: tuple | None = None
 

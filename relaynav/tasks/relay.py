@@ -161,13 +161,15 @@ def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relay
         ctrl = WeightedPlannedController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
         feats = SourceImageFeatures(plan, duration, relay_imgs, start_rgb)
         coverage = [plan.coverage(t) for t in np.linspace(0, 1, 21)]
-        diagnostics = {"path": "optimal", "n_sources": plan.n_sources, "n_features": plan.n_points,
+        bends = plan.bends.to_dict() if plan.bends is not None else None
+        diagnostics = {"path": "optimal", "straight": plan.is_straight, "bends": bends,
+                       "n_sources": plan.n_sources, "n_features": plan.n_points,
                        "chain_error_px": [float(e) for e in plan.chain_error_px],
                        "coverage": [dataclasses.asdict(c) for c in coverage],
                        "covered_everywhere": all(c.covered for c in coverage),
                        "theta0_deg": float(np.degrees(plan.theta0_rad)),
                        "start_distance_m": float(d_hat * np.linalg.norm(plan.c0_scaled))}
-        summary = {"relays": relays, "path": "optimal", "coverage": diagnostics["coverage"]}
+        summary = {"relays": relays, "path": "optimal", "coverage": diagnostics["coverage"], "bends": bends}
     else:
         ctrl = RelayController(plan, K_hat, gains, duration, period_s=cfg.dt_s)
         feats = RelayImageFeatures(plan, duration, relay_imgs, start_rgb)
@@ -177,9 +179,24 @@ def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relay
     return ctrl, feats, diagnostics, summary
 
 
+def _bend_where_needed(plan, ep, cfg, kinematics):
+    """The optimal plan bent where the straight path lacks coverage or the arm cannot follow
+    it (:func:`relaynav.planning.bends.bend_where_needed`). The goal's place in the world
+    is what the robot knows: its own camera pose now (forward kinematics) and the plan's
+    start pose in the goal frame."""
+    from relaynav.geometry.camera import invert_pose
+    from relaynav.planning.bends import bend_where_needed
+
+    check = state = None
+    if kinematics is not None:
+        T_world_goal = ep.sim.T_world_cam() @ invert_pose(plan.camera_pose(0.0))
+        check, state = arm_path_check(kinematics, T_world_goal), ep.sim.joint_positions()
+    return bend_where_needed(plan, v_max=cfg.plan_v_max, w_max=cfg.plan_w_max, arm_check=check, arm_state=state)
+
+
 def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = False,
                    k_source: str | None = None, max_chain_error_px: float = 3.0,
-                   live=None) -> RelayTaskResult:
+                   live=None, exclude_image_ids=()) -> RelayTaskResult:
     """Run the relay task of ``cfg`` through the database ``db_dir`` (module doc).
 
     Parameters
@@ -192,6 +209,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         :func:`relaynav.database.calibrate.resolve_intrinsics`); the database read for
         "db" and "auto" is ``cfg.k_db`` or else ``db_dir``.
     max_chain_error_px : bound of the chain check (spec section 4).
+    exclude_image_ids : database images the query leaves out (a database with a hole).
     """
     from relaynav.database import ImageDatabase
     from relaynav.features.tracking import match_start_goal
@@ -220,7 +238,12 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         start_rgb, goal_rgb = ep.start_frame.rgb, ep.goal_frame.rgb
         gains = ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max)
         tt = np.linspace(0, 1, 201)
-        excluded, reroutes, broken = set(), [], None
+        excluded, reroutes, broken = {int(i) for i in exclude_image_ids}, [], None
+        kinematics = None
+        if cfg.relay_path == "optimal" and cfg.relay_bends and ep.has_arm:
+            from relaynav.sim.kinematics import ArmKinematics
+
+            kinematics = stack.enter_context(contextlib.closing(ArmKinematics(joint_limits=ep.sim.joint_limits)))
         relays, chain_info = 0, {}
         while True:
             # The database works on BGR images (OpenCV's convention); the simulator renders RGB.
@@ -253,6 +276,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                     plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
                                               image_size=(ep.width_px, ep.height_px),
                                               max_transfer_error_px=max_chain_error_px)
+                    if cfg.relay_bends:
+                        plan = _bend_where_needed(plan, ep, cfg, kinematics)
                 else:
                     plan = plan_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
                                       max_transfer_error_px=max_chain_error_px, v_max=cfg.plan_v_max,
