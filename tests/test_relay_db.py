@@ -132,3 +132,6 @@ def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
     run = read_run_log(log)
     s = run.s_px
     assert not np.any(np.all(s == 0.0, axis=-1))
+    # full coverage: the straight path is kept, and the log says so (no bend, no reason)
+    assert r.plan_diagnostics["straight"] and run.plan_info["bends"]["straight"]
+    assert run.plan_info["bends"]["bends"] == [] and run.plan_info["bends"]["straight_reasons"] == []
