@@ -69,3 +69,32 @@ def test_weights_are_smooth_and_cover_the_path():
     cov = [plan.coverage(ti) for ti in np.linspace(0, 1, 41)]
     assert min(c.n_usable for c in cov) >= COVERAGE_MIN_FEATURES, [(c.t, c.n_usable) for c in cov]
     assert cov[0].covered and cov[-1].covered
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_off_plane_points_are_planned_at_their_true_positions(seed):
+    """Relief (spec section 8, off-plane points): each link's points off the plane, from the
+    pair's scaled depths brought to the goal frame, are where they physically are, and so
+    their planned images are their projections from the straight path."""
+    ch = make_chain(seed=seed, N=3, n_plane=30, n_off=10, relief=0.3)
+    flat = plan_optimal_relay(ch.data(), ch.K, d_goal=ch.d, max_transfer_error_px=1e-6)
+    plan = plan_optimal_relay(ch.data(), ch.K, d_goal=ch.d, max_transfer_error_px=1e-6, off_plane=True)
+    off = ~plan.on_plane
+    assert flat.on_plane is None and off.sum() == 10 * (ch.N + 1)   # link 1's in the start image too
+    # the plane points are unchanged
+    assert np.array_equal(plan.X_goal[plan.on_plane], flat.X_goal)
+    for r in range(plan.n_sources):
+        rows = off & (plan.source_of == r)
+        link = max(r - 1, 0)
+        P_true = ch.P_links[link][~ch.on_plane[link]]
+        assert np.abs(plan.X_goal[rows] * ch.d - P_true).max() < 1e-6, r
+    # and planned in each view where the true point projects
+    P_all = np.full((plan.n_points, 3), np.nan)
+    for r in range(plan.n_sources):
+        link = max(r - 1, 0)
+        P_all[off & (plan.source_of == r)] = ch.P_links[link][~ch.on_plane[link]]
+    x_plan = plan.points(T_GRID)
+    for k, Tk in enumerate(straight_poses(ch.T_goal_cam[0], T_GRID)):
+        x, z = project_points(ch.K, Tk, P_all[off])
+        front = z > 0
+        assert np.abs(x_plan[k][off][front] - x[front]).max() < 1e-6

@@ -81,6 +81,8 @@ class OptimalRelayPlan:
         localized poses (:class:`relaynav.planning.bends.BentPath`: ``poses(q)`` and
         ``duration``); bends : what the search for it found
         (:class:`relaynav.planning.bends.BendReport`), or None when it was not searched.
+    on_plane : (m,) bool, each feature on the chain's plane; None when all are (the
+        default: off-plane points are planned only with ``off_plane=True``).
     """
 
     K: np.ndarray
@@ -101,6 +103,7 @@ class OptimalRelayPlan:
     max_scale: float
     path: object = None
     bends: object = None
+    on_plane: np.ndarray | None = None
 
     @property
     def n_sources(self) -> int:
@@ -263,11 +266,30 @@ def source_points(chain: RelayChainData, poses) -> list[np.ndarray]:
     return out
 
 
+def _off_plane_points(poses, K):
+    """``[(r, x_r (k, 2), Z_r (k,))]``: each link's off-plane points in the source image that
+    holds them (link i's in ``I_i``, and link 1's also in the start ``I_0``) with their depths
+    in units of ``d^f``: the pair's scaled depths (spec section 2, step 4; units of the
+    pair's plane distance ``d_i``) times ``d_i / d^f``."""
+    from relaynav.planning.relay import _pair_depths
+
+    out = []
+    for i in range(1, len(poses.links) + 1):
+        pd = _pair_depths(poses, i, K, "plane")
+        off = ~pd.link.inliers
+        if not off.any():
+            continue
+        if i == 1:
+            out.append((0, pd.link.x_prev_px[off], poses.d_ratio[i] * pd.z0[off]))
+        out.append((i, pd.link.x_next_px[off], poses.d_ratio[i] * pd.zf[off]))
+    return out
+
+
 def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion: str = "energy", *,
                        image_size=(640, 480), max_transfer_error_px: float = 3.0, normal_prior=None,
                        threshold_px: float = 1.0, margin_px: float | None = None,
                        max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG,
-                       max_scale: float = DEFAULT_MAX_SCALE) -> OptimalRelayPlan:
+                       max_scale: float = DEFAULT_MAX_SCALE, off_plane: bool = False) -> OptimalRelayPlan:
     """Plan the straight start-to-goal path through a relay chain (module doc, spec section 8).
 
     Parameters
@@ -278,6 +300,10 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
     max_transfer_error_px : bound of the chain check (spec section 4).
     margin_px : the border ramp of the weights (default 20 px at 640 px width).
     max_angle_deg, max_scale : viewing-angle and scale limits of a usable feature.
+    off_plane : also plan each link's off-plane points (not inliers of its collineation)
+        from their scaled depths (spec section 8, off-plane points): estimated on the pair
+        ``(I_{i-1}, I_i)`` in units of its plane distance ``d_i`` and brought to the goal
+        frame with ``d_i / d^f = 1 - n^T c̄_i`` (spec section 4).
 
     Raises
     ------
@@ -304,9 +330,22 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
         X.append(Xf)
         src.append(np.full(len(x), r))
         xs.append(x)
+    on_plane = None
+    if off_plane:
+        on_plane = [np.ones(len(x), dtype=bool) for x in xs]
+        for r, x, Z in _off_plane_points(poses, K):
+            X.append((Z[:, None] * (to_homogeneous(x) @ Kinv.T) - poses.b[r]) @ poses.R[r])
+            src.append(np.full(len(x), r))
+            xs.append(x)
+            on_plane.append(np.zeros(len(x), dtype=bool))
+        on_plane = np.concatenate(on_plane)
+    order = np.argsort(np.concatenate(src), kind="stable")  # rows grouped by source
+    X, src, xs = np.vstack(X)[order], np.concatenate(src)[order], np.vstack(xs)[order]
+    if on_plane is not None:
+        on_plane = on_plane[order]
     return OptimalRelayPlan(
         K=K, d_goal=float(d_goal), criterion=criterion, R0=poses.R[0], c0_scaled=poses.c[0], n=poses.n,
-        X_goal=np.vstack(X), source_of=np.concatenate(src), x_source_px=np.vstack(xs),
+        X_goal=X, source_of=src, x_source_px=xs, on_plane=on_plane,
         source_R=poses.R, source_c=poses.c, chain_error_px=poses.transfer_max_px, image_size=(W, H),
         margin_px=float(margin_px if margin_px is not None else DEFAULT_MARGIN_PX * W / 640.0),
         max_angle_deg=float(max_angle_deg), max_scale=float(max_scale))
