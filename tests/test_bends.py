@@ -202,3 +202,87 @@ def test_a_goal_near_the_arm_limits_gives_a_path_that_stays_inside_them():
         limit, touched, err = follow(sim, T_wg @ bent.camera_pose(t))
         assert not limit and not touched and err < 2e-3
         assert np.linalg.norm(sim.T_world_cam()[:3, 3] - T_wg[:3, 3]) < 2e-3
+
+
+def block_chain(seed=0, box=((1.2, 0.0), 0.25, 0.35), n_plane=120, n_box=100):
+    """Five cameras along x, 1.2 m over a plane with a box block on it (centre, half-size,
+    height, in metres); each link's points are those both views see, a box face hiding what
+    is behind it (an analytic ray-box slab test). Returns (Chain, T_world_goal, box)."""
+    rng = np.random.default_rng(seed)
+    W, H = 640, 480
+    K = intrinsics_from_fov(W, H, 60.0)
+    T_world = [make_pose(_down_looking(rng.uniform(-10, 10), rng.uniform(-4, 4), rng.uniform(-4, 4)),
+                         [x, rng.uniform(-0.1, 0.1), 1.2]) for x in (0.0, 0.6, 1.2, 1.8, 2.4)]
+    (bx, by), hs, hz = box
+    m = 30000
+    Pp = np.column_stack([rng.uniform(-2, 4.4, m), rng.uniform(-2, 2, m), np.zeros(m)])
+    Pp = Pp[(np.abs(Pp[:, 0] - bx) > hs) | (np.abs(Pp[:, 1] - by) > hs)]
+    k = 4000
+    faces = [np.column_stack([rng.uniform(-hs, hs, k), rng.uniform(-hs, hs, k), np.full(k, hz)])]
+    for axis, sign in ((0, 1), (0, -1), (1, 1), (1, -1)):
+        f = np.column_stack([rng.uniform(-hs, hs, k), rng.uniform(-hs, hs, k), rng.uniform(0.02, hz, k)])
+        f[:, axis] = sign * hs
+        faces.append(f)
+    Pb = np.vstack(faces) + np.array([bx, by, 0.0])
+    Pw = np.vstack([Pp, Pb])
+    on = np.arange(len(Pw)) < len(Pp)
+    lo, hi = np.array([bx - hs, by - hs, 0.0]), np.array([bx + hs, by + hs, hz])
+    T_wg = T_world[-1]
+    T_gw = invert_pose(T_wg)
+    P = transform_points(T_gw, Pw)
+    T_goal_cam = np.stack([T_gw @ T for T in T_world])
+    vis = []
+    for T in T_world:
+        x, z = project_points(K, invert_pose(T_wg) @ T, P)
+        ok = (z > 0.05) & (x[:, 0] > 5) & (x[:, 0] < W - 5) & (x[:, 1] > 5) & (x[:, 1] < H - 5)
+        vis.append(ok & ~box_hides(T[:3, 3], Pw, lo, hi))
+    assert not np.any(vis[0] & vis[-1])
+    P_links, on_links, xp, xn = [], [], [], []
+    for i in range(1, 5):
+        both = vis[i - 1] & vis[i]
+        idx = np.concatenate([rng.permutation(np.flatnonzero(both & on))[:n_plane],
+                              rng.permutation(np.flatnonzero(both & ~on))[:n_box]])
+        P_links.append(P[idx])
+        on_links.append(on[idx])
+        xp.append(project_points(K, T_goal_cam[i - 1], P[idx])[0])
+        xn.append(project_points(K, T_goal_cam[i], P[idx])[0])
+    return Chain(K, T_goal_cam, -T_wg[:3, :3].T @ np.array([0.0, 0.0, 1.0]), 1.2, P_links, on_links, xp, xn), \
+        T_wg, (lo, hi)
+
+
+def box_hides(c_world, P_world, lo, hi):
+    """(n,) the segment from the camera centre to each point crosses the box's interior (slab test)."""
+    D = P_world - c_world
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - c_world) / D, (hi - c_world) / D
+    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return (t_near < t_far - 1e-9) & (t_near < 1 - 1e-6) & (t_far > 1e-9) & ~(np.isclose(t_near, 1, atol=1e-6))
+
+
+def test_a_feature_hidden_by_a_block_in_a_planned_view_is_not_used_there():
+    ch, T_wg, (lo, hi) = block_chain()
+    plan = plan_optimal_relay(ch.data(), ch.K, d_goal=ch.d, max_transfer_error_px=1e-6, off_plane=True)
+    # the block seen as prisms: the tallest one is the box (its top face's points), others
+    # are strips of its sides seen by one link only
+    top = max(plan.prisms, key=lambda p: p.height)
+    assert top.height * ch.d == pytest.approx(hi[2], abs=0.01)
+    t = np.linspace(0, 1, 41)
+    w = plan.weights(t)
+    T_world_cam = T_wg @ plan.camera_pose(t)
+    P_world = transform_points(T_wg, plan.X_goal * ch.d)
+    own = np.zeros(plan.n_points, bool)
+    for p in plan.prisms:
+        own[p.rows] = True
+    n_hidden = 0
+    for k in range(len(t)):
+        hidden = box_hides(T_world_cam[k][:3, 3], P_world, lo, hi) & ~own
+        n_hidden += hidden.sum()
+        assert np.all(w[k][hidden] < 0.5), (t[k], np.flatnonzero(hidden & (w[k] >= 0.5)))
+    assert n_hidden > 50   # the block does hide features on the way
+    # and the rest are not thrown away: the occlusion weight is 1 for most visible features
+    from relaynav.planning.occlusion import occlusion_weights
+
+    w_occ = occlusion_weights(plan.prisms, plan.X_goal, plan.camera_pose(t)[:, :3, 3] / ch.d)
+    vis = np.array([~box_hides(T[:3, 3], P_world, lo, hi) for T in T_world_cam])
+    assert np.mean(w_occ[vis] == 1.0) > 0.9

@@ -83,6 +83,8 @@ class OptimalRelayPlan:
         (:class:`relaynav.planning.bends.BendReport`), or None when it was not searched.
     on_plane : (m,) bool, each feature on the chain's plane; None when all are (the
         default: off-plane points are planned only with ``off_plane=True``).
+    prisms : the blocks the off-plane points show (:mod:`relaynav.planning.occlusion`):
+        a feature hidden by one in a planned view has weight 0 there.
     """
 
     K: np.ndarray
@@ -104,6 +106,7 @@ class OptimalRelayPlan:
     path: object = None
     bends: object = None
     on_plane: np.ndarray | None = None
+    prisms: tuple = ()
 
     @property
     def n_sources(self) -> int:
@@ -204,7 +207,12 @@ class OptimalRelayPlan:
         with np.errstate(divide="ignore", invalid="ignore"):
             ls = np.abs(np.log(np.where(z_t > 0, z_t / z_r[None], np.nan)) / np.log(self.max_scale))
         w_scale = smoothstep(np.nan_to_num((1.0 - ls) / 0.5, nan=-1.0))
-        return w_img * w_ang * w_scale * (z_t > 0)
+        w = w_img * w_ang * w_scale * (z_t > 0)
+        if self.prisms:
+            from relaynav.planning.occlusion import occlusion_weights
+
+            w = w * occlusion_weights(self.prisms, self.X_goal, c)
+        return w
 
     def coverage_at(self, R, c):
         """``(n_usable (m,), area_fraction (m,), covered (m,))`` of cameras ``(R, c)`` (as
@@ -303,7 +311,8 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
     off_plane : also plan each link's off-plane points (not inliers of its collineation)
         from their scaled depths (spec section 8, off-plane points): estimated on the pair
         ``(I_{i-1}, I_i)`` in units of its plane distance ``d_i`` and brought to the goal
-        frame with ``d_i / d^f = 1 - n^T c̄_i`` (spec section 4).
+        frame with ``d_i / d^f = 1 - n^T c̄_i`` (spec section 4); the blocks they show
+        then hide the features behind them (:mod:`relaynav.planning.occlusion`).
 
     Raises
     ------
@@ -341,11 +350,15 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
         on_plane = np.concatenate(on_plane)
     order = np.argsort(np.concatenate(src), kind="stable")  # rows grouped by source
     X, src, xs = np.vstack(X)[order], np.concatenate(src)[order], np.vstack(xs)[order]
+    prisms = ()
     if on_plane is not None:
+        from relaynav.planning.occlusion import block_prisms
+
         on_plane = on_plane[order]
+        prisms = block_prisms(X, poses.n, np.flatnonzero(~on_plane))
     return OptimalRelayPlan(
         K=K, d_goal=float(d_goal), criterion=criterion, R0=poses.R[0], c0_scaled=poses.c[0], n=poses.n,
-        X_goal=X, source_of=src, x_source_px=xs, on_plane=on_plane,
+        X_goal=X, source_of=src, x_source_px=xs, on_plane=on_plane, prisms=prisms,
         source_R=poses.R, source_c=poses.c, chain_error_px=poses.transfer_max_px, image_size=(W, H),
         margin_px=float(margin_px if margin_px is not None else DEFAULT_MARGIN_PX * W / 640.0),
         max_angle_deg=float(max_angle_deg), max_scale=float(max_scale))
