@@ -286,3 +286,43 @@ def test_a_feature_hidden_by_a_block_in_a_planned_view_is_not_used_there():
     w_occ = occlusion_weights(plan.prisms, plan.X_goal, plan.camera_pose(t)[:, :3, 3] / ch.d)
     vis = np.array([~box_hides(T[:3, 3], P_world, lo, hi) for T in T_world_cam])
     assert np.mean(w_occ[vis] == 1.0) > 0.9
+
+
+def test_the_weighted_servo_follows_the_bent_path_without_a_velocity_jump():
+    """A free camera (exact kinematics) with ideal features of the true points servoed along
+    the bent path round the hole: it converges, stays on the planned path, and its command
+    has no jump at the corners or where the sources change."""
+    from relaynav.servo.controllers import ServoGains
+    from relaynav.servo.feature_sources import WeightedPlannedController
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.servo.loop import ServoConfig, run_servo
+
+    ch = hole_chain()
+    plan = bend_where_needed(plan_optimal_relay(ch.data(), ch.K, d_goal=ch.d, max_transfer_error_px=1e-6),
+                             v_max=0.6, w_max=1.0)
+    assert not plan.is_straight
+    dur, dt = plan.duration(0.6, 1.0), 0.04
+    P = np.full((plan.n_points, 3), np.nan)   # each feature's true point, in the goal frame (= world here)
+    for r in range(plan.n_sources):
+        P[plan.source_of == r] = ch.P_links[max(r - 1, 0)]
+    ctrl = WeightedPlannedController(plan, ch.K, ServoGains(gain=5.0, v_max=1.0, w_max=1.6), dur, period_s=dt)
+    res = run_servo(KinematicCamera(ch.T_goal_cam[0]), IdealFeatures(P, ch.K, 640, 480), ctrl,
+                    ServoConfig(dt_s=dt, max_time_s=dur + 10), T_world_goal=np.eye(4), plan_end_s=dur)
+    assert res.status == "converged", res.message
+    assert np.linalg.norm(res.T_world_cam[-1][:3, 3]) < 1e-3
+    # on the planned path, time for time
+    t = np.clip(res.t_s / dur, 0, 1)
+    off = np.linalg.norm(res.T_world_cam[:, :3, 3] - plan.camera_pose(t)[:, :3, 3], axis=1)
+    assert off.max() < 0.01 * np.linalg.norm(ch.T_goal_cam[0][:3, 3])
+    # no jump: the largest change of the commanded velocity per period within 2x the plan's own
+    # (the planned velocity's own largest step per period inside the plan, its direction
+    # turning at the corners: the energy law keeps its speed constant)
+    C = plan.camera_pose(np.arange(0, dur, dt) / dur)[:, :3, 3]
+    v_plan = np.diff(C, axis=0) / dt
+    plan_step = np.linalg.norm(np.diff(v_plan, axis=0), axis=1).max()
+    R = res.T_world_cam[:, :3, :3]
+    v_world = np.einsum("mij,mj->mi", R, res.twist_cam[:, :3])
+    inside = (res.t_s > 5 * dt) & (res.t_s < dur - dt)   # after the first periods' catch-up
+    steps = np.linalg.norm(np.diff(v_world[inside], axis=0), axis=1)
+    # measured: 0.0203 m/s against the plan's 0.0202 m/s
+    assert steps.max() <= 2.0 * plan_step
