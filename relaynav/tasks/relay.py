@@ -5,9 +5,11 @@ the image database gives the relay chain (``ImageDatabase.query``), the N-image 
 the trajectories (``plan_relay``), and the servo goes through the chain with blended
 hand-overs (:mod:`relaynav.servo.relay`), or, by default, along the straight
 start-to-goal path with the chain images as feature sources
-(:mod:`relaynav.planning.optimal_relay`, :mod:`relaynav.servo.feature_sources`). The camera renders at the database's image
-size: the relays were taken by the same camera. Nothing here uses the database's
-ground-truth poses.
+(:mod:`relaynav.planning.optimal_relay`, :mod:`relaynav.servo.feature_sources`), bent
+only where that path lacks coverage or the arm cannot follow it
+(:mod:`relaynav.planning.bends`, the arm checked by :mod:`relaynav.sim.collision`). The
+camera renders at the database's image size: the relays were taken by the same camera.
+Nothing here uses the database's ground-truth poses.
 """
 
 from __future__ import annotations
