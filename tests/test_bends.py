@@ -8,6 +8,8 @@ stepping (another PyBullet client than the planner's check), which stops a joint
 limit and reports self-collision.
 """
 
+import functools
+
 import cv2
 import numpy as np
 import pytest
@@ -54,6 +56,7 @@ def chain_through(T_world, z_plane=0.0, n_plane=100, W=640, H=480, vfov=60.0, se
     return Chain(K, T_goal_cam, n, d, P_links, on, xp, xn), T_wg
 
 
+@functools.lru_cache(maxsize=None)
 def hole_chain(seed=0):
     """Start and goal 2.4 m apart; the database has nothing between them: the chain goes
     round a U through four relays 0.8-1.3 m off the line."""
@@ -326,3 +329,23 @@ def test_the_weighted_servo_follows_the_bent_path_without_a_velocity_jump():
     steps = np.linalg.norm(np.diff(v_world[inside], axis=0), axis=1)
     # measured: 0.0203 m/s against the plan's 0.0202 m/s
     assert steps.max() <= 2.0 * plan_step
+
+
+def test_a_stored_pose_nearer_the_line_gives_a_shorter_bend():
+    """Any localized pose can be a corner (e.g. one stored in the database, without features
+    of its own in the plan): a pose between the relays and the line, whose view the relays'
+    features still cover, shortens the bent path; coverage is kept by the truth."""
+    ch = hole_chain()
+    plan = plan_optimal_relay(ch.data(), ch.K, d_goal=ch.d, max_transfer_error_px=1e-6)
+    via_relays = bend_where_needed(plan, v_max=0.2, w_max=0.5)
+    T = ch.T_goal_cam[2].copy()
+    # midway between relays 2 and 3, a third of the way towards the start-goal line
+    T[:3, 3] = (2 / 3) * 0.5 * (ch.T_goal_cam[2][:3, 3] + ch.T_goal_cam[3][:3, 3]) \
+        + (1 / 3) * 0.5 * ch.T_goal_cam[0][:3, 3]
+    stored = Waypoint("stored 7", T[:3, :3].T, T[:3, 3] / ch.d)
+    bent = bend_where_needed(plan, v_max=0.2, w_max=0.5, extra_waypoints=(stored,))
+    assert bent.bends.route == ("start", "stored 7", "goal") and bent.bends.feasible
+    assert bent.duration(0.2, 0.5) < 0.9 * via_relays.duration(0.2, 0.5)
+    for T in bent.camera_pose(np.linspace(0, 1, 61)):
+        n, area = true_coverage(ch, T)
+        assert n >= 12 and area >= 0.10
