@@ -289,6 +289,10 @@ def test_a_feature_hidden_by_a_block_in_a_planned_view_is_not_used_there():
     w_occ = occlusion_weights(plan.prisms, plan.X_goal, plan.camera_pose(t)[:, :3, 3] / ch.d)
     vis = np.array([~box_hides(T[:3, 3], P_world, lo, hi) for T in T_world_cam])
     assert np.mean(w_occ[vis] == 1.0) > 0.9
+    # what the servo gets: the plane's points, still hidden by the blocks
+    flat = plan.plane_only()
+    assert flat.n_points == plan.on_plane.sum() and len(flat.prisms) == len(plan.prisms)
+    assert np.array_equal(flat.weights(t), w[:, plan.on_plane])
 
 
 def test_the_weighted_servo_follows_the_bent_path_without_a_velocity_jump():

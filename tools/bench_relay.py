@@ -14,11 +14,12 @@ links touching).
 ``--hole U V R`` leaves a region of the sweep out of the database: the images whose
 optical axis meets the plane within R m of the plane point (U, V) (offsets along the
 plane's u and v axes from its centre, as the sweep's) are excluded from every query.
-``--no-bends`` keeps the optimal path straight (to compare).
+``--no-bends`` keeps the optimal path straight (to compare); ``--relief`` plans the links'
+off-plane points and lets the blocks they show hide the plane points behind them.
 
     python tools/bench_relay.py --db DB_DIR [--scene poster-wall] [--pairs 30] [--seed 1]
         [--path optimal,relays] [--workers 2] [--k-error 0.3 --k-source db] [--out R.json]
-        [--hole 0 0.025 0.15] [--no-bends]
+        [--hole 0 0.025 0.15] [--no-bends] [--relief]
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def hole_image_ids(db_dir, scene_name: str, u_m: float, v_m: float, radius_m: fl
 
 def run_one(job):
     """One relay run (in a worker process): the metrics of the run and its path against the truth."""
-    k, goal, disp, straight, path, db, scene, k_error, k_source, exclude, bends = job
+    k, goal, disp, straight, path, db, scene, k_error, k_source, exclude, bends, relief = job
     from scipy.spatial.transform import Rotation
 
     from relaynav.errors import RelaynavError
@@ -106,7 +107,8 @@ def run_one(job):
 
     t0 = time.time()
     cfg = TaskConfig(scene=scene, displacement=disp, goal_pose=goal, features="image", k_error=k_error, seed=k,
-                     max_time_s=60.0, relay_path=path, relay_bends=bends)
+                     max_time_s=60.0, relay_path=path, relay_bends=bends,
+                     relay_relief=relief)
     geodesic = float(np.linalg.norm(disp[3:]))
     try:
         r = run_relay_task(cfg, db, k_source=k_source, exclude_image_ids=exclude)
@@ -125,6 +127,7 @@ def run_one(job):
         row["rotation_travelled_deg"] = float(np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())))
     if path == "optimal" and r.plan_diagnostics:
         row["covered_everywhere"] = r.plan_diagnostics.get("covered_everywhere")
+        row["blocks"] = len(r.plan_diagnostics.get("blocks") or [])
         b = r.plan_diagnostics.get("bends")
         if b is not None:
             row["bent"] = not b["straight"]
@@ -151,6 +154,8 @@ def main() -> None:
     ap.add_argument("--hole", type=float, nargs=3, metavar=("U", "V", "R"),
                     help="leave out the database images aimed within R m of the plane point (U, V) m")
     ap.add_argument("--no-bends", action="store_true", help="keep the optimal path straight")
+    ap.add_argument("--relief", action="store_true",
+                    help="plan the off-plane points and let the blocks hide the points behind them")
     args = ap.parse_args()
     import multiprocessing as mp
 
@@ -163,7 +168,7 @@ def main() -> None:
         print(f"hole: {len(exclude)} database images left out (aimed within {args.hole[2]} m of "
               f"({args.hole[0]}, {args.hole[1]}) m on the plane)")
     jobs = [(k, goal, disp, straight, p, args.db, args.scene, args.k_error, args.k_source, exclude,
-             not args.no_bends) for k, (goal, disp, straight) in enumerate(pairs) for p in paths]
+             not args.no_bends, args.relief) for k, (goal, disp, straight) in enumerate(pairs) for p in paths]
     t_all = time.time()
     rows = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:

@@ -135,6 +135,20 @@ class OptimalRelayPlan:
         c = (1.0 - q)[:, None] * self.c0_scaled
         return R, c
 
+    def plane_only(self) -> "OptimalRelayPlan":
+        """The plan with its off-plane features removed and its blocks kept: the servo
+        tracks the plane's points, the blocks still hide them (:mod:`relaynav.planning.occlusion`)."""
+        if self.on_plane is None:
+            return self
+        import dataclasses
+
+        from relaynav.planning.occlusion import Prism
+
+        keep = self.on_plane
+        prisms = tuple(Prism(p.A, p.b, np.zeros(0, dtype=int), p.height) for p in self.prisms)
+        return dataclasses.replace(self, X_goal=self.X_goal[keep], source_of=self.source_of[keep],
+                                   x_source_px=self.x_source_px[keep], on_plane=None, prisms=prisms)
+
     @property
     def is_straight(self) -> bool:
         """True for the straight start-to-goal path (no bend)."""

@@ -48,6 +48,9 @@ class TaskConfig:
         every relay pose, spec section 4).
     relay_bends : on the optimal path, bend it where the straight one lacks coverage or the
         arm cannot follow it (:mod:`relaynav.planning.bends`); False keeps it straight.
+    relay_relief : on the optimal path, plan the links' off-plane points from their depths
+        and let the blocks they show hide the plane's points behind them
+        (:mod:`relaynav.planning.occlusion`); the servo tracks the plane's points.
     v_max, w_max : camera speed limits, m/s and rad/s.
     """
 
@@ -77,6 +80,7 @@ class TaskConfig:
     k_db: str | None = None
     relay_path: str = "optimal"
     relay_bends: bool = True
+    relay_relief: bool = False
     goal_image: str | None = None
     start_pose: tuple | None = None
 

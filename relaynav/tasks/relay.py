@@ -165,6 +165,7 @@ def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relay
         coverage = [plan.coverage(t) for t in np.linspace(0, 1, 21)]
         bends = plan.bends.to_dict() if plan.bends is not None else None
         diagnostics = {"path": "optimal", "straight": plan.is_straight, "bends": bends,
+                       "blocks": [{"height_m": float(d_hat * p.height)} for p in plan.prisms],
                        "n_sources": plan.n_sources, "n_features": plan.n_points,
                        "chain_error_px": [float(e) for e in plan.chain_error_px],
                        "coverage": [dataclasses.asdict(c) for c in coverage],
@@ -277,7 +278,9 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 if cfg.relay_path == "optimal":
                     plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
                                               image_size=(ep.width_px, ep.height_px),
-                                              max_transfer_error_px=max_chain_error_px)
+                                              max_transfer_error_px=max_chain_error_px,
+                                              off_plane=cfg.relay_relief)
+                    plan = plan.plane_only()
                     if cfg.relay_bends:
                         plan = _bend_where_needed(plan, ep, cfg, kinematics)
                 else:
