@@ -174,6 +174,8 @@ def main() -> None:
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
         for row in pool.imap_unordered(run_one, jobs):
             rows.append(row)
+            if args.out:  # after every run: an interrupted benchmark keeps what it measured
+                Path(args.out).write_text(json.dumps(sorted(rows, key=lambda r: (r["pair"], r["path"])), indent=1))
             f = lambda v, s: "-" if v is None else format(v, s)  # noqa: E731
             print(f"{row['pair']:3d} {row['path']:8s} {row['status']:14s} relays {f(row.get('relays'), 'd'):>2} "
                   f"path/line {f(row['path_m'] / row['straight'] if row.get('path_m') else None, '.3f')} "
