@@ -143,12 +143,15 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
             make_features = lambda rows: IdealFeatures(p_world[rows], K, ep.width_px, ep.height_px,  # noqa: E731
                                                        cfg.noise_px, cfg.seed)
         else:
-            from relaynav.features.tracking import ImageFeatureTracker, match_start_goal
+            from relaynav.features.alignment import WarpAlignTracker, match_start_goal_dense
 
-            match = match_start_goal(ep.start_frame.rgb, ep.goal_frame.rgb)
+            # a grid of goal-image points, placed in the start image on the plane's
+            # photometrically refined collineation, then measured each frame against the
+            # goal image warped into the live view (relaynav.features.alignment)
+            match = match_start_goal_dense(ep.start_frame.rgb, ep.goal_frame.rgb)
             x_start, x_goal = match.x_start_px, match.x_goal_px
-            make_features = lambda rows: ImageFeatureTracker(ep.start_frame.rgb, x_start[rows],  # noqa: E731
-                                                             x_goal[rows], goal_image=ep.goal_frame.rgb)
+            make_features = lambda rows: WarpAlignTracker(ep.goal_frame.rgb, x_goal[rows], x_start[rows],  # noqa: E731
+                                                          match.G_start_goal, match.on_plane[rows])
         if len(x_start) < 4:
             raise SimulationError(f"only {len(x_start)} features are visible in both the start and goal views")
 
