@@ -9,8 +9,17 @@ straight-line deviation per controller, the servo loop's cost per iteration spli
 render / feature tracking / control (planning included) / robot, and the cost of logging
 (wall time with ``--log`` over without, same runs).
 
+With ``--image-only`` only the image-mode runs are made: the first ``--image-count``
+xArm6 starts and ``--far-count`` starts of the free camera from far (0.7-0.8 m from the
+poster, looking back at the goal's part of it, rolled 60-160 deg), each scored against the
+simulator's truth: measurement error (measured vs true image positions), true tracking
+error (true vs planned), the camera centre's straight-line deviation and final position
+error (true poses), and the per-iteration feature cost beside the render cost.
+
     python tools/bench_servo.py                       # the full suite (~30 min on 2 cores)
     python tools/bench_servo.py --count 6 --image-count 2 --workers 2   # a quick look
+    python tools/bench_servo.py --image-only --count 30 --image-count 30 --far-count 10 \
+        --controllers planned,potential --k-errors 0   # image features against the truth
 """
 
 from __future__ import annotations
@@ -40,6 +49,33 @@ def random_displacements(count: int, seed: int):
     return out
 
 
+def far_displacements(count: int, seed: int):
+    """Free-camera starts 0.7-0.8 m from the poster (the goal camera is 0.45 m above it),
+    0.1-0.25 m aside, the optical axis aimed within 10 cm of the goal view's centre and
+    rolled 60-160 deg about it: the goal's part of the poster is small and tilted in the
+    start image. Displacements (m, deg) in the goal camera frame, as ``--displacement``."""
+    from relaynav.geometry.rotations import matrix_from_rotvec_deg, rotvec_from_matrix
+
+    rng = np.random.default_rng(seed + 1000)
+    out = []
+    d_goal = 0.45
+    for _ in range(count):
+        dist = rng.uniform(0.7, 0.8)
+        phi = rng.uniform(0, 2 * np.pi)
+        r = rng.uniform(0.1, 0.25)
+        c = np.array([r * np.cos(phi), r * np.sin(phi), d_goal - dist])  # camera centre, goal frame
+        aim = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), d_goal])
+        z = (aim - c) / np.linalg.norm(aim - c)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        R_look = np.column_stack([x, np.cross(z, x), z])
+        roll = rng.uniform(60, 160) * rng.choice([-1, 1])
+        R = R_look @ matrix_from_rotvec_deg(np.array([0.0, 0.0, roll]))
+        rv = np.degrees(rotvec_from_matrix(R))
+        out.append(tuple(float(v) for v in np.round(np.concatenate([c, rv]), 4)))
+    return out
+
+
 def run_one(job):
     from relaynav.errors import RelaynavError
     from relaynav.tasks import TaskConfig, run_task
@@ -51,7 +87,7 @@ def run_one(job):
         if log_dir:
             log = Path(log_dir) / f"bench-{abs(hash(json.dumps(kw, sort_keys=True)))}.mcap"
         r = run_task(TaskConfig(**kw), log_path=log)
-        out = dict(kw=kw, ok=True, metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0,
+        out = dict(kw=kw, ok=True, group="far" if kw.get("robot") == "free" else "xarm6", metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0,
                    plan=r.plan_diagnostics)
         if log:
             log.unlink(missing_ok=True)
@@ -104,6 +140,47 @@ def table(rows, title):
     return summary
 
 
+def _stat(vals, f):
+    vals = [v for v in vals if v is not None and np.isfinite(v)]
+    return float(f(vals)) if vals else float("nan")
+
+
+def truth_table(rows, title):
+    """Image-mode runs against the simulator's truth, per robot and controller: medians and maxima."""
+    print(f"\n{title}")
+    print(f"{'group':10s} {'controller':10s} {'runs':>4s} {'conv':>5s} {'meas med':>8s} {'meas max':>8s} "
+          f"{'true trk med':>12s} {'true trk max':>12s} {'line med %':>10s} {'line max %':>10s} "
+          f"{'pos med mm':>10s} {'pos max mm':>10s} {'feat ms':>7s} {'rend ms':>7s}")
+    summary = []
+    for group in ("xarm6", "far"):
+        for ctrl in sorted({r["kw"]["controller"] for r in rows}):
+            rs = [r for r in rows if r["kw"]["controller"] == ctrl and r.get("group", "xarm6") == group]
+            if not rs:
+                continue
+            ms = [r["metrics"] for r in rs]
+            conv = [m for m in ms if m["status"] == "converged"]
+            cost = [r.get("cost_ms") or {} for r in rs]
+            s = dict(group=group, controller=ctrl, runs=len(ms), converged=len(conv),
+                     measurement_median_px=_stat([m.get("measurement_error_median_px") for m in ms], np.median),
+                     measurement_max_px=_stat([m.get("measurement_error_max_px") for m in ms], np.max),
+                     true_tracking_median_px=_stat([m.get("true_tracking_error_median_px") for m in ms], np.median),
+                     true_tracking_max_px=_stat([m.get("true_tracking_error_max_px") for m in ms], np.max),
+                     line_median=_stat([m["straight_line_deviation"] for m in conv], np.median),
+                     line_max=_stat([m["straight_line_deviation"] for m in conv], np.max),
+                     position_median_m=_stat([m["final_position_error_m"] for m in conv], np.median),
+                     position_max_m=_stat([m["final_position_error_m"] for m in conv], np.max),
+                     feature_ms=_stat([c.get("features") for c in cost], np.mean),
+                     render_ms=_stat([c.get("render") for c in cost], np.mean),
+                     statuses={st: sum(m["status"] == st for m in ms) for st in sorted({m["status"] for m in ms})})
+            summary.append(s)
+            print(f"{group:10s} {ctrl:10s} {s['runs']:4d} {s['converged']:5d} {s['measurement_median_px']:8.3f} "
+                  f"{s['measurement_max_px']:8.3f} {s['true_tracking_median_px']:12.3f} "
+                  f"{s['true_tracking_max_px']:12.3f} {100 * s['line_median']:10.3f} {100 * s['line_max']:10.3f} "
+                  f"{1e3 * s['position_median_m']:10.3f} {1e3 * s['position_max_m']:10.3f} "
+                  f"{s['feature_ms']:7.1f} {s['render_ms']:7.1f}  {s['statuses']}")
+    return summary
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--count", type=int, default=50)
@@ -115,6 +192,10 @@ def main() -> None:
     ap.add_argument("--log-runs", type=int, default=3, help="image-mode runs timed with and without --log")
     ap.add_argument("--out", help="write all results as JSON")
     ap.add_argument("--max-time", type=float, default=40.0, help="timeout of each run (sim s)")
+    ap.add_argument("--far-count", type=int, default=0, help="image-mode runs of the free camera from far "
+                    "(0.7-0.8 m from the poster)")
+    ap.add_argument("--image-only", action="store_true", help="only the image-mode runs (xArm6 and far), scored "
+                    "against the simulator's truth")
     ap.add_argument("--summarize", metavar="JSON", help="print the tables of a (partial) --out file and exit")
     ap.add_argument("--k-db", metavar="DB_DIR", help="instead, compare true K, wrong K and the wrong K replaced "
                     "by this database's self-calibrated K (relaynav db calibrate), for the planned and potential "
@@ -127,12 +208,15 @@ def main() -> None:
         print(f"{len(res)} runs in {args.summarize}")
         table([r for r in rows if r["kw"]["features"] == "ideal"], "ideal features")
         table([r for r in rows if r["kw"]["features"] == "image"], "image features")
+        truth_table([r for r in rows if r["kw"]["features"] == "image"], "image features against the truth")
         return
     from relaynav.errors import SimulationError
     from relaynav.tasks import run_task, TaskConfig
 
     # reachable starts only (the arm's workspace): probe with a zero-length run
     starts = []
+    if args.image_only:
+        args.count = min(args.count, args.image_count)
     for d in random_displacements(args.count, args.seed):
         if len(starts) == args.count:
             break
@@ -155,7 +239,13 @@ def main() -> None:
                 jobs.append((dict(base, features="ideal", renderer="tiny"), None))
                 if i < args.image_count:
                     image_jobs.append((dict(base, features="image"), None))
-    jobs += image_jobs  # the ideal suite first: a partial run still has it
+    for i, d in enumerate(far_displacements(args.far_count, args.seed)):
+        for ke in kes:
+            for c in ctrls:
+                image_jobs.append((dict(displacement=d, controller=c, k_error=ke, depth_error=2.0 if ke else 1.0,
+                                        seed=i, max_time_s=args.max_time, gain=10.0 if ke else 5.0, robot="free",
+                                        features="image"), None))
+    jobs = image_jobs if args.image_only else jobs + image_jobs  # the ideal suite first: a partial run still has it
     if args.k_db:
         from relaynav.database.calibrate import read_calibrated_K
         from relaynav.database.store import DatabaseStore
@@ -203,7 +293,11 @@ def main() -> None:
     rend = "the database's renderer" if args.k_db else "TinyRenderer"
     out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"],
                          f"ideal features (xArm6, {rend} only for start/goal)")
-    out["image"] = table([r for r in rows if r["kw"]["features"] == "image"], "image features (xArm6, rendered, Harris + KLT)")
+    out["image"] = table([r for r in rows if r["kw"]["features"] == "image"],
+                         "image features (rendered; xArm6 and far free camera)")
+    out["truth"] = truth_table([r for r in rows if r["kw"]["features"] == "image"],
+                               "image features against the simulator's truth (measurement, true tracking in px; "
+                               "straight-line deviation and final position of converged runs)")
     img = [r for r in rows if r["kw"]["features"] == "image"]
     img = [r for r in img if r.get("cost_ms")]  # runs refused before the loop have no costs
     if img:
@@ -212,7 +306,7 @@ def main() -> None:
         out["cost_ms"] = cost
     if failed:
         print(f"\n{len(failed)} runs raised: " + "; ".join(sorted({f['error'][:80] for f in failed})))
-    if args.log_runs:
+    if args.log_runs and not args.image_only:
         # Same runs with and without --log, interleaved (a b a b) so that load from other
         # processes hits both alike; the ratio of the best wall time per iteration.
         with tempfile.TemporaryDirectory() as tmp:

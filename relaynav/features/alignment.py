@@ -48,11 +48,14 @@ class AlignConfig:
     ecc_eps: float = 1e-6
     region_residual: float = 4.0  # plane region: pixels within this many MADs of the median residual
     klt_window_px: int = 15
-    klt_levels: int = 2
+    # one pyramid level: the prediction is within pixels, and coarser levels of a warped image
+    # (empty borders, aliasing) send points astray (10 % lost, measured, against 0.3 % with one)
+    klt_levels: int = 1
     plane_tol_px: float = 0.5  # a point this close to the refined collineation is a plane point
     max_parallax_px: float = 25.0  # off-plane points farther than this from the collineation are dropped
     gate_px: float = 3.0  # a tracked point this far from its prediction is not measured this frame
     fit_tol_px: float = 0.5  # plane points beyond it from the refitted collineation are not measured
+    repredict_px: float = 0.5  # a refit this far from the prediction: warp and align once more
     sift_ratio: float = 0.75
     sift_threshold_px: float = 2.0
     min_matches: int = 8
@@ -293,7 +296,7 @@ def match_start_goal_dense(img_start, img_goal, cfg: AlignConfig = AlignConfig()
     xg_plane, x_plane = xg_plane[keep], x_plane[keep]
     xs_off = np.zeros((0, 2))
     if len(xg_off):
-        x_off, ok = align_points(gg, gs, G, xg_off, cfg=dataclasses.replace(cfg, klt_levels=3, klt_window_px=21))
+        x_off, ok = align_points(gg, gs, G, xg_off, cfg=dataclasses.replace(cfg, klt_levels=2, klt_window_px=21))
         par = np.linalg.norm(x_off - apply_collineation(G, xg_off), axis=1)
         ok &= par < cfg.max_parallax_px
         # a KLT that ends back on the plane's prediction found a plane point after all
@@ -357,32 +360,67 @@ class WarpAlignTracker:
         gray = to_gray(frame.rgb if hasattr(frame, "rgb") else frame)
         return self.align(gray)
 
-    def align(self, gray: np.ndarray, G_pred: np.ndarray | None = None):
-        """Measure the points in ``gray`` from ``G_pred`` (default: the constant-velocity prediction)."""
-        cfg = self.cfg
-        Gp = self.predicted_collineation() if G_pred is None else _normalized(G_pred)
+    def _klt_pass(self, gray: np.ndarray, Gp: np.ndarray):
         pred = apply_collineation(Gp, self.x_ref_px)
         # off-plane points: their last position moved as the plane's prediction moved
         prev_plane = apply_collineation(self.G, self.x_ref_px)
-        init = np.where((~self.on_plane & self.valid)[:, None], self.pts + (pred - prev_plane), pred)
-        x, ok = align_points(self.ref, gray, Gp, self.x_ref_px, init, cfg)
+        off = (~self.on_plane & self.valid)[:, None]
+        init = np.where(off, self.pts + (pred - prev_plane), pred)
+        x, ok = align_points(self.ref, gray, Gp, self.x_ref_px, init, self.cfg)
+        return pred, init, x, ok
+
+    def align(self, gray: np.ndarray, G_pred: np.ndarray | None = None, classify: bool = False):
+        """Measure the points in ``gray`` from ``G_pred`` (default: the constant-velocity prediction).
+
+        The plane points' collineation is refitted on their alignments (robustly: the fit is
+        their gate); when it moved them by more than ``repredict_px`` from the prediction
+        (a sudden change of motion), the reference is warped again by the refitted
+        collineation and aligned once more, so that the patches match the live view.
+        ``classify``: the points that KLT finds but the refitted collineation does not explain
+        are taken as off the plane from now on (measured by KLT alone), instead of not measured.
+        """
+        cfg = self.cfg
+        Gp = self.predicted_collineation() if G_pred is None else _normalized(G_pred)
+        pred, init, x, ok = self._klt_pass(gray, Gp)
+        pl = ok & self.on_plane
+        G_new, inl = fit_plane_collineation(self.x_ref_px[pl], x[pl], 2.0 * cfg.fit_tol_px)
+        if G_new is not None:
+            with np.errstate(invalid="ignore"):
+                moved = np.nanmedian(np.linalg.norm(apply_collineation(G_new, self.x_ref_px[pl]) - pred[pl], axis=1))
+            if moved > cfg.repredict_px:
+                Gp = G_new
+                pred, init, x, ok = self._klt_pass(gray, Gp)
+                pl = ok & self.on_plane
+            G_new, inl = fit_plane_collineation(self.x_ref_px[pl], x[pl], cfg.fit_tol_px)
         outside = ~_inside(pred, gray.shape, cfg.border_px)
         klt_fail = ~ok & ~outside
         with np.errstate(invalid="ignore"):
-            gate = ok & (np.linalg.norm(x - init, axis=1) > cfg.gate_px)
+            gate = ok & ~self.on_plane & (np.linalg.norm(x - init, axis=1) > cfg.gate_px)
         ok &= ~gate
-        pl = ok & self.on_plane
-        G_new, inl = fit_plane_collineation(self.x_ref_px[pl], x[pl], cfg.fit_tol_px)
         fit_fail = np.zeros(len(ok), bool)
         if G_new is not None:
-            idx = np.flatnonzero(pl)
-            fit_fail[idx[~inl]] = True
+            # measured: the plane points whose alignment the fit explains (within twice the
+            # fit's own bound: a point's single alignment is noisier than the fit)
+            with np.errstate(invalid="ignore"):
+                res = np.linalg.norm(x - apply_collineation(G_new, self.x_ref_px), axis=1)
+            fit_fail = pl & ~(res < 2.0 * cfg.fit_tol_px)
+            if classify:
+                with np.errstate(invalid="ignore"):
+                    par = np.linalg.norm(x - apply_collineation(G_new, self.x_ref_px), axis=1)
+                off = fit_fail & (par < cfg.max_parallax_px)
+                self.on_plane &= ~off
+                fit_fail &= ~off
             ok &= ~fit_fail
             # plane points placed on the refitted collineation: hundreds of alignments
             # average into it, each point then as exact as the plane's fit
             x = np.where(self.on_plane[:, None], apply_collineation(G_new, self.x_ref_px), x)
             self._G_prev, self.G = self.G, G_new
         else:
+            # no plane fit: the alignments alone, gated by the prediction
+            with np.errstate(invalid="ignore"):
+                far = ok & (np.linalg.norm(x - init, axis=1) > cfg.gate_px)
+            gate |= far
+            ok &= ~far
             self._G_prev, self.G = self.G, Gp
         for k, m in (("outside", outside), ("klt", klt_fail), ("gate", gate), ("fit", fit_fail)):
             self.lost[k] += int(m.sum())

@@ -107,31 +107,34 @@ class SourceImageFeatures:
     ``source_images``: RGB images of the chain, index r = plan's source (0 the start image,
     the last the goal image). A source's features are found in the live frame when its
     weight rises (``lead_s`` ahead): the source image is warped by the plan's predicted
-    collineation into the live view and each feature aligned there by KLT (the warped
-    patch looks as the live camera sees it); then tracked
-    (:class:`relaynav.features.tracking.ImageFeatureTracker`, re-aligned on the source
-    image's own patches when the camera is back near its view). Features of an active
-    source that are not measured are looked for again every ``refind_every`` steps.
+    collineation into the live view and every feature aligned there at once by KLT (the
+    warped patch looks as the live camera sees it). From then on the same warp-and-align
+    measures them each frame against the source image itself, from the collineation of the
+    last frames (:class:`relaynav.features.alignment.WarpAlignTracker`): no frame-to-frame
+    drift, and a feature that left the view or failed once is measured again when it is
+    seen. Features that the first alignment finds off the source's plane are measured by
+    KLT alone; the others are placed on the refitted collineation.
     """
 
     name = "image"
 
     def __init__(self, plan, duration_s: float, source_images, start_frame_rgb, lead_s: float = 0.5,
-                 tracker_config=None, refind_every: int = 5, find_radius_px: float = 4.0):
-        from relaynav.features.tracking import ImageFeatureTracker, TrackerConfig
+                 tracker_config=None, find_radius_px: float = 4.0):
+        import dataclasses
 
-        self.cfg = tracker_config or TrackerConfig()
+        from relaynav.features.alignment import AlignConfig, WarpAlignTracker
+
+        self.cfg = dataclasses.replace(tracker_config or AlignConfig(), gate_px=float(find_radius_px))
         self.plan, self.duration_s, self.lead_s = plan, float(duration_s), float(lead_s)
         self.images = list(source_images)
         if len(self.images) != plan.n_sources:
             raise RelaynavError(f"{len(self.images)} source images for a plan of {plan.n_sources} sources")
         self.rows = [np.flatnonzero(plan.source_of == r) for r in range(plan.n_sources)]
         x0 = plan.x_source_px[self.rows[0]]
-        self.trackers = {0: ImageFeatureTracker(start_frame_rgb, x0, x0, self.cfg, goal_image=self.images[0])}
-        self.refind_every, self.find_radius_px = int(refind_every), float(find_radius_px)
-        self._step = 0
+        # source 0 is the start image, the first frame: its features are where they were found
+        self.trackers = {0: WarpAlignTracker(self.images[0], x0, x0, np.eye(3), cfg=self.cfg)}
         self.found = []  # (source, t_s, found, total) each time a source's features are looked for
-        self.lost = {}  # source -> tracks lost by cause
+        self.lost = {}  # source -> features not measured, frames x features, by cause
 
     def _needed(self, t_s: float) -> set:
         need = set()
@@ -141,78 +144,59 @@ class SourceImageFeatures:
             need |= {r for r in range(self.plan.n_sources) if np.any(w[self.rows[r]] > 0)}
         return need
 
-    def _find(self, r: int, gray: np.ndarray, t_s: float, rows: np.ndarray):
-        """Source r's features ``rows`` (indices into its own) in the live image: the source image
-        warped by the plan's predicted collineation, then KLT at the predicted positions.
+    def _find(self, r: int, gray: np.ndarray, t_s: float):
+        """A tracker of source r's features, started in the live image from the plan's
+        collineation at ``t_s`` (the servo keeps the camera within pixels of the plan, exact for
+        the plane points); None when the plan predicts too few of them in front of the camera.
 
-        Returns ``(x (k, 2), found (k,))``. The prediction is the plan at ``t_s`` (the servo
-        keeps the camera within pixels of it), exact for the plane points.
+        Returns ``(tracker or None, found (k,) bool)``.
         """
-        import cv2
-
-        from relaynav.features.tracking import to_gray
+        from relaynav.features.alignment import WarpAlignTracker
         from relaynav.geometry.homography import fit_homography_dlt
 
         t = min(max(t_s / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
-        all_rows = self.rows[r]
-        pred_all = self.plan.points(t)[all_rows]
-        src = self.plan.x_source_px[all_rows]
-        ok = np.all(np.isfinite(pred_all), axis=1) & (self.plan.depths(t)[all_rows] > 0)
-        x = pred_all[rows].copy()
+        rows = self.rows[r]
+        pred = self.plan.points(t)[rows]
+        src = self.plan.x_source_px[rows]
+        ok = np.all(np.isfinite(pred), axis=1) & (self.plan.depths(t)[rows] > 0)
         found = np.zeros(len(rows), dtype=bool)
         if ok.sum() < 4:
-            return x, found
+            return None, found
         try:
-            G = fit_homography_dlt(src[ok], pred_all[ok])  # x_live ~ G x_source
+            G = fit_homography_dlt(src[ok], pred[ok])  # x_live ~ G x_source
         except DegenerateGeometryError:
-            return x, found
-        h, w = gray.shape
-        warped = cv2.warpPerspective(to_gray(self.images[r]), G, (w, h), flags=cv2.INTER_LINEAR)
-        inside = ok[rows] & (x[:, 0] >= self.cfg.border_px) & (x[:, 0] < w - self.cfg.border_px) \
-            & (x[:, 1] >= self.cfg.border_px) & (x[:, 1] < h - self.cfg.border_px)
-        if not inside.any():
-            return x, found
-        p0 = x[inside].astype(np.float32).reshape(-1, 1, 2)
-        # The prediction is within pixels: one pyramid level (coarse levels of a warped
-        # image with empty borders send KLT astray: measured 15 of 81 found with 3 levels
-        # and a 21 px window at 320x240, 81 of 81 with 1 level and 15 px).
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(warped, gray, p0, p0.copy(), winSize=(15, 15), maxLevel=1,
-                                             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003),
-                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        p1 = p1.reshape(-1, 2).astype(float)
-        good = (st.ravel() == 1) & (np.linalg.norm(p1 - x[inside], axis=1) < self.find_radius_px)
-        idx = np.flatnonzero(inside)
-        x[idx[good]] = p1[good]
-        found[idx[good]] = True
-        return x, found
+            return None, found
+        tr = WarpAlignTracker(self.images[r], src, np.where(ok[:, None], pred, np.nan), G, cfg=self.cfg,
+                              first_is_measured=False)
+        _, found = tr.align(gray, G_pred=G, classify=True)
+        return tr, found
 
     def measure(self, T_world_cam, frame=None, t_s=0.0):
-        from relaynav.features.tracking import ImageFeatureTracker, to_gray
+        from relaynav.features.alignment import to_gray
 
         need = self._needed(t_s)
         img = frame.rgb if hasattr(frame, "rgb") else frame
         gray = None if img is None else to_gray(img)
-        for r in sorted(need - set(self.trackers)):
-            xr = self.plan.x_source_px[self.rows[r]]
-            x, found = self._find(r, gray, t_s, np.arange(len(xr)))
-            self.found.append((r, float(t_s), int(found.sum()), len(xr)))
-            self.trackers[r] = ImageFeatureTracker(img, x, xr, self.cfg, valid=found, goal_image=self.images[r])
-        for r in [r for r in self.trackers if r not in need]:
-            self.lost[r] = dict(self.trackers[r].lost)
-            del self.trackers[r]  # weight back to zero: stop tracking (found again if it rises)
         s = np.full((self.plan.n_points, 2), np.nan)
         valid = np.zeros(self.plan.n_points, dtype=bool)
-        self._step += 1
+        fresh = set()
+        for r in sorted(need - set(self.trackers)):
+            if gray is None:
+                continue
+            tr, found = self._find(r, gray, t_s)
+            self.found.append((r, float(t_s), int(found.sum()), len(self.rows[r])))
+            if tr is not None and found.any():
+                self.trackers[r] = tr
+                fresh.add(r)
+                s[self.rows[r]] = np.where(found[:, None], tr.pts, np.nan)
+                valid[self.rows[r]] = found
+        for r in [r for r in self.trackers if r not in need]:
+            self.lost[r] = dict(self.trackers[r].lost)
+            del self.trackers[r]  # weight back to zero: stop measuring (found again if it rises)
         for r, tr in self.trackers.items():
+            if r in fresh:
+                continue
             x, v = tr.measure(T_world_cam, frame)
-            if gray is not None and self._step % self.refind_every == 0 and not v.all():
-                # features that entered the view since, or were lost: looked for again
-                lost = np.flatnonzero(~v)
-                xl, fl = self._find(r, gray, t_s, lost)
-                if fl.any():
-                    tr.pts[lost[fl]] = xl[fl]
-                    tr.valid[lost[fl]] = True
-                    x[lost[fl]], v[lost[fl]] = xl[fl], True
             s[self.rows[r]], valid[self.rows[r]] = x, v
         return s, valid
 
