@@ -194,6 +194,8 @@ def main() -> None:
     ap.add_argument("--max-time", type=float, default=40.0, help="timeout of each run (sim s)")
     ap.add_argument("--far-count", type=int, default=0, help="image-mode runs of the free camera from far "
                     "(0.7-0.8 m from the poster)")
+    ap.add_argument("--image-start", type=int, default=0, help="the xArm6 image-mode runs start at this start's "
+                    "index (to continue an earlier, partial benchmark)")
     ap.add_argument("--image-only", action="store_true", help="only the image-mode runs (xArm6 and far), scored "
                     "against the simulator's truth")
     ap.add_argument("--summarize", metavar="JSON", help="print the tables of a (partial) --out file and exit")
@@ -237,7 +239,7 @@ def main() -> None:
                 base = dict(displacement=d, controller=c, k_error=ke, depth_error=2.0 if ke else 1.0, seed=i,
                             max_time_s=args.max_time, gain=10.0 if ke else 5.0)
                 jobs.append((dict(base, features="ideal", renderer="tiny"), None))
-                if i < args.image_count:
+                if args.image_start <= i < args.image_count:
                     image_jobs.append((dict(base, features="image"), None))
     for i, d in enumerate(far_displacements(args.far_count, args.seed)):
         for ke in kes:

@@ -414,14 +414,17 @@ class WarpAlignTracker:
             # plane points placed on the refitted collineation: hundreds of alignments
             # average into it, each point then as exact as the plane's fit
             x = np.where(self.on_plane[:, None], apply_collineation(G_new, self.x_ref_px), x)
-            self._G_prev, self.G = self.G, G_new
+            # a prediction from elsewhere (or a fit on few points) says nothing of the motion
+            # between the last two frames: predict the next one without velocity
+            steady = G_pred is None and self.n_measured >= 12
+            self._G_prev, self.G = (self.G if steady else G_new), G_new
         else:
             # no plane fit: the alignments alone, gated by the prediction
             with np.errstate(invalid="ignore"):
                 far = ok & (np.linalg.norm(x - init, axis=1) > cfg.gate_px)
             gate |= far
             ok &= ~far
-            self._G_prev, self.G = self.G, Gp
+            self._G_prev, self.G = Gp, Gp
         for k, m in (("outside", outside), ("klt", klt_fail), ("gate", gate), ("fit", fit_fail)):
             self.lost[k] += int(m.sum())
         self.valid = ok

@@ -133,6 +133,7 @@ class SourceImageFeatures:
         x0 = plan.x_source_px[self.rows[0]]
         # source 0 is the start image, the first frame: its features are where they were found
         self.trackers = {0: WarpAlignTracker(self.images[0], x0, x0, np.eye(3), cfg=self.cfg)}
+        self.min_self_predicted = 12
         self.found = []  # (source, t_s, found, total) each time a source's features are looked for
         self.lost = {}  # source -> features not measured, frames x features, by cause
 
@@ -144,29 +145,36 @@ class SourceImageFeatures:
             need |= {r for r in range(self.plan.n_sources) if np.any(w[self.rows[r]] > 0)}
         return need
 
-    def _find(self, r: int, gray: np.ndarray, t_s: float):
-        """A tracker of source r's features, started in the live image from the plan's
-        collineation at ``t_s`` (the servo keeps the camera within pixels of the plan, exact for
-        the plane points); None when the plan predicts too few of them in front of the camera.
-
-        Returns ``(tracker or None, found (k,) bool)``.
-        """
-        from relaynav.features.alignment import WarpAlignTracker
+    def _plan_collineation(self, r: int, t_s: float):
+        """``(G_live_source, predicted (k, 2))``: source r's features where the plan puts them at
+        ``t_s`` (NaN behind the camera) and their collineation (None for fewer than 4). The
+        servo keeps the camera within pixels of the plan, which is exact for the plane points."""
         from relaynav.geometry.homography import fit_homography_dlt
 
         t = min(max(t_s / self.duration_s, 0.0), 1.0) if self.duration_s > 0 else 1.0
         rows = self.rows[r]
         pred = self.plan.points(t)[rows]
-        src = self.plan.x_source_px[rows]
         ok = np.all(np.isfinite(pred), axis=1) & (self.plan.depths(t)[rows] > 0)
-        found = np.zeros(len(rows), dtype=bool)
         if ok.sum() < 4:
-            return None, found
+            return None, pred
         try:
-            G = fit_homography_dlt(src[ok], pred[ok])  # x_live ~ G x_source
+            G = fit_homography_dlt(self.plan.x_source_px[rows][ok], pred[ok])  # x_live ~ G x_source
         except DegenerateGeometryError:
-            return None, found
-        tr = WarpAlignTracker(self.images[r], src, np.where(ok[:, None], pred, np.nan), G, cfg=self.cfg,
+            return None, pred
+        return G, np.where(ok[:, None], pred, np.nan)
+
+    def _find(self, r: int, gray: np.ndarray, t_s: float):
+        """A tracker of source r's features, started in the live image from the plan's
+        collineation at ``t_s``; None when the plan predicts too few of them in front of the camera.
+
+        Returns ``(tracker or None, found (k,) bool)``.
+        """
+        from relaynav.features.alignment import WarpAlignTracker
+
+        G, pred = self._plan_collineation(r, t_s)
+        if G is None:
+            return None, np.zeros(len(self.rows[r]), dtype=bool)
+        tr = WarpAlignTracker(self.images[r], self.plan.x_source_px[self.rows[r]], pred, G, cfg=self.cfg,
                               first_is_measured=False)
         _, found = tr.align(gray, G_pred=G, classify=True)
         return tr, found
@@ -196,7 +204,15 @@ class SourceImageFeatures:
         for r, tr in self.trackers.items():
             if r in fresh:
                 continue
-            x, v = tr.measure(T_world_cam, frame)
+            G_plan = None
+            if not tr.first and tr.n_measured < self.min_self_predicted and gray is not None:
+                # too few measured last frame for the tracker's own prediction (the source's
+                # features are entering the view): the plan predicts them
+                G_plan, _ = self._plan_collineation(r, t_s)
+            if G_plan is not None:
+                x, v = tr.align(gray, G_pred=G_plan)
+            else:
+                x, v = tr.measure(T_world_cam, frame)
             s[self.rows[r]], valid[self.rows[r]] = x, v
         return s, valid
 
