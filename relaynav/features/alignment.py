@@ -51,9 +51,10 @@ class AlignConfig:
     # one pyramid level: the prediction is within pixels, and coarser levels of a warped image
     # (empty borders, aliasing) send points astray (10 % lost, measured, against 0.3 % with one)
     klt_levels: int = 1
-    plane_tol_px: float = 0.5  # a point this close to the refined collineation is a plane point
+    plane_tol_px: float = 1.0  # a point whose own alignment stays this close to the refined collineation is the plane's
     max_parallax_px: float = 25.0  # off-plane points farther than this from the collineation are dropped
     gate_px: float = 3.0  # a tracked point this far from its prediction is not measured this frame
+    fb_max_px: float = 0.3  # forward-backward bound of the off-plane points' alignments
     fit_tol_px: float = 0.5  # plane points beyond it from the refitted collineation are not measured
     repredict_px: float = 0.5  # a refit this far from the prediction: warp and align once more
     sift_ratio: float = 0.75
@@ -85,9 +86,11 @@ def _normalized(G: np.ndarray) -> np.ndarray:
     return G / G[2, 2]
 
 
-def sift_collineation(gray_src: np.ndarray, gray_dst: np.ndarray, cfg: AlignConfig = AlignConfig()):
+def sift_collineation(gray_src: np.ndarray, gray_dst: np.ndarray, cfg: AlignConfig = AlignConfig(),
+                      with_matches: bool = False):
     """``(G_dst_src, n_inliers)``: the dominant plane's collineation from SIFT matches (ratio
-    test, MAGSAC++). Raises :class:`DegenerateGeometryError` when the images share too little."""
+    test, MAGSAC++); with ``with_matches`` also ``(x_src (m, 2), x_dst (m, 2), inlier (m,))``.
+    Raises :class:`DegenerateGeometryError` when the images share too little."""
     sift = cv2.SIFT_create(nfeatures=2000)
     ks, ds = sift.detectAndCompute(gray_src, None)
     kd, dd = sift.detectAndCompute(gray_dst, None)
@@ -102,6 +105,8 @@ def sift_collineation(gray_src: np.ndarray, gray_dst: np.ndarray, cfg: AlignConf
     G, mask = cv2.findHomography(ps, pd, cv2.USAC_MAGSAC, cfg.sift_threshold_px, maxIters=5000, confidence=0.9999)
     if G is None or mask.sum() < cfg.min_matches:
         raise DegenerateGeometryError("no consistent homography between the two images")
+    if with_matches:
+        return _normalized(G), int(mask.sum()), (ps, pd, mask.ravel().astype(bool))
     return _normalized(G), int(mask.sum())
 
 
@@ -155,7 +160,13 @@ def plane_region(template_gray: np.ndarray, input_gray: np.ndarray, G_input_temp
     r = cv2.blur(r, (9, 9))
     med = float(np.median(r[m]))
     mad = float(np.median(np.abs(r[m] - med))) + 1e-6
-    return (m & (r <= med + cfg.region_residual * 1.4826 * mad)).astype(np.uint8)
+    off = (m & (r > med + cfg.region_residual * 1.4826 * mad)).astype(np.uint8)
+    # an off-plane surface disagrees in patches, with speckles of chance agreement inside:
+    # close them, and widen it by a KLT window (its edge pixels mix both surfaces)
+    k = cfg.klt_window_px | 1
+    off = cv2.morphologyEx(off, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    off = cv2.dilate(off, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return (m & (off == 0)).astype(np.uint8)
 
 
 def grid_points(gray: np.ndarray, mask: np.ndarray, cfg: AlignConfig = AlignConfig()) -> np.ndarray:
@@ -206,10 +217,14 @@ def _inside(x: np.ndarray, shape, margin: float) -> np.ndarray:
 
 
 def align_points(ref_gray: np.ndarray, live_gray: np.ndarray, G_live_ref: np.ndarray, x_ref_px: np.ndarray,
-                 x_init_px: np.ndarray | None = None, cfg: AlignConfig = AlignConfig()):
+                 x_init_px: np.ndarray | None = None, cfg: AlignConfig = AlignConfig(), check_back=None):
     """Points of the reference image found in the live one: the reference warped once by
     ``G_live_ref``, each point aligned by KLT from its warped position (``G x_ref``) starting
     at ``x_init_px`` (default ``G x_ref``: exact for plane points).
+
+    ``check_back`` ((n,) bool): those points are aligned back from the live image to the
+    warped reference and kept only if they return within ``fb_max_px`` (points off the plane
+    have no collineation to check them against).
 
     Returns ``(x_live_px (n, 2), ok (n,) bool)``; not ok: outside the view or KLT failed.
     """
@@ -226,6 +241,11 @@ def align_points(ref_gray: np.ndarray, live_gray: np.ndarray, G_live_ref: np.nda
         ok[idx[~st]] = False
         out[idx[st]] = x1[st]
     ok &= _inside(out, (h, w), cfg.border_px)
+    back = ok & (np.zeros(len(ok), bool) if check_back is None else np.asarray(check_back, bool))
+    if back.any():
+        xb, stb = _klt(live_gray, warped, out[back], xw[back], cfg)
+        bad = ~stb | (np.linalg.norm(xb - xw[back], axis=1) > cfg.fb_max_px)
+        ok[np.flatnonzero(back)[bad]] = False
     return out, ok
 
 
@@ -251,6 +271,35 @@ def fit_plane_collineation(x_ref_px: np.ndarray, x_live_px: np.ndarray, tol_px: 
     return _normalized(G), inl
 
 
+def _off_plane_points(gg, gs, G, region, pg_sift, ps_sift, cfg: AlignConfig):
+    """Points off the plane: SIFT matches outside the plane's region, consistent with the
+    epipolar geometry of all matches, each refined by KLT of its goal patch warped by the
+    plane's collineation (the local warp predicted, up to the surface's slant) from the
+    SIFT position (the parallax predicted), and checked forward-backward."""
+    xg_off, xs_off = np.zeros((0, 2)), np.zeros((0, 2))
+    if len(pg_sift) < 8:
+        return xg_off, xs_off
+    F, fm = cv2.findFundamentalMat(pg_sift, ps_sift, cv2.USAC_MAGSAC, 1.0, 0.999, 5000)
+    if F is None or F.shape != (3, 3):
+        return xg_off, xs_off
+    par = np.linalg.norm(apply_collineation(G, pg_sift) - ps_sift, axis=1)
+    u = np.clip(np.round(pg_sift).astype(int), 0, [gg.shape[1] - 1, gg.shape[0] - 1])
+    dist = cv2.distanceTransform((1 - region).astype(np.uint8), cv2.DIST_L2, 3)
+    cand = fm.ravel().astype(bool) & (par > cfg.plane_tol_px) & (dist[u[:, 1], u[:, 0]] > cfg.klt_window_px)
+    cand &= _inside(pg_sift, gg.shape, cfg.border_px) & _inside(ps_sift, gs.shape, cfg.border_px)
+    if not cand.any():
+        return xg_off, xs_off
+    xg, xs0 = pg_sift[cand], ps_sift[cand]
+    # one point per grid cell, as for the plane
+    cell = (xg // cfg.grid_cell_px).astype(int)
+    _, first = np.unique(cell[:, 0] * 10000 + cell[:, 1], return_index=True)
+    xg, xs0 = xg[first], xs0[first]
+    x, ok = align_points(gg, gs, G, xg, xs0, cfg=cfg, check_back=np.ones(len(xg), bool))
+    with np.errstate(invalid="ignore"):
+        ok &= np.linalg.norm(x - xs0, axis=1) < 2.0  # SIFT and the alignment agree
+    return xg[ok], x[ok]
+
+
 @dataclass(frozen=True)
 class DenseMatch:
     """Start-goal correspondences from the photometric alignment of the plane.
@@ -274,7 +323,7 @@ def match_start_goal_dense(img_start, img_goal, cfg: AlignConfig = AlignConfig()
     Raises :class:`DegenerateGeometryError` when the images share too little or the alignment fails.
     """
     gs, gg = to_gray(img_start), to_gray(img_goal)
-    G0, n_sift = sift_collineation(gg, gs, cfg)
+    G0, n_sift, (pg_sift, ps_sift, _) = sift_collineation(gg, gs, cfg, with_matches=True)
     vis = visible_region(G0, gg.shape, gs.shape, cfg.border_px)
     if vis.sum() < 100:
         raise DegenerateGeometryError("the plane seen in the goal image is hardly seen in the start image")
@@ -283,24 +332,18 @@ def match_start_goal_dense(img_start, img_goal, cfg: AlignConfig = AlignConfig()
     G, cc = refine_collineation(gg, gs, G, region, cfg)
     vis = visible_region(G, gg.shape, gs.shape, cfg.border_px)
     region = plane_region(gg, gs, G, vis, cfg)
-    # plane points: the grid over the plane region; off-plane candidates: the rest of what
-    # the start view sees, kept only where KLT under the predicted warp converges
+    # plane points: the grid over the plane region, each placed on the refined collineation
     xg_plane = grid_points(gg, region, cfg)
-    xg_off = grid_points(gg, vis & (1 - region), cfg)
-    if len(xg_off):
-        # far from the plane region only: at its edge the points are the plane's
-        dist = cv2.distanceTransform((1 - region).astype(np.uint8), cv2.DIST_L2, 3)
-        xg_off = xg_off[dist[xg_off[:, 1].astype(int), xg_off[:, 0].astype(int)] > cfg.klt_window_px]
     x_plane = apply_collineation(G, xg_plane)
     keep = _inside(x_plane, gs.shape, cfg.border_px)
     xg_plane, x_plane = xg_plane[keep], x_plane[keep]
-    xs_off = np.zeros((0, 2))
-    if len(xg_off):
-        x_off, ok = align_points(gg, gs, G, xg_off, cfg=dataclasses.replace(cfg, klt_levels=2, klt_window_px=21))
-        par = np.linalg.norm(x_off - apply_collineation(G, xg_off), axis=1)
-        ok &= par < cfg.max_parallax_px
-        # a KLT that ends back on the plane's prediction found a plane point after all
-        xg_off, xs_off = xg_off[ok], x_off[ok]
+    # each plane point checked on its own: its patch aligned under the collineation must stay
+    # on it (a point of another surface inside the region moves by its parallax)
+    x_chk, ok_chk = align_points(gg, gs, G, xg_plane, cfg=cfg)
+    with np.errstate(invalid="ignore"):
+        on = ok_chk & (np.linalg.norm(x_chk - x_plane, axis=1) < cfg.plane_tol_px)
+    xg_plane, x_plane = xg_plane[on], x_plane[on]  # the others: at a surface's edge, dropped
+    xg_off, xs_off = _off_plane_points(gg, gs, G, region, pg_sift, ps_sift, cfg)
     if len(xg_plane) < cfg.min_matches:
         raise DegenerateGeometryError(f"only {len(xg_plane)} textured points of the goal image's plane are seen "
                                       "in the start image")
@@ -366,7 +409,7 @@ class WarpAlignTracker:
         prev_plane = apply_collineation(self.G, self.x_ref_px)
         off = (~self.on_plane & self.valid)[:, None]
         init = np.where(off, self.pts + (pred - prev_plane), pred)
-        x, ok = align_points(self.ref, gray, Gp, self.x_ref_px, init, self.cfg)
+        x, ok = align_points(self.ref, gray, Gp, self.x_ref_px, init, self.cfg, check_back=~self.on_plane)
         return pred, init, x, ok
 
     def align(self, gray: np.ndarray, G_pred: np.ndarray | None = None, classify: bool = False):
