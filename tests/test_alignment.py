@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from relaynav.features.alignment import WarpAlignTracker, match_start_goal_dense
-from relaynav.geometry.rotations import matrix_from_rotvec_deg
 from relaynav.tasks import TaskConfig, run_task
 from relaynav.tasks.episode import open_episode
 from relaynav.tasks.groundtruth import FeatureTruth, points_from_depth

@@ -87,7 +87,8 @@ def run_one(job):
         if log_dir:
             log = Path(log_dir) / f"bench-{abs(hash(json.dumps(kw, sort_keys=True)))}.mcap"
         r = run_task(TaskConfig(**kw), log_path=log)
-        out = dict(kw=kw, ok=True, group="far" if kw.get("robot") == "free" else "xarm6", metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0,
+        out = dict(kw=kw, ok=True, group="far" if kw.get("robot") == "free" else "xarm6",
+                   metrics=r.metrics.to_dict(), cost_ms=r.cost_ms, wall_s=time.perf_counter() - t0,
                    plan=r.plan_diagnostics)
         if log:
             log.unlink(missing_ok=True)

@@ -26,7 +26,6 @@ of the plane (spec section 2: ``x_dst ~ G_dst_src x_src``):
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -43,7 +42,8 @@ class AlignConfig:
     min_texture: float = 0.05  # a cell's best min-eigenvalue, as a fraction of the image's 90th percentile
     border_px: int = 12
     max_points: int = 400
-    ecc_gauss_px: int = 1  # ECC's Gaussian prefilter: larger ones bias a tilted view (max 0.06 px with 1, 0.19 with 3: measured)
+    # ECC's Gaussian prefilter: larger ones bias a tilted view (max 0.06 px with 1, 0.19 with 3: measured)
+    ecc_gauss_px: int = 1
     ecc_iterations: int = 100
     ecc_eps: float = 1e-6
     region_residual: float = 4.0  # plane region: pixels within this many MADs of the median residual
