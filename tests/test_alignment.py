@@ -21,6 +21,20 @@ from relaynav.tasks.groundtruth import FeatureTruth, points_from_depth
 FAR = (0.22, -0.14, -0.30, 25.0, -20.0, 110.0)
 
 
+def test_far_start_servoes_on_the_straight_line():
+    """The far case end to end (image features, true K, EGL at 640x480): the camera centre
+    within 2 % of the straight line (9.2 % with corners paired across the views), the
+    measured features within a tenth of a pixel of the truth. First in the module: the
+    fixture below holds the one EGL simulator a process may have."""
+    r = run_task(TaskConfig(robot="free", features="image", displacement=FAR))
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert m.straight_line_deviation < 0.02
+    assert m.measurement_error_median_px < 0.1 and m.measurement_error_max_px < 0.5
+    assert m.final_position_error_m < 1e-3
+    assert r.cost_ms["features"] < r.cost_ms["render"]
+
+
 @pytest.fixture(scope="module")
 def far_episode():
     with contextlib.ExitStack() as stack:
@@ -78,16 +92,3 @@ def test_tracking_through_a_large_roll_does_not_drift(far_episode):
     assert max(medians) < 0.1 and max(maxima) < 0.4, (max(medians), max(maxima))
     assert min(counts) > 0.85  # nearly every point the camera sees is measured
     assert maxima[-1] < 0.1  # at the goal: the goal image's own points, no accumulated drift
-
-
-def test_far_start_servoes_on_the_straight_line():
-    """The far case end to end (image features, true K): the camera centre within 2 % of the
-    straight line (9.2 % with corners paired across the views), the measured features within
-    a tenth of a pixel of the truth."""
-    r = run_task(TaskConfig(robot="free", features="image", displacement=FAR))
-    m = r.metrics
-    assert m.status == "converged", r.message
-    assert m.straight_line_deviation < 0.02
-    assert m.measurement_error_median_px < 0.1 and m.measurement_error_max_px < 0.5
-    assert m.final_position_error_m < 1e-3
-    assert r.cost_ms["features"] < r.cost_ms["render"]

@@ -292,7 +292,7 @@ def main() -> None:
                     Path(args.out).write_text(json.dumps({"partial": results, "starts": starts}, default=float))
     failed = [r for r in results if not r["ok"]]
     rows = [r for r in results if r["ok"]]
-    out = {"starts": starts, "errors": failed}
+    out = {"starts": starts, "errors": failed, "partial": results}  # every run: --summarize reads them
     rend = "the database's renderer" if args.k_db else "TinyRenderer"
     out["ideal"] = table([r for r in rows if r["kw"]["features"] == "ideal"],
                          f"ideal features (xArm6, {rend} only for start/goal)")
