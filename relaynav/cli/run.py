@@ -113,7 +113,8 @@ def register(sub) -> None:
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
     p.add_argument("--features", choices=["image", "ideal"], default="image",
-                   help="image: Harris corners matched and tracked (KLT) in the rendered images; ideal: "
+                   help="image: features of the rendered images, placed on the plane's photometrically refined "
+                        "collineation and tracked against the reference warped to each frame; ideal: "
                         "scene points projected exactly, no rendering of features (fast) (default image)")
     p.add_argument("--k-error", type=float, default=0.0, metavar="FRACTION",
                    help="intrinsics given to the planner/controller: fx, fy, cx, cy times 1 +- FRACTION (default 0)")
