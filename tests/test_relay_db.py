@@ -114,10 +114,10 @@ def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
     Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
     assert np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())) < 5.0  # the geodesic angle is 0
     # Features enter and leave without a jump of the command: the largest change of the
-    # commanded speed over one control period, against the plan's own largest change (PC2).
-    # Measured 8.8e-3 against 0.98e-3 m/s (9x; 3.5e-3 while the sources change, the rest
-    # from the tracker's re-alignment near the goal); swapping the sources' weights in one
-    # step (the features' errors differ by the chain's error, 1-2 px) gave 22e-3.
+    # commanded speed over one control period within 2x the plan's own largest change (PC2).
+    # Measured 1.08e-3 against 0.98e-3 m/s (1.1x) with the sources found by warp-and-align
+    # (9x with frame-to-frame KLT and refinding); swapping the sources' weights in one step
+    # (the features' errors differ by the chain's error, 1-2 px) gave 22x.
     tw = r.servo.twist_cam
     dur = r.plan_duration_s
     t = r.servo.t_s
@@ -127,7 +127,7 @@ def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
         va = 6 * a * (1 - a) * np.linalg.norm(disp[:3]) / dur
         vb = 6 * b * (1 - b) * np.linalg.norm(disp[:3]) / dur
         plan_steps.append(abs(vb - va))
-    assert np.abs(np.diff(np.linalg.norm(tw[:, :3], axis=1))).max() <= 12.0 * max(plan_steps)
+    assert np.abs(np.diff(np.linalg.norm(tw[:, :3], axis=1))).max() <= 2.0 * max(plan_steps)
     # the log holds no feature at (0, 0) and no NaN position: a feature not measured is absent
     run = read_run_log(log)
     s = run.s_px
