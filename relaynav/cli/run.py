@@ -124,6 +124,13 @@ def register(sub) -> None:
                    help=f"camera angular speed limit, deg/s (default {W_MAX_DEG_DEFAULT:.1f}, i.e. 0.6 rad/s)")
     p.add_argument("--w-max", nargs="?", action=_RenamedWMax, help=argparse.SUPPRESS)
     p.add_argument("--noise-px", type=float, default=0.0, help="Gaussian pixel noise in ideal mode, px (default 0)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE",
+                   help="inject a fault (repeat for several): occlusion=F (a body of the scene slides between "
+                        "camera and poster and hides about a fraction F of the features for part of the path; "
+                        "occlusion=F:stay keeps it there), dropout=P (each frame lost with probability P), "
+                        "latency=N (features N control periods late), noise=S (Gaussian image noise, S grey "
+                        "levels), light=A (light direction, image gain and gamma drift by a fraction A); "
+                        "seeded by --seed; the servo answers them and stops safely with a named status")
     p.add_argument("--renderer", choices=["auto", "egl", "tiny"], default="auto",
                    help="egl: PyBullet's hardware OpenGL renderer; tiny: its software TinyRenderer; "
                         "auto (default): egl when it loads, else tiny")
@@ -164,7 +171,8 @@ def run(args) -> int:
                      renderer=args.renderer, visibility_weight=args.visibility_weight,
                      joint_weight=args.joint_weight,
                      k_source=args.k_source if args.db else ("user" if args.k_source == "auto" else args.k_source),
-                     k_db=args.db, relay_path=args.path, width_px=size[0], height_px=size[1])
+                     k_db=args.db, relay_path=args.path, width_px=size[0], height_px=size[1],
+                     faults=tuple(args.fault))
     log = None
     if not args.no_log:
         log = Path(args.log) if args.log else Path("runs") / time.strftime("run-%Y%m%d-%H%M%S.mcap")

@@ -120,6 +120,17 @@ class RunLog:
     s_true_px: np.ndarray | None = None  # (m, n, 2) true positions (simulation), None if not logged
     message_count: int = 0
     extra: dict = field(default_factory=dict)
+    fault_spec: dict | None = None  # the faults injected (``relaynav.faults``), None: a run without
+    faults: tuple = ()  # one dict per step of ``/faults`` (a FaultStep), in time order
+
+    @property
+    def fault_t_s(self) -> np.ndarray:
+        """(f,) times of the ``/faults`` records."""
+        return np.array([float(f["t_s"]) for f in self.faults])
+
+    def fault_series(self, key: str) -> np.ndarray:
+        """(f,) one field of the ``/faults`` records (NaN where null)."""
+        return np.array([np.nan if f.get(key) is None else float(f[key]) for f in self.faults])
 
     @property
     def steps(self) -> int:
@@ -366,10 +377,13 @@ def read_run_log(path) -> RunLog:
     # Steps: one /servo/step message each, a complete record of the step.
     step_ids = {cid for cid, t in topics_by_channel.items() if t == "/servo/step"}
     status_ids = {cid for cid, t in topics_by_channel.items() if t == "/servo/status"}
-    steps, last_status, last_detail = [], None, ""
+    fault_ids = {cid for cid, t in topics_by_channel.items() if t == "/faults"}
+    steps, last_status, last_detail, faults = [], None, "", []
     for cid, _t, _seq, data, _pub in scan.messages:
         if cid in step_ids:
             steps.append(json.loads(data))
+        elif cid in fault_ids:
+            faults.append(json.loads(data))
         elif cid in status_ids:
             msg = json.loads(data)
             last_status, last_detail = msg.get("status"), msg.get("detail", "")
@@ -461,6 +475,8 @@ def read_run_log(path) -> RunLog:
         joint_names=_loads(run.get("joint_names", "null")),
         planned_T_world_cam=planned_T, planned_s_star_px=planned_s, planned_t_s=planned_t,
         message_count=len(scan.messages),
+        fault_spec=({k: _loads(v) for k, v in meta[S.META_FAULTS].items()} if S.META_FAULTS in meta else None),
+        faults=tuple(sorted(faults, key=lambda f: float(f.get("t_s", 0.0)))),
         extra={"library": scan.header_library, "has_step_topic": has_step_topic},
     )
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 import json
 
 __all__ = [
-    "FOXGLOVE_TOPICS", "JSON_TOPICS", "LOG_FORMAT_VERSION", "MESSAGE_ENCODING",
+    "FAULT_TOPICS", "FOXGLOVE_TOPICS", "JSON_TOPICS", "LOG_FORMAT_VERSION", "MESSAGE_ENCODING",
     "SCHEMA_ENCODING", "TIME_BASE", "schema_bytes",
 ]
 
@@ -65,6 +65,7 @@ META_VERSIONS = "relaynav.versions"
 META_PLAN = "relaynav.plan"
 META_RESULT = "relaynav.result"
 META_RECOVERY = "relaynav.recovery"
+META_FAULTS = "relaynav.faults"
 ATTACHMENT_PLAN = "planned_path.json"
 
 
@@ -144,6 +145,22 @@ SERVO_STEP = _object("relaynav.ServoStep", "Every raw array of one control step"
 })
 
 
+FAULT_STEP = _object("relaynav.FaultStep", "The faults injected at one control step (simulation)", {
+    "timestamp": _time("Wall-clock start + simulated time of the step"),
+    "t_s": _num("Simulated time of the step, s"),
+    "frame_lost": {"type": "boolean", "description": "The step's frame was dropped"},
+    "measured_t_s": {**_NUM_OR_NULL, "description": "Time of the frame the controller's features came from "
+                     "(null: none arrived)"},
+    "occluder_offset_m": {**_NUM_OR_NULL, "description": "The occluder's offset from its in-place position, m "
+                          "(null: no occluder)"},
+    "occluder_in_place": {"type": "boolean"},
+    "hidden": {"type": "integer", "description": "Features hidden by the scene (true count; -1 unknown)"},
+    "gain": _num("Image gain"),
+    "gamma": _num("Image gamma"),
+    "light_turn_deg": _num("How far the light direction has turned, deg"),
+})
+
+
 FOXGLOVE_TOPICS: dict[str, str] = {
     "/camera/image/compressed": "foxglove.CompressedImage",
     "/camera/calibration": "foxglove.CameraCalibration",
@@ -162,6 +179,9 @@ JSON_TOPICS: dict[str, dict] = {
     "/servo/step": SERVO_STEP,
 }
 """Topic -> relaynav's own JSON schema (its ``title`` is the MCAP schema name)."""
+
+FAULT_TOPICS: dict[str, dict] = {"/faults": FAULT_STEP}
+"""The topic of a run with injected faults (only such a run has it), and its JSON schema."""
 
 
 def schema_bytes(schema: dict) -> bytes:

@@ -384,6 +384,33 @@ class RunLogWriter:
     def step_count(self) -> int:
         return len(self._steps["t_s"])
 
+    # -- faults ---------------------------------------------------------------------------
+    def log_fault_spec(self, spec: dict) -> None:
+        """Record the faults injected into the run (metadata ``relaynav.faults``) and open
+        the ``/faults`` topic (only a run with faults has it); call before the first step."""
+        import foxglove
+
+        self._check_open()
+        self._metadata(S.META_FAULTS, {str(k): json.dumps(v, default=to_json_value) for k, v in spec.items()})
+        for topic, schema in S.FAULT_TOPICS.items():
+            if topic not in self._ch:
+                self._ch[topic] = foxglove.Channel(
+                    topic, message_encoding=S.MESSAGE_ENCODING, context=self._context,
+                    schema=foxglove.Schema(name=schema["title"], encoding=S.SCHEMA_ENCODING,
+                                           data=S.schema_bytes(schema)))
+        self._log_text(self.start_ns, 3, "faults injected: " + ", ".join(
+            f"{k}={v}" for k, v in spec.items() if v and k != "seed"))
+
+    def log_faults(self, t_s: float, step: dict) -> None:
+        """Record what the faults did at the step of time ``t_s`` (a
+        :class:`relaynav.sim.faults.FaultStep` as a dict) on ``/faults``."""
+        self._check_open()
+        if "/faults" not in self._ch:
+            raise LogError("log_faults before log_fault_spec: the run's faults are not recorded")
+        t_ns = self._wall_ns(int(round(float(t_s) * 1e9)))
+        self._publish_json("/faults", t_ns, {"timestamp": _stamp(t_ns), **{
+            k: to_json_value(v) if isinstance(v, np.generic) else v for k, v in step.items()}})
+
     # -- plan -----------------------------------------------------------------------------
     def log_plan(self, T_world_cam_planned, s_star_px_planned=None, *,
                  t_planned_s=None, summary: dict | None = None) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 from relaynav.errors import RelaynavError
 from relaynav.servo.controllers import ControlOutput
 from relaynav.servo.protocols import ControlLaw, FeatureSource, Robot
+from relaynav.servo.safety import SafeStopRequest, SafetyLimits, decelerate
 
 STATUSES = ("converged", "features_lost", "joint_limit", "diverged", "timeout", "no_plan", "control_failed")
 
@@ -30,6 +31,10 @@ class ServoConfig:
     min_features : fewer valid features than this ends the run with ``features_lost``.
     diverge_factor : the camera farther from the goal than this times its start distance
         (plus 0.5 m) ends the run with ``diverged``.
+    safety : with limits (:class:`~relaynav.servo.safety.SafetyLimits`), a run that must
+        stop (``features_lost``, ``diverged``, ``control_failed``) first brings the camera to
+        rest within their acceleration limits (the steps of the stop are recorded); None:
+        the run ends at once, at the speed it had.
     """
 
     dt_s: float = 0.04
@@ -38,6 +43,7 @@ class ServoConfig:
     converge_steps: int = 5
     min_features: int = 4
     diverge_factor: float = 4.0
+    safety: SafetyLimits | None = None
 
 
 @dataclass(frozen=True)
@@ -45,7 +51,10 @@ class ServoResult:
     """A run's outcome and its per-step record (m steps, n features).
 
     t_s (m,), T_world_cam (m, 4, 4), s_px (m, n, 2) NaN where lost, s_star_px (m, n, 2),
-    twist_cam (m, 6), q_norm (m, 6) or None; cost_s: wall time per step by stage.
+    twist_cam (m, 6), q_norm (m, 6) or None; cost_s: wall time per step by stage;
+    qdot_rad_s (m, k): the joint velocities the robot applied over each step (None for a
+    robot without joints; the last step's are 0); stop_s: how long the safe stop took
+    (None: no safe stop).
     """
 
     status: str
@@ -60,6 +69,8 @@ class ServoResult:
     tracking_error_px: np.ndarray
     goal_error_px: np.ndarray
     cost_s: dict = field(default_factory=dict)
+    qdot_rad_s: np.ndarray | None = None
+    stop_s: float | None = None
 
     @property
     def iterations(self) -> int:
@@ -75,6 +86,15 @@ def _goal_error(controller, s_px: np.ndarray, valid: np.ndarray) -> float:
     return float(np.nanmean(d)) if np.any(np.isfinite(d)) else float("nan")
 
 
+def _joint_velocities(qd: list, m: int) -> np.ndarray | None:
+    """(m, k) joint velocities per step (the last step, after which nothing moved: 0), or None."""
+    if not qd or any(x is None for x in qd):
+        return None
+    out = np.zeros((m, len(qd[0])))
+    out[:len(qd)] = np.array(qd)
+    return out
+
+
 def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, config: ServoConfig = ServoConfig(), *,
               render=None,
               on_step=None, progress=None, T_world_goal: np.ndarray | None = None,
@@ -88,28 +108,50 @@ def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, con
     plan_end_s : convergence is declared only after this time (the plan's duration).
     """
     t = 0.0
-    recs = {k: [] for k in ("t", "T", "s", "s_star", "tw", "q", "qn", "te", "ge")}
+    recs = {k: [] for k in ("t", "T", "s", "s_star", "tw", "q", "qn", "te", "ge", "qd")}
     cost = {"render": 0.0, "features": 0.0, "control": 0.0, "robot": 0.0}
     T0 = robot.T_world_cam()
     start_dist = np.linalg.norm(T0[:3, 3] - T_world_goal[:3, 3]) if T_world_goal is not None else None
     status, message, hold = "timeout", "", 0
+    # a law that answers faults itself (lost frames, delays: relaynav.servo.safety) is given
+    # the time of the frame its features came from, and decides itself when they are lost
+    timed = hasattr(controller, "command_measured")
+    stopping, stop_t0, last_twist = None, None, np.zeros(6)
     while True:
         T = robot.T_world_cam()
         c0 = time.perf_counter()
-        frame = render() if render is not None else None
-        c1 = time.perf_counter()
-        s, valid = features.measure(T, frame, t_s=t)
-        c2 = time.perf_counter()
-        n_valid = int(valid.sum())
-        stop = None
-        if n_valid < config.min_features:
-            stop = ("features_lost", f"{n_valid} features left (< {config.min_features}) at t = {t:.2f} s")
+        if stopping is None:
+            frame = render() if render is not None else None
+            c1 = time.perf_counter()
+            s, valid = features.measure(T, frame, t_s=t)
+            c2 = time.perf_counter()
+            n_valid = int(valid.sum())
+            stop = None
+            if n_valid < config.min_features and not timed:
+                stop = ("features_lost", f"{n_valid} features left (< {config.min_features}) at t = {t:.2f} s")
+            else:
+                try:
+                    if timed:
+                        meas = getattr(features, "last_measurement", None)
+                        out = controller.command_measured(t, s, valid, t if meas is None else meas.t_measured_s)
+                    else:
+                        out = controller.command(t, s, valid)
+                except SafeStopRequest as exc:
+                    stop = (exc.status, f"{exc} at t = {t:.2f} s")
+                except RelaynavError as exc:
+                    stop = ("control_failed", f"control law failed at t = {t:.2f} s: {exc}")
         else:
-            try:
-                out = controller.command(t, s, valid)
-            except RelaynavError as exc:
-                stop = ("control_failed", f"control law failed at t = {t:.2f} s: {exc}")
-        if stop is not None:
+            frame, stop = None, None
+            c1 = c2 = time.perf_counter()
+            s = np.full_like(np.asarray(recs["s"][-1], dtype=float), np.nan)
+            valid = np.zeros(len(s), dtype=bool)
+        if stop is not None and config.safety is not None:
+            stopping, stop_t0 = stop, t
+        if stopping is not None:
+            # the safe stop: the last command decelerated within the limits, no new feedback
+            out = ControlOutput(decelerate(last_twist, config.safety, config.dt_s),
+                                np.full_like(np.asarray(s, dtype=float), np.nan), np.nan, np.nan, False)
+        elif stop is not None:
             # The step is recorded (the camera was there, the features were measured) with
             # a zero command, so that a run stopped at its first step still has metrics.
             out = ControlOutput(np.zeros(6), np.full_like(np.asarray(s, dtype=float), np.nan),
@@ -125,29 +167,41 @@ def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, con
                                             "twist_cam": out.twist_cam, "q": q, "q_norm": qn, "frame": frame,
                                             "tracking_error_px": out.tracking_error_px,
                                             "goal_error_px": out.goal_error_px})
-        if stop is not None:
+        if stopping is not None and not np.any(out.twist_cam):
+            status, message = stopping
+            message += f"; stopped in {t - stop_t0:.2f} s"
+            break
+        if stop is not None and stopping is None:
             status, message = stop
             break
-        if t >= plan_end_s and out.goal_error_px < config.converge_px:
-            hold += 1
-            if hold >= config.converge_steps:
-                status, message = "converged", f"mean error to goal {out.goal_error_px:.3f} px at t = {t:.2f} s"
+        if stopping is None:
+            if t >= plan_end_s and out.goal_error_px < config.converge_px:
+                hold += 1
+                if hold >= config.converge_steps:
+                    status, message = "converged", f"mean error to goal {out.goal_error_px:.3f} px at t = {t:.2f} s"
+                    break
+            elif not (timed and np.isnan(out.goal_error_px)):
+                # (a step without a measurement neither counts towards convergence nor resets it)
+                hold = 0
+            if not np.all(np.isfinite(out.twist_cam)):
+                status, message = "diverged", f"non-finite command at t = {t:.2f} s"
                 break
-        else:
-            hold = 0
-        if not np.all(np.isfinite(out.twist_cam)):
-            status, message = "diverged", f"non-finite command at t = {t:.2f} s"
-            break
-        if start_dist is not None:
-            dist = np.linalg.norm(T[:3, 3] - T_world_goal[:3, 3])
-            if dist > config.diverge_factor * start_dist + 0.5:
-                status, message = "diverged", f"camera {dist:.2f} m from the goal at t = {t:.2f} s"
-                break
-        if t + config.dt_s > config.max_time_s + 1e-9:
+            if start_dist is not None:
+                dist = np.linalg.norm(T[:3, 3] - T_world_goal[:3, 3])
+                if dist > config.diverge_factor * start_dist + 0.5:
+                    stop = ("diverged", f"camera {dist:.2f} m from the goal at t = {t:.2f} s")
+                    if config.safety is None:
+                        status, message = stop
+                        break
+                    stopping, stop_t0 = stop, t
+        if stopping is None and t + config.dt_s > config.max_time_s + 1e-9:
             status, message = "timeout", f"not converged after {config.max_time_s:.1f} s (error {out.goal_error_px:.2f} px)"
             break
         c4 = time.perf_counter()
-        robot.apply_camera_twist(out.twist_cam, config.dt_s)
+        moved = robot.apply_camera_twist(out.twist_cam, config.dt_s)
+        qd = getattr(moved, "qdot_rad_s", None)
+        recs["qd"].append(None if qd is None or len(qd) == 0 else np.array(qd, dtype=float))
+        last_twist = np.asarray(out.twist_cam, dtype=float)
         c5 = time.perf_counter()
         cost["render"] += c1 - c0
         cost["features"] += c2 - c1
@@ -172,4 +226,6 @@ def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, con
                        s_px=stack("s") if recs["s"] else np.zeros((0, 0, 2)),
                        s_star_px=stack("s_star") if recs["s_star"] else np.zeros((0, 0, 2)),
                        twist_cam=stack("tw") if recs["tw"] else np.zeros((0, 6)), q=q_all, q_norm=qn_all,
-                       tracking_error_px=np.array(recs["te"]), goal_error_px=np.array(recs["ge"]), cost_s=cost)
+                       tracking_error_px=np.array(recs["te"]), goal_error_px=np.array(recs["ge"]), cost_s=cost,
+                       qdot_rad_s=_joint_velocities(recs["qd"], len(recs["t"])),
+                       stop_s=None if stopping is None else round(t - stop_t0, 9))

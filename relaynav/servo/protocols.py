@@ -53,6 +53,18 @@ class FeatureSource(Protocol):
 
 
 @runtime_checkable
+class TimedFeatureSource(FeatureSource, Protocol):
+    """A feature source whose measurements may be late or missing (a camera pipeline with
+    faults, :class:`relaynav.sim.faults.FaultyFeatures`).
+
+    After each :meth:`measure`, ``last_measurement.t_measured_s`` is the time of the frame
+    the features came from (None: nothing arrived this period).
+    """
+
+    last_measurement: object
+
+
+@runtime_checkable
 class ControlLaw(Protocol):
     """Turns measured features into a camera twist."""
 
@@ -60,6 +72,16 @@ class ControlLaw(Protocol):
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
         """A :class:`relaynav.servo.controllers.ControlOutput` for the measured (n, 2) features."""
+
+
+@runtime_checkable
+class TimedControlLaw(ControlLaw, Protocol):
+    """A control law that is told when its features were measured
+    (:class:`relaynav.servo.safety.FaultTolerantLaw`); it may raise
+    :class:`relaynav.servo.safety.SafeStopRequest` to stop the run with a named status."""
+
+    def command_measured(self, t_s: float, s_px: np.ndarray, valid: np.ndarray, t_measured_s: float | None):
+        """As :meth:`ControlLaw.command`, for features of the frame taken at ``t_measured_s``."""
 
 
 @runtime_checkable
@@ -79,4 +101,4 @@ class ServoPlan(Protocol):
         """Seconds for the whole motion within the speed limits (m/s, rad/s)."""
 
 
-__all__ = ["ControlLaw", "FeatureSource", "Robot", "ServoPlan"]
+__all__ = ["ControlLaw", "FeatureSource", "Robot", "ServoPlan", "TimedControlLaw", "TimedFeatureSource"]

@@ -234,14 +234,17 @@ class Simulator:
         """(4, 4) ``T_world_cameralink``: REP-103 camera body frame (x fwd, y left, z up)."""
         return self.T_world_cam() @ T_CAM_CAMERALINK
 
-    def render(self, with_segmentation: bool = False) -> Frame:
-        """Render the current view: a :class:`Frame` of (H, W) images."""
+    def render(self, with_segmentation: bool = False, lighting=None) -> Frame:
+        """Render the current view: a :class:`Frame` of (H, W) images.
+
+        ``lighting``: a :class:`~relaynav.sim.scene.Lighting` for this render instead of the
+        scene's (e.g. a drifting light, :mod:`relaynav.sim.faults`)."""
         self._check_open()
         T = self.T_world_cam()
         s = self.scene
         rgb, depth_m, segmentation = render_view(
             self._client, self.renderer_name, self.width, self.height, view_matrix(T, self._client),
-            self._projection, s.lighting, s.near_m, s.far_m, with_segmentation)
+            self._projection, s.lighting if lighting is None else lighting, s.near_m, s.far_m, with_segmentation)
         return Frame(rgb, depth_m, T, segmentation)
 
     def scene_points_world(self, n: int, seed: int = 0):

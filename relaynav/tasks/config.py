@@ -47,6 +47,9 @@ class TaskConfig:
         images as feature sources, spec section 8) or "relays" (the paper's path through
         every relay pose, spec section 4).
     v_max, w_max : camera speed limits, m/s and rad/s.
+    faults : ``KIND=VALUE`` strings of the faults injected into the run (``occlusion=0.3``,
+        ``dropout=0.1``, ``latency=2``, ``noise=5``, ``light=0.2``; :mod:`relaynav.sim.faults`),
+        seeded by ``seed``; with any, the servo answers them (:mod:`relaynav.servo.safety`).
     """
 
     scene: str = "poster-wall"
@@ -76,6 +79,7 @@ class TaskConfig:
     relay_path: str = "optimal"
     goal_image: str | None = None
     start_pose: tuple | None = None
+    faults: tuple = ()
 
     def __post_init__(self):
         if len(self.displacement) != 6 or not np.all(np.isfinite(self.displacement)):
@@ -98,6 +102,10 @@ class TaskConfig:
             raise InputError("max_time_s and dt_s must be positive")
         if self.relay_path not in RELAY_PATHS:
             raise InputError(f"unknown relay path {self.relay_path!r}; expected one of {', '.join(RELAY_PATHS)}")
+        if self.faults:
+            from relaynav.sim.faults import parse_faults
+
+            parse_faults(self.faults, self.seed)  # raises InputError naming the bad option
         if self.k_source not in K_SOURCES:
             raise InputError(f"unknown k_source {self.k_source!r}; expected one of {', '.join(K_SOURCES)}")
 

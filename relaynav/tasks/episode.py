@@ -193,6 +193,61 @@ class LiveView:
     on_ready: object = None
 
 
+#: The nominal run duration the faults are timed on when the law has no plan (IBVS), s.
+NOMINAL_FAULT_DURATION_S = 6.0
+
+
+@dataclass(frozen=True, eq=False)
+class FaultSetup:
+    """A run's faults in place: the injector, the features and the law the loop is given."""
+
+    injector: object
+    features: object
+    controller: object
+    render: object
+
+
+def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: EpisodeLog | None,
+                 truth) -> FaultSetup | None:
+    """The faults of ``ep.cfg.faults`` injected into the episode (None without faults).
+
+    The occluder is placed to hide its fraction of the features (their physical points:
+    ``truth``) from the planned camera pose in the middle of the occlusion; the features
+    pass through the faults; the law is replaced by its fault-tolerant form
+    (:class:`relaynav.servo.safety.FaultTolerantLaw`) when it has one.
+    """
+    from relaynav.servo.safety import FaultTolerantLaw
+    from relaynav.sim.faults import FaultInjector, parse_faults
+
+    cfg = ep.cfg
+    spec = parse_faults(cfg.faults, cfg.seed)
+    if not spec.active:
+        return None
+    duration = plan_end_s if plan_end_s > 0 else NOMINAL_FAULT_DURATION_S
+    injector = FaultInjector(spec, ep.sim, duration, cfg.dt_s)
+    if spec.occlusion:
+        if truth is None:
+            raise InputError("--fault occlusion places its occluder from the features' true points, which need "
+                             "the goal pose: give a goal with a known pose")
+        t0, t1, t2, _ = injector.schedule_s()
+        T_ref = ep.T_world_start
+        if log is not None and log.T_world_plan is not None and log.t_plan_s is not None:
+            k = int(np.argmin(np.abs(np.asarray(log.t_plan_s) - 0.5 * (t1 + t2))))
+            T_ref = np.asarray(log.T_world_plan)[k]
+        injector.add_occluder(truth.p_world, T_ref)
+    step = {"k": 0}
+
+    def render():
+        # the loop renders once per step, before it measures: the k-th render is at k dt
+        injector.set_time(step["k"] * cfg.dt_s)
+        step["k"] += 1
+        return injector.render()
+
+    law = FaultTolerantLaw.wrap(controller, cfg.dt_s)
+    return FaultSetup(injector=injector, features=injector.wrap_features(features, ep.K_true),
+                      controller=law if law is not None else controller, render=render)
+
+
 def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
                 plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
                 progress: bool = False, render_frames: bool = True,
@@ -203,9 +258,15 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     the simulator renders only for the log. ``live``: also serve the log's channels to
     Foxglove while the servo runs (with or without a log file). ``truth``: a
     :class:`relaynav.tasks.groundtruth.FeatureTruth`; the metrics then hold the errors
-    against it (measured vs true, true vs planned).
+    against it (measured vs true, true vs planned). With ``ep.cfg.faults`` the run meets them
+    (:func:`setup_faults`) and each step's faults go to the log's ``/faults`` topic.
     """
     cfg, sim = ep.cfg, ep.sim
+    faults = setup_faults(ep, features, controller, plan_end_s=plan_end_s, log=log, truth=truth) \
+        if cfg.faults else None
+    render = sim.render if render_frames else None
+    if faults is not None:
+        features, controller, render = faults.features, faults.controller, faults.render
     with contextlib.ExitStack() as stack:
         writer = None
         if log is not None and (log_path is not None or live is not None):
@@ -238,6 +299,16 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
             if truth is not None:
                 depth = None if rec["frame"] is None else rec["frame"].depth_m
                 s_true.append(truth.true_positions(rec["T_world_cam"], depth))
+            if faults is not None:
+                hidden = -1
+                if truth is not None and rec["frame"] is not None:
+                    seen = np.all(np.isfinite(truth.true_positions(rec["T_world_cam"])), axis=1)
+                    hidden = int(np.sum(seen & ~np.all(np.isfinite(s_true[-1]), axis=1)))
+                meas = faults.features.last_measurement
+                fs = faults.injector.record(t_s, faults.features.frame_lost,
+                                            None if meas is None else meas.t_measured_s, hidden)
+                if writer is not None:
+                    writer.log_faults(t_s, fs.to_dict())
             if writer is None:
                 return
             frame = rec["frame"] if rec["frame"] is not None else sim.render()  # ideal mode: for the log only
@@ -248,8 +319,16 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                             s_true_px=s_true[-1] if truth is not None else None)
 
         sim.set_camera_pose(ep.T_world_start)
-        res = run_servo(ep.robot, features, controller, ServoConfig(dt_s=cfg.dt_s, max_time_s=max_time_s),
-                        render=sim.render if render_frames else None, on_step=on_step, progress=bar,
+        safety = None
+        if faults is not None:
+            from relaynav.servo.safety import SafetyLimits
+
+            safety = SafetyLimits()
+            if writer is not None:
+                writer.log_fault_spec(faults.injector.spec.to_dict())
+        res = run_servo(ep.robot, features, controller,
+                        ServoConfig(dt_s=cfg.dt_s, max_time_s=max_time_s, safety=safety),
+                        render=render, on_step=on_step, progress=bar,
                         T_world_goal=ep.T_world_goal, plan_end_s=plan_end_s)
         T = res.T_world_cam
         metrics = compute_run_metrics(res.t_s, T[:, :3, 3], T[:, :3, :3], res.s_px, res.s_star_px, s_goal_px,
@@ -266,5 +345,5 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     return res, metrics
 
 
-__all__ = ["Episode", "EpisodeLog", "FreeCamera", "LiveView", "no_run_metrics", "open_episode", "plane_distance_m",
+__all__ = ["Episode", "EpisodeLog", "FaultSetup", "FreeCamera", "LiveView", "no_run_metrics", "setup_faults", "open_episode", "plane_distance_m",
            "run_episode", "task_poses"]
