@@ -72,7 +72,8 @@ def decelerate(twist_cam: np.ndarray, limits: SafetyLimits, dt_s: float) -> np.n
         cut = min(cut, limits.a_max_m_s2 * dt_s / nv)
     if nw > 0:
         cut = min(cut, limits.alpha_max_rad_s2 * dt_s / nw)
-    return tw * max(0.0, 1.0 - cut) if np.isfinite(cut) else np.zeros(6)
+    # (1e-9: the last step of a stop that fits a whole number of periods reaches 0 exactly)
+    return tw * (1.0 - cut) if cut < 1.0 - 1e-9 else np.zeros(6)
 
 
 def _ramp(u):

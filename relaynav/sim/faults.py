@@ -136,7 +136,10 @@ def parse_faults(texts, seed: int = 0) -> FaultSpec:
         if set(one) & set(kw) - {"occlusion_stays"}:
             raise InputError(f"--fault {text!r}: that fault is already given")
         kw.update(one)
-    return FaultSpec(seed=int(seed), **kw)
+    try:
+        return FaultSpec(seed=int(seed), **kw)
+    except InputError as exc:
+        raise InputError(f"--fault {' '.join(map(str, texts))}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- the occluder

@@ -1,0 +1,114 @@
+"""Faults injected into simulated runs, and the servo's answers (relaynav.sim.faults, relaynav.servo.safety).
+
+The truths are the simulator's: the features' true image positions (the rendered depth
+says which the occluder hides), the camera poses, the joints; and analytic limits for
+the safe stop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relaynav.errors import InputError
+from relaynav.logs.reader import read_run_log
+from relaynav.servo.safety import SafetyLimits, decelerate
+from relaynav.sim.faults import FaultSpec, apply_image_faults, parse_faults
+from relaynav.tasks import TaskConfig, run_task
+
+DT = 0.04
+# a small task: 90 deg about the optical axis and 0.15 m, the free camera, ideal features
+BASE = dict(robot="free", features="ideal", renderer="tiny", width_px=320, height_px=240, max_time_s=12.0,
+            n_ideal_points=40)
+
+
+def test_fault_options_parse_and_bad_ones_are_named():
+    spec = parse_faults(["occlusion=0.3", "dropout=0.1", "latency=2", "noise=5", "light=0.2"], seed=4)
+    assert spec == FaultSpec(occlusion=0.3, dropout=0.1, latency_steps=2, noise_grey=5.0, light=0.2, seed=4)
+    assert parse_faults(["occlusion=1:stay"]).occlusion_stays
+    for bad, word in (("smoke=1", "smoke"), ("dropout=1.5", "dropout"), ("latency=2.5", "latency"),
+                      ("noise=x", "'x'"), ("dropout=0.1:stay", "flag")):
+        with pytest.raises(InputError, match=word):
+            parse_faults([bad])
+    with pytest.raises(InputError, match="already"):
+        parse_faults(["noise=5", "noise=6"])
+    with pytest.raises(InputError, match="fault"):
+        TaskConfig(faults=("latency=-1",))
+
+
+def test_image_faults_follow_their_formula():
+    rgb = np.full((4, 4, 3), 128, np.uint8)
+    out = apply_image_faults(rgb, 1.2, 0.8, 0.0, np.random.default_rng(0))
+    assert np.all(out == np.uint8(round(255 * 1.2 * (128 / 255) ** 0.8)))
+    noisy = apply_image_faults(np.full((200, 200, 3), 128, np.uint8), 1.0, 1.0, 5.0, np.random.default_rng(0))
+    assert abs(float(noisy.std()) - 5.0) < 0.2
+
+
+def test_safe_stop_decelerates_within_the_limits():
+    lim = SafetyLimits(a_max_m_s2=0.5, alpha_max_rad_s2=3.0)
+    tw = np.array([0.06, -0.08, 0.0, 0.36, 0.0, -0.48])  # |v| = 0.1 m/s, |w| = 0.6 rad/s
+    seq = [tw]
+    while np.any(seq[-1]):
+        seq.append(decelerate(seq[-1], lim, DT))
+        assert len(seq) < 100
+    seq = np.array(seq)
+    dv = np.linalg.norm(np.diff(seq[:, :3], axis=0), axis=1)
+    dw = np.linalg.norm(np.diff(seq[:, 3:], axis=0), axis=1)
+    assert np.all(dv <= 0.5 * DT + 1e-12) and np.all(dw <= 3.0 * DT + 1e-12)
+    # the direction is kept: every twist of the stop is a multiple of the first
+    assert np.allclose(np.cross(seq[1:-1, :3], tw[:3]), 0) and np.allclose(np.cross(seq[1:-1, 3:], tw[3:]), 0)
+    # analytic duration: 0.1 / 0.5 = 0.6 / 3 = 0.2 s = 5 periods
+    assert len(seq) - 1 == 5
+
+
+def _run(tmp_path, faults, **kw):
+    log = tmp_path / "run.mcap"
+    r = run_task(TaskConfig(**{**BASE, **kw}, faults=tuple(faults)), log_path=log)
+    return r, read_run_log(log)
+
+
+@pytest.mark.parametrize("fault", ["occlusion=0.3", "dropout=0.1", "latency=2"])
+def test_each_fault_at_its_lower_level_converges(tmp_path, fault):
+    r, log = _run(tmp_path, [fault])
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert m.final_error_px < 0.5
+    # the camera followed the plan: the TRUE features (projected from the true pose) stay near it
+    assert m.true_tracking_error_max_px < 3.0
+    assert log.fault_spec is not None and len(log.faults) == log.steps
+    n = log.s_goal_px.shape[0]
+    if fault.startswith("occlusion"):
+        # the scene's occluder really hid features (the rendered depth, against each point's)
+        hidden = log.fault_series("hidden")
+        assert 0.15 * n <= hidden.max() <= 0.6 * n
+        assert np.any(hidden == 0) and hidden[-1] == 0            # it came and went
+        # hidden features were not measured, and came back once it left
+        valid = np.isfinite(log.s_px[:, :, 0]).sum(axis=1)
+        k = int(np.argmax(hidden))
+        assert valid[k] <= n - hidden[k] and valid[-1] == n
+    if fault.startswith("dropout"):
+        lost = np.array([f["frame_lost"] for f in log.faults])
+        assert 0.02 < lost.mean() < 0.25
+        assert np.all(np.isnan(log.s_px[lost]))
+    if fault.startswith("latency"):
+        tm = log.fault_series("measured_t_s")
+        ok = np.isfinite(tm)
+        assert np.allclose(log.fault_t_s[ok] - tm[ok], 2 * DT) and not ok[:2].any()
+
+
+def test_an_occlusion_that_hides_every_feature_for_good_stops_safely(tmp_path):
+    r, log = _run(tmp_path, ["occlusion=1:stay"])
+    lim = SafetyLimits()
+    assert r.metrics.status == "features_lost", r.message
+    # bounded: the occluder is in place at 30 % of the plan, then the blind time and the stop
+    t_in_place = 0.3 * r.plan_duration_s
+    assert log.t_s[-1] <= t_in_place + lim.max_blind_s + 0.25 + 3 * DT
+    assert np.all(np.isnan(log.s_px[-3:]))                              # nothing seen at the end
+    # the camera came to rest without a jump: velocity steps within the acceleration limits
+    v, w = log.v_cam, log.w_cam
+    assert np.allclose(v[-1], 0) and np.allclose(w[-1], 0)
+    stop = r.servo.stop_s
+    assert stop is not None and stop <= 0.25
+    k0 = len(v) - int(round(stop / DT)) - 1
+    assert np.all(np.linalg.norm(np.diff(v[k0:], axis=0), axis=1) <= lim.a_max_m_s2 * DT + 1e-9)
+    assert np.all(np.linalg.norm(np.diff(w[k0:], axis=0), axis=1) <= lim.alpha_max_rad_s2 * DT + 1e-9)
