@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from relaynav.errors import InputError
+from relaynav.logs.plots import fault_intervals_s, write_review_plots
 from relaynav.logs.reader import read_run_log
 from relaynav.servo.safety import SafetyLimits, decelerate
 from relaynav.sim.faults import FaultSpec, apply_image_faults, parse_faults
@@ -86,6 +87,11 @@ def test_each_fault_at_its_lower_level_converges(tmp_path, fault):
         valid = np.isfinite(log.s_px[:, :, 0]).sum(axis=1)
         k = int(np.argmax(hidden))
         assert valid[k] <= n - hidden[k] and valid[-1] == n
+        # the review figures shade the occluder's time in place: the schedule's (30 % to 55 % of the plan)
+        (a, b), = fault_intervals_s(log)["occluded"]
+        assert abs(a - 0.3 * r.plan_duration_s) <= DT + 1e-9 and abs(b - 0.55 * r.plan_duration_s) <= 2 * DT
+        paths = write_review_plots(log, tmp_path / "plots")
+        assert any(p.name == "tracking_error.png" for p in paths)
     if fault.startswith("dropout"):
         lost = np.array([f["frame_lost"] for f in log.faults])
         assert 0.02 < lost.mean() < 0.25

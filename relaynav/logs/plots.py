@@ -157,6 +157,44 @@ def _mark_handovers(ax, log: RunLog) -> None:
         ax.axvline(t, color="0.4", ls=":", lw=1.2, label="hand-over" if k == 0 else None)
 
 
+def fault_intervals_s(log: RunLog) -> dict[str, list[tuple[float, float]]]:
+    """Time intervals of a faulty run's ``/faults`` records: ``occluded`` (the occluder in
+    place), ``frame_lost`` (each lost frame, one period wide); {} for a run without faults."""
+    if not log.faults:
+        return {}
+    t = log.fault_t_s
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.04
+    out = {}
+    for key, name in (("occluder_in_place", "occluded"), ("frame_lost", "frame_lost")):
+        on = np.array([bool(f.get(key)) for f in log.faults])
+        spans, k = [], 0
+        while k < len(on):
+            if on[k]:
+                j = k
+                while j + 1 < len(on) and on[j + 1]:
+                    j += 1
+                spans.append((float(t[k]), float(t[j] + dt)))
+                k = j + 1
+            else:
+                k += 1
+        out[name] = spans
+    return out
+
+
+def _mark_faults(ax, log: RunLog) -> None:
+    """Shade the times of the faults (occluder in place, lost frames) and name the run's faults."""
+    spans = fault_intervals_s(log)
+    for name, color, alpha in (("occluded", "tab:orange", 0.15), ("frame_lost", "tab:red", 0.25)):
+        for k, (a, b) in enumerate(spans.get(name, ())):
+            ax.axvspan(a, b, color=color, alpha=alpha, lw=0,
+                       label=("occluder in place" if name == "occluded" else "frame lost") if k == 0 else None)
+    spec = log.fault_spec or {}
+    named = [f"{k}={v}" for k, v in spec.items() if v and k not in ("seed", "occlusion_stays")]
+    if named:
+        ax.text(0.99, 0.01, "faults: " + ", ".join(named), transform=ax.transAxes, ha="right", va="bottom",
+                fontsize=7, color="0.3")
+
+
 def panel_path3d(ax, log: RunLog) -> None:
     pts = []
     if log.planned_T_world_cam is not None:
@@ -234,6 +272,7 @@ def panel_goal_error(ax, log: RunLog) -> None:
     _coords_vs_time(ax, log.t_s, log.s_px - log.s_goal_px[None], title,
                     "s(t) - s* (px)")
     _mark_handovers(ax, log)
+    _mark_faults(ax, log)
     ax.legend(fontsize=7, title_fontsize=7, title="coordinate", loc="best")
 
 
@@ -257,6 +296,7 @@ def panel_tracking_error(ax, log: RunLog) -> None:
         mean = np.nanmean(np.where(np.isfinite(norm), norm, np.nan), axis=1)
     ax.plot(log.t_s, mean, color="k", lw=1.8, label="mean |s - s*|")
     _mark_handovers(ax, log)
+    _mark_faults(ax, log)
     ax.legend(fontsize=7, loc="best")
 
 
