@@ -118,3 +118,30 @@ def test_an_occlusion_that_hides_every_feature_for_good_stops_safely(tmp_path):
     k0 = len(v) - int(round(stop / DT)) - 1
     assert np.all(np.linalg.norm(np.diff(v[k0:], axis=0), axis=1) <= lim.a_max_m_s2 * DT + 1e-9)
     assert np.all(np.linalg.norm(np.diff(w[k0:], axis=0), axis=1) <= lim.alpha_max_rad_s2 * DT + 1e-9)
+
+
+@pytest.mark.parametrize("fault", ["noise=5", "light=0.2"])
+def test_image_faults_at_their_lower_level_converge_with_the_image_tracker(tmp_path, fault):
+    r, log = _run(tmp_path, [fault], features="image")
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert m.final_error_px < 0.5
+    assert m.true_tracking_error_max_px < 3.0
+    if fault.startswith("light"):
+        # the light turned and the image's gain and gamma drifted by the fraction over the plan
+        last = log.faults[-1]
+        assert abs(last["light_turn_deg"] - 0.2 * 60.0) < 1e-6
+        assert abs(abs(last["gain"] - 1) - 0.2) < 1e-6 and abs(abs(last["gamma"] - 1) - 0.2) < 1e-6
+
+
+def test_the_arm_under_the_upper_levels_stays_within_its_joint_speeds_without_a_jump(tmp_path):
+    cfg = dict(BASE, robot="xarm6", v_max=0.1)
+    r, log = _run(tmp_path, ["occlusion=0.6", "dropout=0.3", "latency=5"], **cfg)
+    assert r.metrics.status == "converged", r.message
+    assert r.metrics.true_tracking_error_max_px < 3.0
+    # from the joint angles themselves, every step: |dq/dt| within the URDF's 3.14 rad/s
+    qdot = np.abs(np.diff(log.q, axis=0)) / DT
+    assert qdot.max() <= 3.14 + 1e-6
+    # no pose jump: the camera moves at most 1.5 v_max dt in a period
+    step = np.linalg.norm(np.diff(log.T_world_cam[:, :3, 3], axis=0), axis=1)
+    assert step.max() <= 1.5 * 0.1 * DT
