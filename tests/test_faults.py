@@ -145,3 +145,43 @@ def test_the_arm_under_the_upper_levels_stays_within_its_joint_speeds_without_a_
     # no pose jump: the camera moves at most 1.5 v_max dt in a period
     step = np.linalg.norm(np.diff(log.T_world_cam[:, :3, 3], axis=0), axis=1)
     assert step.max() <= 1.5 * 0.1 * DT
+
+
+def test_the_delay_compensation_keeps_the_true_features_on_the_plan():
+    """Kinematic camera, true projections: features 5 periods late. The plain planned law fed
+    the late features as if they were current lags the plan; the fault-tolerant law (the
+    delay known, the error predicted over the commands sent since the frame) does not."""
+    from relaynav.geometry.camera import project_points
+    from relaynav.geometry.synthetic import make_scene
+    from relaynav.planning import plan_two_view
+    from relaynav.servo import PlannedController, ServoConfig, ServoGains, run_servo
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.servo.safety import FaultTolerantLaw
+    from relaynav.sim.faults import FaultInjector
+
+    scene = make_scene(3, rotation_deg=150, translation_m=0.35, n_off=5)
+    plan = plan_two_view(scene.x_start_px, scene.x_goal_px, scene.K, d_goal=scene.d_goal_m)
+    N, W, H = 5, 640, 480
+    worst = {}
+    for tolerant in (False, True):
+        cfg = ServoConfig(dt_s=DT, max_time_s=30, safety=SafetyLimits() if tolerant else None)
+        ctrl = PlannedController(plan, scene.K, ServoGains(gain=5.0), duration_s=12.0, period_s=DT)
+        ideal = IdealFeatures(scene.p_goal, scene.K, W, H)
+        if tolerant:
+            law = FaultTolerantLaw.wrap(ctrl, DT)
+            feats = FaultInjector(FaultSpec(latency_steps=N), None, 12.0, DT).wrap_features(ideal)
+        else:
+            law, buf = ctrl, []
+
+            class Late:  # the same delay, the first frame held for the first N periods
+                def measure(self, T, frame=None, t_s=None):
+                    buf.append(ideal.measure(T))
+                    return buf[max(0, len(buf) - 1 - N)]
+
+            feats = Late()
+        res = run_servo(KinematicCamera(scene.T_goal_start), feats, law, cfg, T_world_goal=np.eye(4), plan_end_s=12.0)
+        assert res.status == "converged", res.message
+        x_true = np.array([project_points(scene.K, T, scene.p_goal)[0] for T in res.T_world_cam])
+        worst[tolerant] = float(np.max(np.mean(np.linalg.norm(x_true - res.s_star_px, axis=2), axis=1)))
+    # measured (largest mean distance over the run): 14.9 px for the plain law, 0.08 px compensated
+    assert worst[True] < 0.5 < 5.0 < worst[False]
