@@ -70,6 +70,7 @@ def main() -> None:
     ap.add_argument("--ibvs-count", type=int, default=5, help="of those, how many IBVS also runs")
     ap.add_argument("--conditions", nargs="*", default=CONDITIONS,
                     help="'none', KIND=VALUE, or several joined by '+' (default: every level and all lower)")
+    ap.add_argument("--first", type=int, default=0, help="skip this many reachable starts (to extend a run)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="PATH", help="write every run's record to this JSON file")
@@ -78,24 +79,26 @@ def main() -> None:
     from relaynav.errors import RelaynavError
     from relaynav.tasks import TaskConfig, run_task
 
-    starts = []
-    for d in random_displacements(max(args.count, args.ibvs_count), args.seed):
-        if len(starts) == max(args.count, args.ibvs_count):
+    starts, want = [], args.first + max(args.count, args.ibvs_count)
+    for d in random_displacements(want, args.seed):
+        if len(starts) == want:
             break
         try:
             run_task(TaskConfig(displacement=d, features="ideal", renderer="tiny", max_time_s=0.04))
             starts.append(d)
         except RelaynavError:
             continue
+    first, starts = args.first, starts[args.first:]
     base = dict(robot="xarm6", features="image", max_time_s=30.0, dt_s=0.04, v_max=0.1)
     jobs = []
     for cond in args.conditions:
         for i, d in enumerate(starts):
             if i < args.count:
-                jobs.append((dict(base, displacement=d, controller="planned", seed=i), cond))
+                jobs.append((dict(base, displacement=d, controller="planned", seed=first + i), cond))
             if i < args.ibvs_count:
-                jobs.append((dict(base, displacement=d, controller="ibvs", seed=i), cond))
-    print(f"{len(starts)} reachable starts (seed {args.seed}); {len(jobs)} runs on {args.workers} workers", flush=True)
+                jobs.append((dict(base, displacement=d, controller="ibvs", seed=first + i), cond))
+    print(f"{len(starts)} reachable starts from #{first} (seed {args.seed}); {len(jobs)} runs on {args.workers} "
+          "workers", flush=True)
     t0 = time.perf_counter()
     rows = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:

@@ -107,9 +107,11 @@ class FaultTolerantLaw:
     @classmethod
     def wrap(cls, controller, period_s: float, limits: SafetyLimits = SafetyLimits()):
         """The fault-tolerant form of a planned controller (``plan``, ``duration_s``) or of
-        IBVS at the goal (``s_goal_px``, ``depth_goal``); None for another law."""
+        IBVS at the goal (``s_goal_px``, ``depth_goal``); None for another law (PBVS, IBVS
+        at the current points, the relay servo's weighted law, whose plan weighs its own
+        features)."""
         plan = getattr(controller, "plan", None)
-        if plan is not None and hasattr(controller, "duration_s"):
+        if plan is not None and hasattr(controller, "duration_s") and not hasattr(controller, "update_weights"):
             dur = float(controller.duration_s)
 
             def reference(t_s):

@@ -250,8 +250,11 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
         # an image tracker: features hidden for a while are looked for again when visible
         features = RefindLostFeatures(features)
     law = FaultTolerantLaw.wrap(controller, cfg.dt_s)
+    if law is None:
+        raise InputError(f"--fault: the {getattr(controller, 'name', 'given')} control law has no answer to faults "
+                         "(the planned, potential and ibvs controllers of a two-view task have one)")
     return FaultSetup(injector=injector, features=injector.wrap_features(features, ep.K_true),
-                      controller=law if law is not None else controller, render=render)
+                      controller=law, render=render)
 
 
 def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
