@@ -313,8 +313,9 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                 if truth is not None and rec["frame"] is not None:
                     seen = np.all(np.isfinite(truth.true_positions(rec["T_world_cam"])), axis=1)
                     hidden = int(np.sum(seen & ~np.all(np.isfinite(s_true[-1]), axis=1)))
-                meas = faults.features.last_measurement
-                fs = faults.injector.record(t_s, faults.features.frame_lost,
+                # (no frame: the steps of a safe stop, which neither render nor measure)
+                meas = faults.features.last_measurement if rec["frame"] is not None else None
+                fs = faults.injector.record(t_s, rec["frame"] is not None and faults.features.frame_lost,
                                             None if meas is None else meas.t_measured_s, hidden)
                 if writer is not None:
                     writer.log_faults(t_s, fs.to_dict())
