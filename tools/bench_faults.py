@@ -91,8 +91,9 @@ def main() -> None:
     first, starts = args.first, starts[args.first:]
     base = dict(robot="xarm6", features="image", max_time_s=30.0, dt_s=0.04, v_max=0.1)
     jobs = []
-    for cond in args.conditions:
-        for i, d in enumerate(starts):
+    # start-major order: a run cut short still has every condition on its first starts
+    for i, d in enumerate(starts):
+        for cond in args.conditions:
             if i < args.count:
                 jobs.append((dict(base, displacement=d, controller="planned", seed=first + i), cond))
             if i < args.ibvs_count:
