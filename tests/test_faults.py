@@ -185,3 +185,18 @@ def test_the_delay_compensation_keeps_the_true_features_on_the_plan():
         worst[tolerant] = float(np.max(np.mean(np.linalg.norm(x_true - res.s_star_px, axis=2), axis=1)))
     # measured (largest mean distance over the run): 14.9 px for the plain law, 0.08 px compensated
     assert worst[True] < 0.5 < 5.0 < worst[False]
+
+
+def test_ibvs_that_loses_its_features_out_of_the_image_stops_without_a_jump(tmp_path):
+    """150 deg about the optical axis: IBVS drives its features out of the image (the classic
+    failure). The fault-tolerant law goes on from the predicted errors, then stops with
+    features_lost, decelerating from the speed it had, not dropping to zero at once."""
+    r, log = _run(tmp_path, ["dropout=0.1"], controller="ibvs", displacement=(0.1, 0.05, -0.1, 0, 0, 150))
+    lim = SafetyLimits()
+    assert r.metrics.status == "features_lost", r.message
+    stop = r.servo.stop_s
+    assert stop is not None and stop >= 2 * DT         # it was moving when it had to stop
+    k0 = len(log.t_s) - int(round(stop / DT)) - 1
+    assert np.all(np.linalg.norm(np.diff(log.v_cam[k0:], axis=0), axis=1) <= lim.a_max_m_s2 * DT + 1e-9)
+    assert np.all(np.linalg.norm(np.diff(log.w_cam[k0:], axis=0), axis=1) <= lim.alpha_max_rad_s2 * DT + 1e-9)
+    assert np.allclose(log.v_cam[-1], 0) and np.allclose(log.w_cam[-1], 0)

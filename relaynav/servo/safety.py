@@ -172,6 +172,14 @@ class FaultTolerantLaw:
             W = np.repeat(w[use], 2)
             L = W[:, None] * interaction_matrix(s_star[use], z[use], self.K)
             fb = -self.gains.gain * np.linalg.lstsq(L, W * self.e_hat[use].ravel(), rcond=1e-10)[0]
+        else:
+            # every weight has fallen to 0 (nothing measured for ramp_steps periods): the
+            # feedback goes on from the predicted errors alone, so the command does not
+            # jump to the feed-forward; the blind timer above ends this
+            pred = ok_ref & np.all(np.isfinite(self.e_hat), axis=1)
+            if pred.sum() >= lim.min_features:
+                L = interaction_matrix(s_star[pred], z[pred], self.K)
+                fb = -self.gains.gain * np.linalg.lstsq(L, self.e_hat[pred].ravel(), rcond=1e-10)[0]
         twist, sat = limit_twist(fb + ff, self.gains.v_max, self.gains.w_max)
         # the divergence check on the estimate: a reference the features no longer follow
         e_mean = mean_distance_px(self.e_hat, np.zeros_like(self.e_hat), use) if use.any() else np.nan
