@@ -106,8 +106,13 @@ def main() -> None:
         for r in pool.imap_unordered(run_one, jobs):
             rows.append(r)
             tag = r.get("status", "error")
-            print(f"  [{len(rows)}/{len(jobs)}] {r['kw']['controller']:7s} {r['cond']:<40s} {tag:14s} "
-                  f"final {r.get('final_error_px')} px  ({r['wall_s']:.0f} s)", flush=True)
+            fmt = lambda v, f: "n/a" if v is None else format(v, f)  # noqa: E731
+            print(f"  [{len(rows)}/{len(jobs)}] {r['kw']['controller']:7s} seed {r['kw']['seed']} {r['cond']:<40s} "
+                  f"{tag:14s} final {fmt(r.get('final_error_px'), '.3f')} px, true tracking "
+                  f"{fmt(r.get('true_tracking_px'), '.2f')} px, qdot/limit {fmt(r.get('max_qdot_over_limit'), '.2f')}, "
+                  f"step/jump {fmt(r.get('max_step_over_jump'), '.2f')}  ({r['wall_s']:.0f} s)", flush=True)
+            if args.json:  # after every run: a run cut short keeps what it measured
+                Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
     print(f"wall {time.perf_counter() - t0:.0f} s\n")
     hdr = (f"{'controller':8s} {'condition':<44s} {'conv':>7s} {'true trk med':>12s} {'final med':>10s} "
            f"{'t conv med':>10s} {'max qdot/lim':>12s} {'max step/jump':>13s}")
@@ -130,8 +135,6 @@ def main() -> None:
         for r in fails:
             print(f"  {r['kw']['controller']:7s} {r['cond']:<40s} seed {r['kw']['seed']}: {r.get('status', 'error')} "
                   f"({r.get('message') or r.get('error')})")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1, default=float))
 
 
 if __name__ == "__main__":
