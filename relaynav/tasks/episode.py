@@ -224,13 +224,17 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
     spec = parse_faults(cfg.faults, cfg.seed)
     if not spec.active:
         return None
+    law = FaultTolerantLaw.wrap(controller, cfg.dt_s)
+    if law is None:
+        raise InputError(f"--fault: the {getattr(controller, 'name', 'given')} control law has no answer to faults "
+                         "(the planned, potential and ibvs controllers of a two-view task have one)")
     duration = plan_end_s if plan_end_s > 0 else NOMINAL_FAULT_DURATION_S
     injector = FaultInjector(spec, ep.sim, duration, cfg.dt_s)
     if spec.occlusion:
         if truth is None:
             raise InputError("--fault occlusion places its occluder from the features' true points, which need "
                              "the goal pose: give a goal with a known pose")
-        t0, t1, t2, _ = injector.schedule_s()
+        _, t1, t2, _ = injector.schedule_s()
         T_ref = ep.T_world_start
         if log is not None and log.T_world_plan is not None and log.t_plan_s is not None:
             k = int(np.argmin(np.abs(np.asarray(log.t_plan_s) - 0.5 * (t1 + t2))))
@@ -249,10 +253,6 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
 
         # an image tracker: features hidden for a while are looked for again when visible
         features = RefindLostFeatures(features)
-    law = FaultTolerantLaw.wrap(controller, cfg.dt_s)
-    if law is None:
-        raise InputError(f"--fault: the {getattr(controller, 'name', 'given')} control law has no answer to faults "
-                         "(the planned, potential and ibvs controllers of a two-view task have one)")
     return FaultSetup(injector=injector, features=injector.wrap_features(features, ep.K_true),
                       controller=law, render=render)
 
@@ -355,5 +355,5 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     return res, metrics
 
 
-__all__ = ["Episode", "EpisodeLog", "FaultSetup", "FreeCamera", "LiveView", "no_run_metrics", "setup_faults", "open_episode", "plane_distance_m",
-           "run_episode", "task_poses"]
+__all__ = ["Episode", "EpisodeLog", "FaultSetup", "FreeCamera", "LiveView", "no_run_metrics", "open_episode",
+           "plane_distance_m", "run_episode", "setup_faults", "task_poses"]
