@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 
 from relaynav.cli.main import main  # noqa: E402
 from relaynav.logs import RunLogWriter  # noqa: E402
-from relaynav.logs.plots import (C_SEGMENTS, has_plan, outside_image, panel_path3d, panel_planned,  # noqa: E402
+from relaynav.logs.plots import (C_SEGMENTS, feature_sources, panel_sources, has_plan, outside_image, panel_path3d, panel_planned,  # noqa: E402
                                  panel_tracking_error, point_segments)
 from relaynav.logs.reader import read_run_log  # noqa: E402
 from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log  # noqa: E402
@@ -81,6 +81,25 @@ def test_planned_panel_colours_segments_and_marks_points_outside():
         assert [colours[f"planned: segment {k} (I{k - 1} to I{k})"] for k in (1, 2, 3)] == list(C_SEGMENTS[:3])
     finally:
         plt.close(fig)
+
+
+def test_feature_sources_are_read_from_the_plan_coverage_and_stacked_per_image():
+    # two relays between start (0) and goal (3): the coverage samples of the plan summary
+    cov = [{"t": 0.0, "sources": [[0, 90], [1, 40], [2, 0], [3, 0]]},
+           {"t": 0.5, "sources": [[0, 10], [1, 60], [2, 50], [3, 5]]},
+           {"t": 1.0, "sources": [[0, 0], [1, 0], [2, 30], [3, 120]]}]
+    log = SimpleNamespace(plan_info={"coverage": cov}, planned_t_s=np.linspace(0.0, 8.0, 5))
+    t, n, labels = feature_sources(log)
+    assert t.tolist() == [0.0, 4.0, 8.0]  # normalized time scaled by the plan's duration
+    assert labels == ["start image", "relay image 1", "relay image 2", "goal image"]
+    assert n[:, 0].tolist() == [90, 10, 0] and n[:, 3].tolist() == [0, 5, 120]
+    fig, ax = plt.subplots()
+    try:
+        panel_sources(ax, log)
+        assert [x.get_text() for x in ax.get_legend().get_texts()] == labels
+    finally:
+        plt.close(fig)
+    assert feature_sources(SimpleNamespace(plan_info={}, planned_t_s=None)) is None  # no sources: no figure
 
 
 def test_3d_path_has_camera_frames_on_equal_axes(planned_log):

@@ -132,6 +132,14 @@ def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
     run = read_run_log(log)
     s = run.s_px
     assert not np.any(np.all(s == 0.0, axis=-1))
+    # the review's feature sources: the start image feeds the servo at the start, the goal
+    # image at the end, relays in between (start and goal share no feature)
+    from relaynav.logs.plots import feature_sources
+
+    t_src, n_src, labels = feature_sources(run)
+    assert labels[0] == "start image" and labels[-1] == "goal image" and len(labels) == r.relays + 2
+    assert n_src[0, 0] > 0 and n_src[0, -1] == 0 and n_src[-1, -1] > 0 and n_src[-1, 0] == 0
+    assert n_src[:, 1:-1].max() > 0 and abs(t_src[-1] - r.plan_duration_s) < 0.05
     # full coverage: the straight path is kept, and the log says so (no bend, no reason)
     assert r.plan_diagnostics["straight"] and run.plan_info["bends"]["straight"]
     assert run.plan_info["bends"]["bends"] == [] and run.plan_info["bends"]["straight_reasons"] == []

@@ -65,8 +65,11 @@ def test_plots_are_written(capsys, log_path, tmp_path):
     out_dir = tmp_path / "plots"
     code, out, err = _cli(capsys, "review", str(log_path), "--plots", str(out_dir))
     assert code == 0, err
-    for name in PLOT_FILES.values():
+    for key, name in PLOT_FILES.items():
         path = out_dir / name
+        if key == "sources":  # only a run with feature sources (the optimal relay path)
+            assert not path.exists()
+            continue
         assert path.exists(), name
         data = path.read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
@@ -85,7 +88,7 @@ def test_plots_of_a_classical_ibvs_run_without_plan_or_joints(tmp_path, run):
     out_dir = tmp_path / "plots"
     assert main(["review", str(path), "--plots", str(out_dir)]) == 0
     written = {p.name for p in out_dir.iterdir()}
-    assert written == set(PLOT_FILES.values()) - {PLOT_FILES["joints"]}
+    assert written == set(PLOT_FILES.values()) - {PLOT_FILES["joints"], PLOT_FILES["sources"]}
 
 
 def test_truncated_log_is_reviewed_and_repaired(capsys, log_path, tmp_path):

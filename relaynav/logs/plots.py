@@ -38,6 +38,7 @@ PLOT_FILES = {
     "tracking_error": "tracking_error.png",
     "velocity": "camera_velocity.png",
     "joints": "joints_normalized.png",
+    "sources": "feature_sources.png",
 }
 
 
@@ -247,6 +248,44 @@ def _draw_camera_frames(ax, frames, length: float) -> None:
         labelled = True
 
 
+def feature_sources(log: RunLog) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """Which images feed the servo when, on an optimal relay path: ``(t_s (p,), n (p, r),
+    labels (r,))``, the features of weight >= 1/2 that each source image (the start, the
+    relays, the goal) gives the planned view at time t (spec section 8's coverage, from the
+    plan summary); None for a run without feature sources."""
+    info = log.plan_info if isinstance(log.plan_info, dict) else {}
+    samples = info.get("coverage") or []
+    try:
+        t = np.array([float(c["t"]) for c in samples])
+        per = [dict((int(r), int(n)) for r, n in c["sources"]) for c in samples]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if len(t) < 2 or not per:
+        return None
+    ids = sorted(set().union(*per))
+    n = np.array([[p.get(r, 0) for r in ids] for p in per], dtype=float)
+    last = ids[-1]
+    labels = ["start image" if r == 0 else "goal image" if r == last else f"relay image {r}" for r in ids]
+    if log.planned_t_s is not None and len(log.planned_t_s):
+        t = t * float(log.planned_t_s[-1])  # normalized plan time to seconds
+    return t, n, labels
+
+
+def panel_sources(ax, log: RunLog) -> None:
+    """Stacked features per source image along the plan (:func:`feature_sources`)."""
+    src = feature_sources(log)
+    if src is None:
+        return _empty(ax, "feature sources")
+    t, n, labels = src
+    colors = [C_SEGMENTS[k % len(C_SEGMENTS)] for k in range(len(labels))]
+    ax.stackplot(t, n.T, labels=labels, colors=colors, alpha=0.8)
+    ax.set_xlabel("time (s)" if log.planned_t_s is not None else "plan time (normalized)")
+    ax.set_ylabel("usable features (weight >= 1/2)")
+    ax.set_title("feature sources along the planned path")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+
+
 def _coords_vs_time(ax, t, d, title, ylabel) -> None:
     n = d.shape[1]
     for i in range(n):
@@ -347,7 +386,8 @@ def panel_joints(ax, log: RunLog) -> None:
 def write_review_plots(log: RunLog, out_dir, *, dpi: int = 110) -> list[Path]:
     """Write the PNG figures of a run into ``out_dir`` (created); returns their paths.
 
-    Files: see :data:`PLOT_FILES` (``joints_normalized.png`` only for a robot run).
+    Files: see :data:`PLOT_FILES` (``joints_normalized.png`` only for a robot run,
+    ``feature_sources.png`` only for a run with feature sources: the optimal relay path).
     """
     import matplotlib
     matplotlib.use("Agg", force=False)
@@ -402,4 +442,10 @@ def write_review_plots(log: RunLog, out_dir, *, dpi: int = 110) -> list[Path]:
         panel_joints(ax, log)
         fig.suptitle(suptitle, fontsize=9)
         save(fig, "joints")
+
+    if feature_sources(log) is not None:
+        fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
+        panel_sources(ax, log)
+        fig.suptitle(suptitle, fontsize=9)
+        save(fig, "sources")
     return written
