@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, InputError
+from relaynav.features.tracking import to_gray
 
 
 @dataclass(frozen=True)
@@ -60,16 +61,6 @@ class AlignConfig:
     sift_ratio: float = 0.75
     sift_threshold_px: float = 2.0
     min_matches: int = 8
-
-
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """(H, W) uint8 grayscale from a gray or RGB(A) image."""
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
-    if img.ndim != 2 or img.size == 0:
-        raise InputError(f"expected a (H, W) or (H, W, 3) image, got shape {np.shape(image)}")
-    return img.astype(np.uint8) if img.dtype != np.uint8 else img
 
 
 def apply_collineation(G_dst_src: np.ndarray, x_src_px: np.ndarray) -> np.ndarray:
