@@ -2,8 +2,8 @@
 
 Usage::
 
-    relaynav build-db --scene poster-wall --out /tmp/relaynav-db300 --count 300 --seed 0
-    .venv/bin/python tools/eval_database.py /tmp/relaynav-db300 [--pairs 30] [--seed 1]
+    relaynav build-db --scene poster-wall --out db300 --count 300 --seed 0
+    .venv/bin/python tools/eval_database.py db300 [--pairs 30] [--seed 1]
 
 Measures (ground truth = footprints of the views on the poster, from the stored poses
 and the scene's plane; overlap = IoU of the footprints):
