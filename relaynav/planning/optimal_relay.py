@@ -34,7 +34,7 @@ from relaynav.errors import InputError, PlanningError
 from relaynav.geometry.camera import check_intrinsics, to_homogeneous
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.planning.relay import RelayChainData, localize_chain
-from relaynav.planning.relay_plan import smoothstep
+from relaynav.geometry.interpolation import smoothstep
 from relaynav.planning.timing import check_criterion, check_normalized_time, timing_peak, timing_q
 
 #: starting values of spec section 8, to tune, not laws.

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relaynav.errors import InputError
+from relaynav.geometry.interpolation import smoothstep
 from relaynav.geometry.rotations import matrix_from_rotvec
 from relaynav.planning.timing import check_normalized_time, exp_similar_to_skew, timing_dq, timing_peak, timing_q
 
@@ -24,12 +25,6 @@ def inverse_timing(sigma, criterion):
         return sigma.copy()
     # inverse of 3t^2 - 2t^3 on [0, 1]
     return 0.5 - np.sin(np.arcsin(np.clip(1.0 - 2.0 * sigma, -1.0, 1.0)) / 3.0)
-
-
-def smoothstep(u):
-    """``3u^2 - 2u^3`` on [0, 1] (C1, 0 -> 1), clipped outside."""
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,14 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, RelaynavError
+from relaynav.geometry.interpolation import smoothstep
 from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_px
 from relaynav.servo.interaction import interaction_matrix, limit_twist
-
-
-def _ramp(u):
-    """Smoothstep of ``u`` clipped to [0, 1]."""
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 class WeightedPlannedController:
@@ -61,11 +56,11 @@ class WeightedPlannedController:
         measured features (exact near the goal, where the others carry the chain's error)
         reach ``goal_takeover`` in weight."""
         self._age = np.where(measured, self._age + 1, 0)
-        w = w_plan * _ramp(self._age / self.ramp_steps)
+        w = w_plan * smoothstep(self._age / self.ramp_steps)
         goal = np.zeros(len(w), dtype=bool)
         goal[self.goal_rows] = True
         s_goal = float(np.sum(w[goal & measured]))
-        target = 1.0 - float(_ramp((s_goal - self.goal_takeover) / self.goal_takeover))
+        target = 1.0 - float(smoothstep((s_goal - self.goal_takeover) / self.goal_takeover))
         # at most 1/takeover_steps per period: the sources disagree by the chain's error
         # (a pixel or two), and a quick swap of their weights would move the feedback term
         # by that much at once

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relaynav.errors import RelaynavError
+from relaynav.geometry.interpolation import smoothstep
 from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_px
 from relaynav.servo.interaction import interaction_matrix, limit_twist
 
@@ -74,11 +75,6 @@ def decelerate(twist_cam: np.ndarray, limits: SafetyLimits, dt_s: float) -> np.n
         cut = min(cut, limits.alpha_max_rad_s2 * dt_s / nw)
     # (1e-9: the last step of a stop that fits a whole number of periods reaches 0 exactly)
     return tw * (1.0 - cut) if cut < 1.0 - 1e-9 else np.zeros(6)
-
-
-def _ramp(u):
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 class FaultTolerantLaw:
@@ -132,7 +128,7 @@ class FaultTolerantLaw:
         return None
 
     def weights(self) -> np.ndarray:
-        return _ramp(self.level / self.limits.ramp_steps)
+        return smoothstep(self.level / self.limits.ramp_steps)
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray) -> ControlOutput:
         return self.command_measured(t_s, s_px, valid, t_s)

@@ -37,6 +37,7 @@ import numpy as np
 from relaynav.errors import InputError, RelaynavError
 from relaynav.geometry.homography import estimate_collineation
 from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
+from relaynav.geometry.interpolation import smoothstep
 from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
 from relaynav.servo.controllers import ControlOutput, PlannedController, ServoGains, mean_distance_px
 from relaynav.servo.interaction import limit_twist
@@ -158,12 +159,6 @@ class OnlineCalibrationReport:
         d = dataclasses.asdict(self)
         d["events"] = [e.to_dict() for e in self.events]
         return d
-
-
-def smoothstep(u: float) -> float:
-    """``3u^2 - 2u^3`` on [0, 1] (clipped): zero slope at both ends."""
-    u = min(max(u, 0.0), 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 class _PlanSegment:
