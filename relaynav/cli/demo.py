@@ -66,14 +66,19 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "demo.mcap"
-    print("[2/3] relay run on the xArm6: start and goal views share no feature; image features (Harris + KLT)")
+    print("[2/3] relay run on the xArm6 along the optimal path: start and goal views share no feature; "
+          "image features found by alignment against their source images")
     cfg = demo_task_config(k_error=args.k_error, seed=args.seed)
     res = run_relay_task(cfg, db_dir, log_path=log, progress=progress)
     m = res.metrics
     print(f"      status {m.status}: {res.message}")
-    print(f"      {res.relays} relay images, {res.handovers} hand-overs; max tracking error "
+    sources = ("feature sources" if cfg.relay_path == "optimal" else "relays")
+    print(f"      {res.relays} relay images as {sources} ({res.handovers} changes); max tracking error "
           f"{m.max_tracking_error_px if m.max_tracking_error_px is None else round(m.max_tracking_error_px, 2)} px, "
           f"final error {m.final_error_px if m.final_error_px is None else round(m.final_error_px, 3)} px")
+    if m.final_position_error_m is not None and m.straight_line_deviation is not None:
+        print(f"      against the simulator's truth: camera centre within {100 * m.straight_line_deviation:.2f} % "
+              f"of the straight line, final pose {1000 * m.final_position_error_m:.3f} mm off")
     print("[3/3] review figures")
     figs = write_review_plots(read_run_log(log), out / "figures")
     print(f"log:     {log}   (open in Foxglove, or `relaynav review {log}`)")
