@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 
 from relaynav.cli.main import main  # noqa: E402
 from relaynav.logs import RunLogWriter  # noqa: E402
-from relaynav.logs.plots import (C_SEGMENTS, feature_sources, panel_sources, has_plan, outside_image, panel_path3d, panel_planned,  # noqa: E402
+from relaynav.logs.plots import (C_SEGMENTS, feature_sources, panel_sources, replan_times_s, has_plan, outside_image, panel_path3d, panel_planned,  # noqa: E402
                                  panel_tracking_error, point_segments)
 from relaynav.logs.reader import read_run_log  # noqa: E402
 from relaynav.logs.synthetic import make_synthetic_run, write_synthetic_log  # noqa: E402
@@ -131,3 +131,33 @@ def test_tracking_error_only_where_there_is_a_plan(planned_log, ibvs_log, capsys
     assert main(["review", str(ibvs_log)]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if "max_tracking_error_px" in ln)
     assert line.split()[1:] == ["-", "(no", "planned", "trajectory)"]
+
+
+def test_a_self_calibration_report_is_logged_read_back_and_its_replans_marked(tmp_path, run):
+    from relaynav.logs.review import format_review, review_log
+
+    events = [{"t_s": 0.0, "event": "start", "K_px": [200.0, 200.0, 160.0, 120.0], "std_px": None,
+               "n_views": 0, "replanned": False, "reason": "the user's K"},
+              {"t_s": 0.4, "event": "accepted", "K_px": [280.0, 281.0, 161.0, 119.0], "std_px": [0.9, 0.9, 0.3, 0.3],
+               "n_views": 9, "replanned": True, "reason": "K accepted"},
+              {"t_s": 0.8, "event": "refined", "K_px": [279.0, 279.5, 160.2, 119.8], "std_px": [0.5, 0.5, 0.2, 0.2],
+               "n_views": 14, "replanned": True, "reason": "K moved by more than its std"}]
+    report = {"mode": "auto", "K_user_px": [200.0, 200.0, 160.0, 120.0], "K_final_px": [279.0, 279.5, 160.2, 119.8],
+              "n_replans": 2, "events": events, "note": "K self-calibrated on the way"}
+    path = tmp_path / "calibrated.mcap"
+    writer = write_synthetic_log(path, run, images=False, finish=False)
+    writer.log_calibration(report)
+    writer.finish("converged")
+    log = read_run_log(path)
+    assert log.calibration == report
+    assert replan_times_s(log) == [0.4, 0.8]
+    fig, ax = plt.subplots()
+    try:
+        panel_tracking_error(ax, log)
+        assert "replanned with a new K" in [t.get_text() for t in ax.get_legend().get_texts()]
+    finally:
+        plt.close(fig)
+    assert "calibration auto on the way: 2 replan(s)" in format_review(review_log(path))
+    write_synthetic_log(tmp_path / "plain.mcap", run, images=False)  # a run without self-calibration
+    plain = read_run_log(tmp_path / "plain.mcap")
+    assert plain.calibration is None and replan_times_s(plain) == []

@@ -182,6 +182,20 @@ def fault_intervals_s(log: RunLog) -> dict[str, list[tuple[float, float]]]:
     return out
 
 
+def replan_times_s(log: RunLog) -> list[float]:
+    """Times of the replans of a self-calibration on the way (a new K), else []."""
+    cal = getattr(log, "calibration", None) or {}
+    try:
+        return [float(e["t_s"]) for e in cal.get("events") or () if e.get("replanned")]
+    except (KeyError, TypeError, ValueError):
+        return []
+
+
+def _mark_replans(ax, log: RunLog) -> None:
+    for k, t in enumerate(replan_times_s(log)):
+        ax.axvline(t, color="tab:purple", ls="--", lw=1.2, label="replanned with a new K" if k == 0 else None)
+
+
 def _mark_faults(ax, log: RunLog) -> None:
     """Shade the times of the faults (occluder in place, lost frames) and name the run's faults."""
     spans = fault_intervals_s(log)
@@ -312,6 +326,7 @@ def panel_goal_error(ax, log: RunLog) -> None:
                     "s(t) - s* (px)")
     _mark_handovers(ax, log)
     _mark_faults(ax, log)
+    _mark_replans(ax, log)
     ax.legend(fontsize=7, title_fontsize=7, title="coordinate", loc="best")
 
 
@@ -336,6 +351,7 @@ def panel_tracking_error(ax, log: RunLog) -> None:
     ax.plot(log.t_s, mean, color="k", lw=1.8, label="mean |s - s*|")
     _mark_handovers(ax, log)
     _mark_faults(ax, log)
+    _mark_replans(ax, log)
     ax.legend(fontsize=7, loc="best")
 
 

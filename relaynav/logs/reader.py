@@ -120,6 +120,7 @@ class RunLog:
     s_true_px: np.ndarray | None = None  # (m, n, 2) true positions (simulation), None if not logged
     message_count: int = 0
     extra: dict = field(default_factory=dict)
+    calibration: dict | None = None  # the self-calibration on the way (``relaynav.calibration``), or None
     fault_spec: dict | None = None  # the faults injected (``relaynav.faults``), None: a run without
     faults: tuple = ()  # one dict per step of ``/faults`` (a FaultStep), in time order
 
@@ -476,6 +477,8 @@ def read_run_log(path) -> RunLog:
         planned_T_world_cam=planned_T, planned_s_star_px=planned_s, planned_t_s=planned_t,
         message_count=len(scan.messages),
         fault_spec=({k: _loads(v) for k, v in meta[S.META_FAULTS].items()} if S.META_FAULTS in meta else None),
+        calibration=({k: _loads(v) for k, v in meta[S.META_CALIBRATION].items()}
+                     if S.META_CALIBRATION in meta else None),
         faults=tuple(sorted(faults, key=lambda f: float(f.get("t_s", 0.0)))),
         extra={"library": scan.header_library, "has_step_topic": has_step_topic},
     )

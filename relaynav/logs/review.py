@@ -71,6 +71,7 @@ def review_to_dict(review: RunReview) -> dict:
                 "has_plan": log.planned_T_world_cam is not None},
         "config": log.config,
         "plan": log.plan_info,
+        "calibration": log.calibration,
         "versions": log.versions,
         "metrics": None if review.metrics is None else review.metrics.to_dict(),
         "metrics_error": review.metrics_error,
@@ -124,6 +125,11 @@ def format_review(review: RunReview) -> str:
         lines.append(f"    {key}: {_fmt(value)}")
     if log.plan_info:
         lines.append("  plan        " + ", ".join(f"{k} {_fmt(v)}" for k, v in log.plan_info.items()))
+    if log.calibration:
+        cal = log.calibration
+        lines.append(f"  calibration {cal.get('mode')} on the way: {cal.get('n_replans')} replan(s), "
+                     f"K used last {_fmt(cal.get('K_final_px'))} (given {_fmt(cal.get('K_user_px'))}); "
+                     f"{cal.get('note', '')}")
     lines.append("  versions    " + ", ".join(f"{k} {v}" for k, v in log.versions.items()))
     if review.metrics is None:
         lines.append(f"  metrics     unavailable: {review.metrics_error}")

@@ -66,6 +66,7 @@ META_PLAN = "relaynav.plan"
 META_RESULT = "relaynav.result"
 META_RECOVERY = "relaynav.recovery"
 META_FAULTS = "relaynav.faults"
+META_CALIBRATION = "relaynav.calibration"  # the camera self-calibrated on the way
 ATTACHMENT_PLAN = "planned_path.json"
 
 

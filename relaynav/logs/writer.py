@@ -401,6 +401,13 @@ class RunLogWriter:
         self._log_text(self.start_ns, 3, "faults injected: " + ", ".join(
             f"{k}={v}" for k, v in spec.items() if v and k != "seed"))
 
+    def log_calibration(self, report: dict) -> None:
+        """Record what the self-calibration on the way did (metadata ``relaynav.calibration``:
+        the K used at each stage, when and why it changed, its standard deviation, the
+        replans); call before :meth:`finish`."""
+        self._check_open()
+        self._metadata(S.META_CALIBRATION, {str(k): json.dumps(v, default=to_json_value) for k, v in report.items()})
+
     def log_faults(self, t_s: float, step: dict) -> None:
         """Record what the faults did at the step of time ``t_s`` (a
         :class:`relaynav.sim.faults.FaultStep` as a dict) on ``/faults``."""

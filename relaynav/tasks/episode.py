@@ -260,7 +260,8 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
 def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, controller_name: str,
                 plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
                 progress: bool = False, render_frames: bool = True,
-                live: LiveView | None = None, truth=None) -> tuple[ServoResult, RunMetrics]:
+                live: LiveView | None = None, truth=None,
+                before_finish=None) -> tuple[ServoResult, RunMetrics]:
     """Servo from the start pose, logging and showing progress; return the record and metrics.
 
     ``render_frames``: the features need the rendered image (image mode); in ideal mode
@@ -269,6 +270,8 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     :class:`relaynav.tasks.groundtruth.FeatureTruth`; the metrics then hold the errors
     against it (measured vs true, true vs planned). With ``ep.cfg.faults`` the run meets them
     (:func:`setup_faults`) and each step's faults go to the log's ``/faults`` topic.
+    ``before_finish(writer)``: called with the log's writer after the last step, before the
+    file is closed (what only the end of the run knows, e.g. the self-calibration's report).
     """
     cfg, sim = ep.cfg, ep.sim
     faults = setup_faults(ep, features, controller, plan_end_s=plan_end_s, log=log, truth=truth) \
@@ -351,6 +354,8 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                 measurement_error_max_px=te.measurement_max_px, true_tracking_error_median_px=te.tracking_median_px,
                 true_tracking_error_max_px=te.tracking_max_px)
         if writer is not None:
+            if before_finish is not None:
+                before_finish(writer)  # what only the end of the run knows, written before the file closes
             writer.finish(res.status, metrics, detail=res.message)
     return res, metrics
 

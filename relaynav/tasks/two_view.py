@@ -202,7 +202,9 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         res, metrics = run_episode(ep, make_features(rows), ctrl, s_goal_px=xg, controller_name=cfg.controller,
                                    plan_end_s=plan_end,
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
-                                   render_frames=cfg.features == "image", live=live, truth=truth)
+                                   render_frames=cfg.features == "image", live=live, truth=truth,
+                                   before_finish=None if calib is None else
+                                   (lambda writer: writer.log_calibration(calib.report().to_dict())))
         out = result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
                      {k: 1e3 * v for k, v in res.cost_s.items()})
         return out if calib is None else dataclasses.replace(out, calibration=calib.report().to_dict())
