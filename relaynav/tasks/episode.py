@@ -213,8 +213,9 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
 
     The occluder is placed to hide its fraction of the features (their physical points:
     ``truth``) from the planned camera pose in the middle of the occlusion; the features
-    pass through the faults (an image tracker's lost features are looked for again,
-    :class:`relaynav.features.refind.RefindLostFeatures`); the law is replaced by its fault-tolerant form
+    pass through the faults (the image tracker aligns every feature against the goal image
+    warped to each frame, :class:`relaynav.features.alignment.WarpAlignTracker`, so a feature
+    hidden for a while comes back when it is visible); the law is replaced by its fault-tolerant form
     (:class:`relaynav.servo.safety.FaultTolerantLaw`) when it has one.
     """
     from relaynav.servo.safety import FaultTolerantLaw
@@ -248,11 +249,6 @@ def setup_faults(ep: Episode, features, controller, *, plan_end_s: float, log: E
         step["k"] += 1
         return injector.render()
 
-    if getattr(features, "goal_gray", None) is not None and hasattr(features, "pts"):
-        from relaynav.features.refind import RefindLostFeatures
-
-        # an image tracker: features hidden for a while are looked for again when visible
-        features = RefindLostFeatures(features)
     return FaultSetup(injector=injector, features=injector.wrap_features(features, ep.K_true),
                       controller=law, render=render)
 
