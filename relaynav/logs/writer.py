@@ -23,7 +23,6 @@ Example
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import sys
@@ -34,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from relaynav.errors import InputError, LogError
-from relaynav.geometry.camera import T_CAM_CAMERALINK, invert_pose
+from relaynav.logs import messages as M
 from relaynav.logs import schemas as S
-from relaynav.geometry.se3 import quat_xyzw_from_matrix
+from relaynav.logs.messages import nan_to_null, to_json_value
 from relaynav.metrics import RunMetrics, check_array, compute_run_metrics
 
 __all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "DEFAULT_LIVE_HOST", "DEFAULT_LIVE_PORT",
@@ -45,64 +44,8 @@ __all__ = ["RunLogWriter", "DEFAULT_CHUNK_SIZE", "DEFAULT_LIVE_HOST", "DEFAULT_L
 DEFAULT_CHUNK_SIZE = 256 * 1024
 """Bytes of uncompressed messages per chunk: about 4 JPEG frames at 640x480."""
 
-# Annotation colours (r, g, b, a): current, planned, goal.
-COLOR_CURRENT = (0.0, 0.8, 0.0, 1.0)
-COLOR_PLANNED = (0.1, 0.45, 1.0, 1.0)
-COLOR_GOAL = (1.0, 0.15, 0.15, 1.0)
 DEFAULT_LIVE_PORT = 8765
 DEFAULT_LIVE_HOST = "127.0.0.1"
-_MAX_PATH_POINTS = 1000
-
-
-# --- JSON helpers ----------------------------------------------------------------------
-
-def to_json_value(obj):
-    """``json.dumps`` default: numpy arrays and scalars, paths, dataclasses, sets."""
-    if isinstance(obj, np.ndarray):
-        return nan_to_null(obj)
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.asdict(obj)
-    if isinstance(obj, (set, frozenset, tuple)):
-        return list(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
-
-
-def nan_to_null(a) -> list:
-    """Array -> nested lists of floats, with None where the value is not finite."""
-    a = np.asarray(a, dtype=float)
-    finite = np.isfinite(a)
-    if finite.all():
-        return a.tolist()
-    obj = a.astype(object)
-    obj[~finite] = None
-    return obj.tolist()
-
-
-def _dumps(obj) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False,
-                      default=to_json_value).encode()
-
-
-def _stamp(t_ns: int) -> dict:
-    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
-
-
-def pose_to_foxglove(T_a_b: np.ndarray) -> tuple[dict, dict]:
-    """(4, 4) pose -> (translation {x, y, z}, rotation {x, y, z, w}) as Foxglove stores them."""
-    t = T_a_b[:3, 3]
-    qx, qy, qz, qw = quat_xyzw_from_matrix(T_a_b[:3, :3])
-    return ({"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
-            {"x": qx, "y": qy, "z": qz, "w": qw})
-
-
-def _timestamp(t_ns: int):
-    from foxglove.messages import Timestamp
-
-    return Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
 
 
 def collect_versions() -> dict[str, str]:
@@ -119,20 +62,6 @@ def collect_versions() -> dict[str, str]:
         except importlib_metadata.PackageNotFoundError:
             versions[dist] = "not installed"
     return versions
-
-
-def _mean_dist(a: np.ndarray, b: np.ndarray) -> float | None:
-    d = np.linalg.norm(a - b, axis=-1)
-    d = d[np.isfinite(d)]
-    return float(d.mean()) if d.size else None
-
-
-def _decimate(points: np.ndarray, max_points: int = _MAX_PATH_POINTS) -> np.ndarray:
-    points = points[np.isfinite(points).all(axis=1)]
-    if len(points) <= max_points:
-        return points
-    idx = np.unique(np.linspace(0, len(points) - 1, max_points).round().astype(int))
-    return points[idx]
 
 
 # --- the writer ------------------------------------------------------------------------
@@ -287,8 +216,8 @@ class RunLogWriter:
         self._finished = False
         self._last_flush = time.monotonic()
         # The run's first messages, at its start: the camera and the goal frame.
-        stamp = _timestamp(self.start_ns)
-        self._ch["/camera/calibration"].log(self._calibration(stamp), log_time=self.start_ns)
+        stamp = M.timestamp(self.start_ns)
+        self._ch["/camera/calibration"].log(M.camera_calibration(self.K, self.width, self.height, stamp), log_time=self.start_ns)
         self._log_text(self.start_ns, 2, f"run started: controller {self.controller}, "
                        f"features {self.features}, robot {self.robot or 'free camera'}")
         self._flush()
@@ -353,7 +282,7 @@ class RunLogWriter:
         return self.start_ns + max(int(t_sim_ns), 0)
 
     def _publish_json(self, topic: str, t_ns: int, message: dict) -> None:
-        self._ch[topic].log(_dumps(message), log_time=t_ns)
+        self._ch[topic].log(M.dumps(message), log_time=t_ns)
 
     def _metadata(self, name: str, data: dict) -> None:
         if self._mcap is not None:
@@ -363,7 +292,7 @@ class RunLogWriter:
         from foxglove.messages import Log, LogLevel
 
         levels = {1: LogLevel.Debug, 2: LogLevel.Info, 3: LogLevel.Warning, 4: LogLevel.Error}
-        self._ch["/log"].log(Log(timestamp=_timestamp(t_ns), level=levels[level],
+        self._ch["/log"].log(Log(timestamp=M.timestamp(t_ns), level=levels[level],
                                  message=text, name="relaynav"), log_time=t_ns)
 
     def _flush(self, force: bool = True) -> None:
@@ -415,7 +344,7 @@ class RunLogWriter:
         if "/faults" not in self._ch:
             raise LogError("log_faults before log_fault_spec: the run's faults are not recorded")
         t_ns = self._wall_ns(int(round(float(t_s) * 1e9)))
-        self._publish_json("/faults", t_ns, {"timestamp": _stamp(t_ns), **{
+        self._publish_json("/faults", t_ns, {"timestamp": M.stamp(t_ns), **{
             k: to_json_value(v) if isinstance(v, np.generic) else v for k, v in step.items()}})
 
     # -- plan -----------------------------------------------------------------------------
@@ -453,7 +382,7 @@ class RunLogWriter:
         if self._mcap is not None:
             self._mcap.attach(create_time=time.time_ns(), log_time=t_ns,
                               name=S.ATTACHMENT_PLAN, media_type="application/json",
-                              data=_dumps(doc))
+                              data=M.dumps(doc))
         info = {"poses": str(p),
                 "has_image_trajectory": json.dumps(s_plan is not None),
                 "path_length_m": repr(float(np.linalg.norm(np.diff(c_plan, axis=0),
@@ -465,43 +394,10 @@ class RunLogWriter:
         self._flush()
 
     def _publish_paths(self, t_ns: int) -> None:
-        from foxglove.messages import (Color, LinePrimitive, Point3, Pose, Quaternion,
-                                       SceneEntity, SceneUpdate, SpherePrimitive, Vector3)
-
-        origin = Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
-                      orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
-        stamp = _timestamp(t_ns)
-
-        def color(c):
-            return Color(r=c[0], g=c[1], b=c[2], a=c[3])
-
-        def line(points, c, width):
-            return LinePrimitive(pose=origin, thickness=width, scale_invariant=True,
-                                 points=[Point3(x=p[0], y=p[1], z=p[2]) for p in points.tolist()],
-                                 color=color(c))
-
-        def sphere(p, c, d=0.02):
-            return SpherePrimitive(pose=Pose(position=Vector3(x=p[0], y=p[1], z=p[2]),
-                                             orientation=Quaternion(w=1.0)),
-                                   size=Vector3(x=d, y=d, z=d), color=color(c))
-
-        def entity(eid, lines=(), spheres=()):
-            return SceneEntity(timestamp=stamp, frame_id=S.FRAME_WORLD, id=eid,
-                               lines=list(lines), spheres=list(spheres))
-
-        goal = self.T_world_goal[:3, 3].tolist()
-        entities = ([entity("goal", spheres=[sphere(goal, COLOR_GOAL)])]
-                    if np.all(np.isfinite(self.T_world_goal)) else [])
-        planned = None if self._planned_c_world is None else _decimate(self._planned_c_world)
-        if planned is not None and len(planned) >= 2:
-            entities.append(entity("planned_path", lines=[line(planned, COLOR_PLANNED, 3.0)]))
-        if self._steps["T_world_cam"]:
-            c = np.array([T[:3, 3] for T in self._steps["T_world_cam"]])
-            entities.append(entity("start", spheres=[sphere(c[0].tolist(), COLOR_CURRENT)]))
-            if len(c) >= 2:
-                entities.append(entity("executed_path", lines=[
-                    line(_decimate(c), COLOR_CURRENT, 3.0)]))
-        self._ch["/scene/paths"].log(SceneUpdate(entities=entities), log_time=t_ns)
+        executed = (np.array([T[:3, 3] for T in self._steps["T_world_cam"]])
+                    if self._steps["T_world_cam"] else None)
+        self._ch["/scene/paths"].log(M.scene_paths(M.timestamp(t_ns), self.T_world_goal,
+                                                   self._planned_c_world, executed), log_time=t_ns)
 
     # -- steps ----------------------------------------------------------------------------
     def log_step(self, t_s: float, *, T_world_cam, T_world_link6=None, s_px, s_star_px=None,
@@ -552,7 +448,7 @@ class RunLogWriter:
                              f"{self._t_ns / 1e9} s")
         jpeg = None
         if image_rgb is not None:
-            jpeg = self._encode_jpeg(image_rgb)
+            jpeg = M.encode_jpeg(image_rgb, self.jpeg_quality)
 
         k = self.step_count
         self._t_ns = t_sim_ns
@@ -561,22 +457,23 @@ class RunLogWriter:
         if status != self._last_status:
             self._log_text(t_ns, 2, f"step {k}: status {status}")
         self._last_status = status
-        stamp = _timestamp(t_ns)
-        jstamp = _stamp(t_ns)
+        stamp = M.timestamp(t_ns)
+        jstamp = M.stamp(t_ns)
 
         if jpeg is not None:
             self._ch["/camera/image/compressed"].log(CompressedImage(
                 timestamp=stamp, frame_id=S.FRAME_CAMERA_OPTICAL, data=jpeg, format="jpeg"),
                 log_time=t_ns)
-            self._ch["/camera/calibration"].log(self._calibration(stamp), log_time=t_ns)
-        self._publish_tf(stamp, t_ns, T_world_cam, T_world_link6)
-        self._ch["/camera/annotations"].log(self._annotations(stamp, s_px, s_star_px),
+            self._ch["/camera/calibration"].log(M.camera_calibration(self.K, self.width, self.height, stamp), log_time=t_ns)
+        self._ch["/tf"].log(M.frame_transforms(stamp, T_world_cam, T_world_link6, self.T_world_goal),
+                           log_time=t_ns)
+        self._ch["/camera/annotations"].log(M.image_annotations(stamp, self.s_goal_px, s_star_px, s_px),
                                             log_time=t_ns)
         d_goal, d_star = s_px - self.s_goal_px, s_px - s_star_px
         self._publish_json("/servo/errors", t_ns, {
             "timestamp": jstamp, "iteration": k,
-            "tracking_error_px": _mean_dist(s_px, s_star_px),
-            "goal_error_px": _mean_dist(s_px, self.s_goal_px),
+            "tracking_error_px": M.mean_dist(s_px, s_star_px),
+            "goal_error_px": M.mean_dist(s_px, self.s_goal_px),
             "goal_error_coords_px": nan_to_null(np.round(d_goal.ravel(), 3)),
             "tracking_error_coords_px": nan_to_null(np.round(d_star.ravel(), 3))})
         self._publish_json("/servo/velocity", t_ns, {
@@ -610,75 +507,6 @@ class RunLogWriter:
             self._publish_paths(t_ns)
         self._flush(force=False)
 
-    def _encode_jpeg(self, image) -> bytes:
-        import cv2
-
-        image = np.asarray(image)
-        if image.dtype != np.uint8:
-            raise InputError(f"image_rgb must be uint8, got {image.dtype}")
-        if image.ndim == 3 and image.shape[2] == 3:
-            image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-        elif image.ndim == 3 and image.shape[2] == 4:
-            image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGR)
-        elif image.ndim != 2:
-            raise InputError(f"image_rgb must be (H, W, 3), (H, W, 4) or (H, W), "
-                             f"got shape {image.shape}")
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
-            raise LogError(f"JPEG encoding failed for an image of shape {image.shape}")
-        return buf.tobytes()
-
-    def _calibration(self, stamp):
-        from foxglove.messages import CameraCalibration
-
-        K = self.K
-        P = np.hstack([K, np.zeros((3, 1))])
-        return CameraCalibration(timestamp=stamp, frame_id=S.FRAME_CAMERA_OPTICAL,
-                                 width=self.width, height=self.height,
-                                 distortion_model="plumb_bob", D=[0.0] * 5,
-                                 K=K.ravel().tolist(), R=np.eye(3).ravel().tolist(),
-                                 P=P.ravel().tolist())
-
-    def _publish_tf(self, stamp, t_ns, T_world_cam, T_world_link6) -> None:
-        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
-
-        def tf(parent, child, T):
-            translation, rotation = pose_to_foxglove(T)
-            return FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
-                                  translation=Vector3(**translation),
-                                  rotation=Quaternion(**rotation))
-
-        T_optical_camlink = T_CAM_CAMERALINK
-        transforms = []
-        if T_world_link6 is not None:
-            T_link6_camlink = invert_pose(T_world_link6) @ T_world_cam @ T_optical_camlink
-            transforms += [tf(S.FRAME_WORLD, S.FRAME_LINK6, T_world_link6),
-                           tf(S.FRAME_LINK6, S.FRAME_CAMERA_LINK, T_link6_camlink)]
-        else:
-            transforms.append(tf(S.FRAME_WORLD, S.FRAME_CAMERA_LINK,
-                                 T_world_cam @ T_optical_camlink))
-        transforms.append(tf(S.FRAME_CAMERA_LINK, S.FRAME_CAMERA_OPTICAL, invert_pose(T_CAM_CAMERALINK)))
-        if np.all(np.isfinite(self.T_world_goal)):     # NaN: a goal image of unknown pose
-            transforms.append(tf(S.FRAME_WORLD, S.FRAME_GOAL, self.T_world_goal))
-        self._ch["/tf"].log(FrameTransforms(transforms=transforms), log_time=t_ns)
-
-    def _annotations(self, stamp, s_px, s_star_px):
-        from foxglove.messages import (Color, ImageAnnotations, Point2, PointsAnnotation,
-                                       PointsAnnotationType)
-
-        def points(x_px, c, size):
-            ok = np.isfinite(x_px).all(axis=1)
-            # Foxglove counts from the top-left pixel's corner; 0.001 px is plenty here.
-            pts = np.round(x_px[ok] + 0.5, 3).tolist()
-            col = Color(r=c[0], g=c[1], b=c[2], a=c[3])
-            return PointsAnnotation(timestamp=stamp, type=PointsAnnotationType.Points,
-                                    points=[Point2(x=u, y=v) for u, v in pts],
-                                    outline_color=col, fill_color=col, thickness=size)
-
-        return ImageAnnotations(points=[points(self.s_goal_px, COLOR_GOAL, 7.0),
-                                        points(s_star_px, COLOR_PLANNED, 6.0),
-                                        points(s_px, COLOR_CURRENT, 5.0)])
-
     # -- end ------------------------------------------------------------------------------
     def compute_metrics(self, status: str) -> RunMetrics | None:
         """Metrics of the steps logged so far (None if there is none)."""
@@ -710,7 +538,7 @@ class RunLogWriter:
                     metrics = None
             t_ns = self._wall_ns(self._t_ns)
             self._publish_json("/servo/status", t_ns, {
-                "timestamp": _stamp(t_ns), "iteration": max(self.step_count - 1, 0),
+                "timestamp": M.stamp(t_ns), "iteration": max(self.step_count - 1, 0),
                 "status": status, "final": True, "detail": str(detail)})
             self._log_text(t_ns, 2 if status == "converged" else 3,
                            f"run ended: {status}" + (f" ({detail})" if detail else ""))
