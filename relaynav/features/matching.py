@@ -4,28 +4,29 @@
 :func:`match_images` (two images) return a :class:`PairMatch`:
 
 1. candidate matches: nearest neighbour of each descriptor of A among those of B
-   (Euclidean on whitened invariants = Mahalanobis; exact, by the full distance matrix
-   in float64, :func:`nearest_descriptors`), across
-   all pyramid levels; kept if it passes a ratio test against the nearest neighbour
+   (Euclidean on whitened invariants = Mahalanobis; exact, :func:`nearest_neighbours`:
+   a float32 screen by BLAS products over blocks of rows, its few best ranked by float64
+   distances), across all pyramid levels; kept if it passes a ratio test against the nearest neighbour
    lying elsewhere in B (the same corner detected at two adjacent levels does not count
    as an ambiguity) and is mutual (up to the same tolerance on location);
 2. a robust homography (``cv2.findHomography`` with USAC_MAGSAC by default);
 3. guided matching: every keypoint of A is mapped by the homography and paired with the
-   closest-in-descriptor keypoint of B within ``guided_radius_px``, at a consistent scale;
+   closest-in-descriptor keypoint of B within ``guided_radius_px`` (found through a grid
+   of cells of that size), at a consistent scale;
 4. least-squares + Levenberg–Marquardt refit (``cv2.findHomography(method=0)``) on the
-   matches within ``inlier_threshold_px``, repeated ``refine_iterations`` times.
+   matches within ``inlier_threshold_px``, repeated ``refine_iterations`` times, or until
+   a round finds the inliers of the previous one (then every further round would return
+   the same homography and matches).
 
 Convention: ``x_b ~ H_b_a x_a`` in homogeneous pixel coordinates ``(u, v, 1)``.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from relaynav.blas import one_blas_thread
 from relaynav.errors import DegenerateGeometryError, InputError
@@ -168,7 +169,7 @@ def nearest_descriptors(D2: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]
     k = min(int(k), D2.shape[1])
     rows = np.arange(n)
     idx = np.empty((n, k), dtype=np.int64)
-    dist = np.empty((n, k))
+    dist = np.empty((n, k), dtype=D2.dtype)
     for j in range(k):
         c = np.argmin(D2, axis=1)
         idx[:, j] = c
@@ -177,13 +178,69 @@ def nearest_descriptors(D2: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]
     return np.sqrt(np.maximum(dist, 0.0)), idx
 
 
+#: Extra neighbours screened in float32 before the exact float64 ranking of
+#: :func:`_refine_nearest`.
+_SCREEN_EXTRA = 3
+
+#: Rows of the distance matrix screened at a time (a block stays in the CPU's cache
+#: through its repeated argmin).
+_SCREEN_ROWS = 128
+
+
+def _screen_nearest(A: np.ndarray, B: np.ndarray, k: int) -> np.ndarray:
+    """(n, k) int64: the ``k`` nearest rows of B (m, d) for each row of A (n, d), nearest
+    first, by float32 squared distances ``|b|^2 - 2 a.b`` (``|a|^2`` does not change a
+    row's order), in blocks of :data:`_SCREEN_ROWS` rows. A screen: its rounding (about
+    1e-6 of ``|b|^2``) can swap near ties, which :func:`_refine_nearest` decides."""
+    A = np.ascontiguousarray(A, dtype=np.float32)
+    Bt = np.ascontiguousarray(np.asarray(B, dtype=np.float32).T * np.float32(-2.0))
+    b2 = np.einsum("ij,ij->i", B, B, dtype=np.float32)
+    n = len(A)
+    idx = np.empty((n, k), np.int64)
+    D = np.empty((min(_SCREEN_ROWS, n), Bt.shape[1]), np.float32)
+    with one_blas_thread():
+        for s in range(0, n, _SCREEN_ROWS):
+            e = min(s + _SCREEN_ROWS, n)
+            Db = D[:e - s]
+            np.matmul(A[s:e], Bt, out=Db)
+            Db += b2
+            idx[s:e] = nearest_descriptors(Db, k)[1]
+    return idx
+
+
+def _refine_nearest(A: np.ndarray, B: np.ndarray, idx: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest of the screened columns ``idx`` (n, k') of each row, ranked by
+    their distances computed directly in float64 (``|a - b|``), ties to the smaller
+    index: ``(dist (n, k), idx (n, k))``."""
+    A = np.asarray(A, dtype=np.float64)
+    diff = A[:, None, :] - np.asarray(B, dtype=np.float64)[idx]
+    d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    # stable: equal distances keep the screen's order, which put the smaller index first
+    order = np.argsort(d, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(d, order, 1), np.take_along_axis(idx, order, 1)
+
+
+def nearest_neighbours(A: np.ndarray, B: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact k nearest rows of B (m, d) for each row of A (n, d): ``(dist (n, k) float64,
+    idx (n, k) int64)``, nearest first, ties to the smaller index.
+
+    A float32 screen (:func:`_screen_nearest`, BLAS products by blocks of rows) keeps
+    ``k + 3`` candidates per row, ranked then by their float64 distances; the same
+    neighbours as the full float64 distance matrix unless float32 rounding moved a true
+    neighbour past three others (about 1e-6 relative: not seen on 540 database pairs).
+    """
+    k = min(int(k), len(B))
+    idx = _screen_nearest(A, B, min(k + _SCREEN_EXTRA, len(B)))
+    return _refine_nearest(A, B, idx, k)
+
+
 def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchConfig()) -> np.ndarray:
     """Ratio-tested (mutual) nearest-neighbour matches, (m, 2) int64 index pairs (A, B)."""
     _check_pair(fa, fb)
     k = min(config.n_neighbors, len(fb))
-    D2 = _squared_distances(fa.descriptors, fb.descriptors)
-    back_all = np.argmin(D2, axis=0) if config.mutual else None  # nearest A descriptor of each B one
-    dist, idx = nearest_descriptors(D2, k)
+    # nearest B descriptors of each A one and (mutual) nearest A descriptor of each B one
+    dist, idx = nearest_neighbours(fa.descriptors, fb.descriptors, k)
+    back_all = nearest_neighbours(fb.descriptors, fa.descriptors, 1)[1][:, 0] if config.mutual else None
     first = idx[:, 0]
     # Nearest neighbour lying elsewhere: skip neighbours at the first one's location.
     gap = np.linalg.norm(fb.keypoints_px[idx] - fb.keypoints_px[first][:, None, :], axis=2)
@@ -219,8 +276,59 @@ def _fit_homography(x_a: np.ndarray, x_b: np.ndarray) -> np.ndarray | None:
     return H / H[2, 2]
 
 
+class _PointGrid:
+    """Points (m, 2) binned in square cells of side ``r`` (px): :meth:`within` lists every
+    point within ``r`` of each query point from the 3 x 3 cells around it, in a few array
+    operations (a kd-tree's ball query builds a Python list per query point)."""
+
+    def __init__(self, points_px: np.ndarray, r: float):
+        self.points = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        self.r = float(r)
+        if not self.r > 0:
+            raise InputError(f"the grid's radius must be > 0, got {r}")
+        c = self._cells(self.points)
+        # the cells of the points' bounding box and a border of one cell; a cell's points
+        # are _order[_start[c]:_start[c + 1]] (by point index)
+        self._c0 = c.min(axis=0) - 1 if len(c) else np.zeros(2, np.int64)
+        self._shape = (c.max(axis=0) - self._c0 + 2) if len(c) else np.ones(2, np.int64)
+        flat = self._flat(c)
+        self._order = np.argsort(flat, kind="stable")
+        self._start = np.r_[0, np.cumsum(np.bincount(flat, minlength=int(np.prod(self._shape))))]
+
+    def _cells(self, x: np.ndarray) -> np.ndarray:
+        return np.floor(x / self.r).astype(np.int64)
+
+    def _flat(self, c: np.ndarray) -> np.ndarray:
+        """Flat index of cells (n, 2) (column, row) inside the box; -1 outside."""
+        rel = c - self._c0
+        inside = np.all((rel >= 0) & (rel < self._shape), axis=1)
+        return np.where(inside, rel[:, 1] * self._shape[0] + rel[:, 0], -1)
+
+    def within(self, query_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows, idx)``, int64: every point ``idx`` with ``|p_idx - q_row| <= r``,
+        sorted by row then index (what ``cKDTree.query_ball_point`` lists, flat)."""
+        q = np.asarray(query_px, dtype=np.float64).reshape(-1, 2)
+        if len(q) == 0 or len(self.points) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        around = np.stack(np.meshgrid(np.arange(-1, 2), np.arange(-1, 2)), axis=-1).reshape(-1, 2)
+        cells = self._flat((self._cells(q)[:, None, :] + around[None, :, :]).reshape(-1, 2))
+        lo = np.where(cells >= 0, self._start[np.maximum(cells, 0)], 0)
+        counts = np.where(cells >= 0, self._start[np.maximum(cells, 0) + 1], 0) - lo
+        total = int(counts.sum())
+        if total == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        rows = np.repeat(np.arange(len(cells)) // len(around), counts)
+        starts = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+        idx = self._order[starts + np.arange(total)]
+        d = self.points[idx] - q[rows]
+        ok = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= self.r * self.r
+        rows, idx = rows[ok], idx[ok]
+        order = np.lexsort((idx, rows))
+        return rows[order], idx[order]
+
+
 def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: MatchConfig,
-                    tree_b: cKDTree | None = None) -> np.ndarray:
+                    grid_b: _PointGrid | None = None) -> np.ndarray:
     """Pairs (A, B) with B within ``guided_radius_px`` of ``H x_a`` and the closest descriptor."""
     proj = project_points(H_b_a, fa.keypoints_px)
     w, h = fb.image_size
@@ -236,14 +344,12 @@ def _guided_matches(fa: Features, fb: Features, H_b_a: np.ndarray, config: Match
     jx = (project_points(H_b_a, pa + [eps, 0]) - proj[ia]) / eps
     jy = (project_points(H_b_a, pa + [0, eps]) - proj[ia]) / eps
     local_scale = np.sqrt(np.abs(jx[:, 0] * jy[:, 1] - jx[:, 1] * jy[:, 0]))
-    tree = cKDTree(fb.keypoints_px) if tree_b is None else tree_b
-    near = tree.query_ball_point(proj[ia], r)
-    lengths = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
-    if lengths.sum() == 0:
+    grid = _PointGrid(fb.keypoints_px, r) if grid_b is None else grid_b
+    rows, cand_b = grid.within(proj[ia])
+    if len(rows) == 0:
         return np.zeros((0, 2), np.int64)
-    rep_a = np.repeat(ia, lengths)
-    rep_s = np.repeat(local_scale, lengths)
-    cand_b = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64, count=int(lengths.sum()))
+    rep_a = ia[rows]
+    rep_s = local_scale[rows]
     dd = np.linalg.norm(fa.descriptors[rep_a] - fb.descriptors[cand_b], axis=1)
     # Scale consistency: the B level should be the A level zoomed by H (one level slack).
     expected = fa.scale[rep_a] * rep_s
@@ -300,22 +406,28 @@ def match_features(fa: Features, fb: Features, config: MatchConfig = MatchConfig
             f"(need {max(4, config.min_inliers)})")
     H, mask = verify_homography(fa.keypoints_px[cand[:, 0]], fb.keypoints_px[cand[:, 1]], config)
     pairs = cand[mask]
-    tree_b = cKDTree(fb.keypoints_px) if config.guided else None
+    grid_b = _PointGrid(fb.keypoints_px, config.guided_radius_px) if config.guided else None
     if config.guided:
-        guided = _guided_matches(fa, fb, H, config, tree_b)
+        guided = _guided_matches(fa, fb, H, config, grid_b)
         if len(guided) >= len(pairs):
             pairs = guided
+    prev_inl = None
     for _ in range(config.refine_iterations):
         err = np.linalg.norm(project_points(H, fa.keypoints_px[pairs[:, 0]]) - fb.keypoints_px[pairs[:, 1]], axis=1)
         inl = pairs[err < config.inlier_threshold_px]
         if len(inl) < 4:
             break
+        if prev_inl is not None and np.array_equal(inl, prev_inl):
+            # a fixed point: H was fitted to these very inliers and the guided matches
+            # came from it, so every further round returns the same (H, pairs)
+            break
+        prev_inl = inl
         H_new = _fit_homography(fa.keypoints_px[inl[:, 0]], fb.keypoints_px[inl[:, 1]])
         if H_new is None:
             break
         H, pairs = H_new, inl
         if config.guided:
-            guided = _guided_matches(fa, fb, H, config, tree_b)
+            guided = _guided_matches(fa, fb, H, config, grid_b)
             if len(guided) >= len(pairs):
                 pairs = guided
     x_a, x_b = fa.keypoints_px[pairs[:, 0]], fb.keypoints_px[pairs[:, 1]]
