@@ -20,8 +20,11 @@ builds it then opens the database (``ImageDatabase.open``, timed) and measures t
 retrieval precision@5 of ``--precision-queries`` evenly spaced database images (each left
 out of its own query): the share of their 5 best retrieved images whose footprint IoU
 with them exceeds 0.5 (ground truth from the stored poses, as tools/eval_database.py),
-and the retrieval time per query image. A final line fits the build cost exponent
-``total ~ n^e`` over the sizes (least squares in log-log). ``--keep DIR`` keeps each
+and the retrieval time per query image. Each row also gives the CPU seconds of this process
+per stage and in total (``cpu``: all its threads, what a machine shared with other jobs
+does not inflate as it does the wall times) and the workers' task CPU (``wcpu``). A final
+line fits the build cost exponent ``total ~ n^e`` over the sizes (least squares in
+log-log), of the wall times and of the CPU times. ``--keep DIR`` keeps each
 database as ``DIR/db<n>-w<workers>`` instead of deleting it. Runs with any relaynav that
 has ``build_database`` and ``ImageDatabase`` (the baseline too).
 Feature-extraction throughput itself is measured by tools/bench_features.py.
@@ -105,8 +108,10 @@ def main() -> None:
           f"{os.cpu_count()} cores, load average at start {os.getloadavg()[0]:.2f}")
     print(f"{'workers':>7} {'n':>6} {'images s':>9} {'index s':>8} {'pairs s':>8} {'total s':>8} {'img/s':>7} "
           f"{'pairs/s':>8} {'pairs':>7} {'n(n-1)/2':>9} {'ratio':>7} {'edges':>6} {'speedup':>7} "
-          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5} {'open s':>6} {'P@5':>6} {'ret ms':>6}")
+          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5} {'cpu img':>7} {'cpu idx':>7} {'cpu pair':>8} "
+          f"{'cpu s':>7} {'wcpu s':>7} {'open s':>6} {'P@5':>6} {'ret ms':>6}")
     totals: dict[tuple[int, int], float] = {}
+    cpu_totals: dict[tuple[int, int], float] = {}
     try:
         for w in worker_counts:
             cluster = client = None
@@ -137,6 +142,11 @@ def main() -> None:
                                      f"{1e3 * rep.pair_task_cpu_s / max(rep.n_pairs_added, 1):.1f}")
                         total = time.perf_counter() - t0
                         totals[(w, n)] = total
+                        # CPU seconds of this process per stage (a relaynav without them: nan)
+                        cpu = [getattr(rep, f"cpu_{k}_s", float("nan")) for k in ("images", "index", "pairs", "total")]
+                        # and the workers' (task CPU summed over the stages)
+                        wcpu = sum(getattr(rep, f"{k}_task_cpu_s", 0.0) for k in ("image", "retrieval", "pair"))
+                        cpu_totals[(w, n)] = cpu[3] + wcpu
                         base = totals.get((1, n), totals.get((worker_counts[0], n)))
                         full = n * (n - 1) // 2
                         load = os.getloadavg()[0]
@@ -148,7 +158,8 @@ def main() -> None:
                               f"{rep.time_pairs_s:>8.1f} {total:>8.1f} {n / rep.time_images_s:>7.1f} "
                               f"{rep.n_pairs_tried / max(rep.time_pairs_s, 1e-9):>8.1f} {rep.n_pairs_tried:>7} "
                               f"{full:>9} {rep.n_pairs_tried / full:>7.3f} {rep.n_edges:>6} {base / total:>7.2f} "
-                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {load:>5.2f}{extra}", flush=True)
+                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {load:>5.2f} {cpu[0]:>7.1f} {cpu[1]:>7.1f} "
+                              f"{cpu[2]:>8.1f} {cpu[3]:>7.1f} {wcpu:>7.1f}{extra}", flush=True)
                     finally:
                         if not args.keep:
                             shutil.rmtree(tmp, ignore_errors=True)
@@ -159,7 +170,11 @@ def main() -> None:
             sizes = [n for n in args.sizes if (w, n) in totals]
             if len(sizes) >= 2:
                 e = np.polyfit(np.log(sizes), np.log([totals[(w, n)] for n in sizes]), 1)[0]
-                print(f"{w if w else 'serial':>7} build cost exponent over sizes {sizes}: {e:.2f}", flush=True)
+                cs = [n for n in sizes if np.isfinite(cpu_totals[(w, n)])]
+                ec = (np.polyfit(np.log(cs), np.log([cpu_totals[(w, n)] for n in cs]), 1)[0]
+                      if len(cs) >= 2 else float("nan"))
+                print(f"{w if w else 'serial':>7} build cost exponent over sizes {sizes}: {e:.2f} (wall), "
+                      f"{ec:.2f} (CPU of this process and the workers)", flush=True)
     finally:
         sim.close()
 

@@ -335,6 +335,12 @@ class BuildReport:
     time_pairs_s: float
     time_total_s: float
     skipped: tuple = ()   # (name, reason) of the source's unreadable files, left out
+    # CPU seconds of this process (all its threads: on a machine shared with other jobs
+    # the wall times above also count theirs); a distributed build's workers are not in them
+    cpu_images_s: float = 0.0
+    cpu_index_s: float = 0.0
+    cpu_pairs_s: float = 0.0
+    cpu_total_s: float = 0.0
 
 
 #: ``meta`` key of a sweep's scene file (absent for a built-in scene): where a resume finds it.
@@ -747,7 +753,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
     ``commit_every`` units (1 with a callback), in the same order whatever the engine:
     images by id, pairs as they come (their rows do not depend on the order), then the
     graph."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if int(commit_every) < 1:
         raise InputError(f"commit_every must be >= 1, got {commit_every}")
     every = 1 if callback is not None else int(commit_every)
@@ -796,7 +802,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                                     f"({len(stored_voc)} words stored, {vocabulary.size} in this relaynav)")
 
         # 1. images
-        t_img = time.perf_counter()
+        t_img, c_img = time.perf_counter(), time.process_time()
         have = set(store.image_ids())
         name_of = getattr(source, "name", None)
         if name_of is not None and have:
@@ -821,10 +827,10 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                             callback("image", added)
         finally:
             source.close()
-        t_img = time.perf_counter() - t_img
+        t_img, c_img = time.perf_counter() - t_img, time.process_time() - c_img
 
         # 2. index
-        t_idx = time.perf_counter()
+        t_idx, c_idx = time.perf_counter(), time.process_time()
         ids = store.image_ids()
         if len(ids) < 2:
             raise DatabaseError(f"a database needs at least 2 images, only {len(ids)} of the source's "
@@ -843,10 +849,10 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
             store.write_array("index_mean", mean)
             store.write_array("index_projection", projection)
             pairs = engine.candidate_pairs(ids, feats_all, mean, projection, config, progress)
-        t_idx = time.perf_counter() - t_idx
+        t_idx, c_idx = time.perf_counter() - t_idx, time.process_time() - c_idx
 
         # 3. pairs
-        t_pairs = time.perf_counter()
+        t_pairs, c_pairs = time.perf_counter(), time.process_time()
         tried = store.tried_pairs()
         by_id = dict(zip(ids, feats_all))
         todo_pairs = sorted((pair_id_from_image_ids(a, b), a, b, votes) for (a, b), votes in pairs.items()
@@ -861,7 +867,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                     store.commit()
                     if callback is not None:
                         callback("pair", n_added)
-        t_pairs = time.perf_counter() - t_pairs
+        t_pairs, c_pairs = time.perf_counter() - t_pairs, time.process_time() - c_pairs
 
         # 4. graph
         edges = [(a, b, n, 1.0 / n) for a, b, n in store.verified_pairs() if n >= config.min_inliers]
@@ -870,7 +876,8 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         localize_built_database(out_dir)
         return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
-                           time.perf_counter() - t0, tuple(getattr(source, "skipped", ())))
+                           time.perf_counter() - t0, tuple(getattr(source, "skipped", ())),
+                           c_img, c_idx, c_pairs, time.process_time() - c0)
     finally:
         try:
             engine.close()
