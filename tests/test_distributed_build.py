@@ -156,3 +156,14 @@ def test_cli_on_a_real_scheduler_and_worker_started_here(tmp_path, folder_db, ca
                 proc.kill()
             log.close()
     _assert_same_database(serial, tmp_path / "dask")
+
+
+def test_workers_that_render_the_sweep_build_the_serial_database(tmp_path, serial_db, client):
+    """Each worker renders its views with its own simulator (one thread each): the same
+    pixels, features, K and poses as the serial build's single simulator."""
+    src = SweepSource("poster-wall", count=COUNT, seed=3, width=320, height=240)
+    rep = build_database_distributed(src, tmp_path / "db", CONFIG, progress=False, client=client,
+                                     image_transport="render")
+    assert rep.image_tasks == COUNT and rep.image_task_cpu_s > 0
+    assert src._sim is None  # the client rendered nothing
+    _assert_same_database(serial_db, tmp_path / "db")

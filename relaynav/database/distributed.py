@@ -37,7 +37,15 @@ they return dicts of arrays. Images travel as
   source file itself, encodes the PNG and returns its bytes with the features (the
   client writes the file). Only for storage every worker sees at the same path; the
   default for a folder on a ``LocalCluster`` started here (same machine). Workers must
-  run the same OpenCV as the client, or the stored PNG bytes (not the pixels) may differ.
+  run the same OpenCV as the client, or the stored PNG bytes (not the pixels) may differ;
+- **rendered by the worker** (``image_transport="render"``, sweeps only): each worker
+  opens its own free-camera simulator (one per worker process, kept between tasks),
+  renders the view, encodes the PNG and returns it with the features, the view's K and
+  pose. The render (about 25 ms of CPU per 320x240 view with the software EGL renderer,
+  as much as the features) is then spread over the workers instead of being done by the
+  client alone, which otherwise bounds the images stage whatever the number of workers.
+  The default for a sweep on a ``LocalCluster`` started here. Workers need the renderer
+  the client would use (the same pixels: ``tests/test_distributed_build.py``).
 
 Determinism (the same database whatever the number of workers): image ids are the
 source indices + 1 and images are written in id order (results are buffered until their
@@ -67,8 +75,8 @@ import cv2
 import numpy as np
 
 from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, decode_png, encode_png, image_name, image_words,
-    run_build, verify_pair,
+    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, SweepSource, decode_png, encode_png, image_name,
+    image_words, run_build, verify_pair,
 )
 from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary, merge_top
 from relaynav.database.schema import CONFIG_PLANAR
@@ -80,7 +88,7 @@ from relaynav.features import Features, Whitening, extract_features
 DASK_INSTALL_HINT = 'pip install "relaynav[dask]"'
 
 #: ``image_transport`` values.
-IMAGE_TRANSPORTS = ("auto", "bytes", "path")
+IMAGE_TRANSPORTS = ("auto", "bytes", "path", "render")
 
 
 class MissingDependencyError(RelaynavError):
@@ -157,6 +165,43 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
     return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
             "features": features_to_arrays(feats), "words": None if words is None else words.astype(np.uint32),
             "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
+
+
+#: Per worker process: the sweep it renders ((scene, count, seed, width, height), SweepSource
+#: with its own simulator), kept from one task to the next.
+_SWEEP_CACHE: dict[tuple, object] = {}
+
+
+def _worker_sweep(sweep: dict):
+    key = (sweep["scene"], int(sweep["count"]), int(sweep["seed"]), int(sweep["width"]), int(sweep["height"]))
+    src = _SWEEP_CACHE.get(key)
+    if src is None:
+        from relaynav.database.build import SweepSource
+
+        for old in _SWEEP_CACHE.values():
+            old.close()
+        _SWEEP_CACHE.clear()
+        src = _SWEEP_CACHE[key] = SweepSource(*key)
+    return src
+
+
+def render_extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
+                        vocabulary_array: np.ndarray | None, sweep: dict) -> dict:
+    """Render sweep view ``item["index"]`` here (this worker's own simulator), encode the
+    PNG the database will store, then :func:`extract_task` on it.
+
+    ``sweep``: ``SweepSource.settings()`` with ``scene`` the built-in name or the scene
+    file. Returns :func:`extract_task`'s dict with ``png`` (bytes) and the view's ``K``,
+    ``K_source`` and ``T_world_cam``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    img = _worker_sweep(sweep).get(int(item["index"]))
+    png = encode_png(img.bgr, image_name(int(item["image_id"])))
+    out = extract_task({"image_id": item["image_id"], "png": png}, build_settings, whitening_arrays,
+                       vocabulary_array)
+    out.update(png=png, K=np.asarray(img.K, np.float64), K_source=img.K_source, T_world_cam=img.T_world_cam,
+               source=img.source, seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
+    return out
 
 
 #: Per worker process: the retrieval index of the current build (token, index).
@@ -245,6 +290,9 @@ def clear_worker_cache() -> None:
     _INDEX_CACHE.clear()
     _SHARD_CACHE.clear()
     _VOCABULARY_CACHE.clear()
+    for src in _SWEEP_CACHE.values():
+        src.close()
+    _SWEEP_CACHE.clear()
 
 
 def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], features: list[dict],
@@ -277,8 +325,13 @@ def _pair_result(r: dict) -> PairResult:
 
 
 def limit_threads() -> None:
-    """One OpenCV thread per worker process (workers are single-threaded processes)."""
+    """One thread per worker process (workers are single-threaded processes): OpenCV's,
+    and the software EGL renderer's (Mesa llvmpipe, ``LP_NUM_THREADS``, read when the
+    worker's first simulator starts; the same pixels with any number of threads)."""
+    import os
+
     cv2.setNumThreads(1)
+    os.environ["LP_NUM_THREADS"] = "1"
 
 
 # ------------------------------------------------------------------ the engine
@@ -324,8 +377,8 @@ class DaskEngine:
 
     def __init__(self, client, image_transport: str = "bytes", window: int | None = None,
                  query_chunk: int = 32, pair_chunk: int = 16):
-        if image_transport not in ("bytes", "path"):
-            raise InputError(f"image_transport must be 'bytes' or 'path', got {image_transport!r}")
+        if image_transport not in ("bytes", "path", "render"):
+            raise InputError(f"image_transport must be 'bytes', 'path' or 'render', got {image_transport!r}")
         if query_chunk < 1 or pair_chunk < 1:
             raise InputError(f"query_chunk and pair_chunk must be >= 1, got {query_chunk}, {pair_chunk}")
         self.client = client
@@ -347,6 +400,12 @@ class DaskEngine:
             [voc] = self.client.scatter([vocabulary.to_array()], broadcast=True, hash=False)
             self._futures.add(voc)
         by_path = self.image_transport == "path" and isinstance(source, FolderSource)
+        sweep = None
+        if self.image_transport == "render":
+            if not isinstance(source, SweepSource):
+                raise InputError("image_transport 'render' is for a rendered sweep (--scene), not "
+                                 f"{source.describe()}")
+            sweep = dict(source.settings(), scene=source.scene_file or source.scene.name)
         meta: dict[int, tuple] = {}
         ready: dict[int, dict] = {}
         pending: set = set()
@@ -356,7 +415,10 @@ class DaskEngine:
             while n_submitted < len(order) and n_submitted - n_yielded < self.window:
                 i = todo[n_submitted]
                 iid = i + 1
-                if by_path:
+                if sweep is not None:
+                    item = {"image_id": iid, "index": i}
+                    meta[iid] = (None, None, None, None, None)
+                elif by_path:
                     item = {"image_id": iid, "path": str(source.files[i].resolve())}
                     meta[iid] = (None, None, None, source.name(i), None)
                 else:
@@ -364,7 +426,10 @@ class DaskEngine:
                     png = encode_png(img.bgr, image_name(iid))
                     item = {"image_id": iid, "png": png}
                     meta[iid] = (png, img.K, img.K_source, img.source, img.T_world_cam)
-                fut = self.client.submit(extract_task, item, settings, wh, voc, pure=False)
+                if sweep is not None:
+                    fut = self.client.submit(render_extract_task, item, settings, wh, voc, sweep, pure=False)
+                else:
+                    fut = self.client.submit(extract_task, item, settings, wh, voc, pure=False)
                 self._futures.add(fut)
                 pending.add(fut)
                 n_submitted += 1
@@ -372,7 +437,10 @@ class DaskEngine:
                 iid = order[n_yielded]
                 r = ready.pop(iid)
                 png, K, K_source, name, T = meta.pop(iid)
-                if png is None:
+                if sweep is not None:  # rendered by the worker
+                    png, K, K_source, T = r["png"], r["K"], r["K_source"], r["T_world_cam"]
+                    name = r["source"]
+                elif png is None:
                     png = r["png"]
                     K, K_source = source.camera(r["width"], r["height"])
                 n_yielded += 1
@@ -538,9 +606,10 @@ def build_database_distributed(source, out_dir: str | Path, config: BuildConfig 
         Address of an existing scheduler (``tcp://host:8786``).
     client : distributed.Client, optional
         An existing client (left open).
-    image_transport : {"auto", "bytes", "path"}
-        How images reach the workers (module doc); ``auto``: paths for a folder source on
-        a ``LocalCluster`` started here, PNG bytes otherwise.
+    image_transport : {"auto", "bytes", "path", "render"}
+        How images reach the workers (module doc); ``auto``: on a ``LocalCluster`` started
+        here, paths for a folder source and rendering in the workers for a sweep; PNG bytes
+        otherwise.
     query_chunk, pair_chunk : int
         Retrieval queries and pair verifications per task.
 
@@ -569,7 +638,9 @@ def build_database_distributed(source, out_dir: str | Path, config: BuildConfig 
         except (OSError, TimeoutError) as exc:
             raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}") from None
     if image_transport == "auto":
-        image_transport = "path" if cluster is not None and isinstance(source, FolderSource) else "bytes"
+        local = cluster is not None
+        image_transport = ("path" if local and isinstance(source, FolderSource) else
+                           "render" if local and isinstance(source, SweepSource) else "bytes")
     try:
         engine = DaskEngine(client, image_transport, query_chunk=query_chunk, pair_chunk=pair_chunk)
         rep = run_build(source, out_dir, config, resume, progress, callback, engine)
