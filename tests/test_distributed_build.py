@@ -164,6 +164,6 @@ def test_workers_that_render_the_sweep_build_the_serial_database(tmp_path, seria
     src = SweepSource("poster-wall", count=COUNT, seed=3, width=320, height=240)
     rep = build_database_distributed(src, tmp_path / "db", CONFIG, progress=False, client=client,
                                      image_transport="render")
-    assert rep.image_tasks == COUNT and rep.image_task_cpu_s > 0
+    assert rep.image_tasks == -(-COUNT // 4) and rep.image_task_cpu_s > 0  # 4 views per task
     assert src._sim is None  # the client rendered nothing
     _assert_same_database(serial_db, tmp_path / "db")

@@ -4,13 +4,15 @@ Usage::
 
     .venv/bin/python tools/bench_index.py [--sizes 100 300 1000] [--top-k 8] [--width 320 --height 240]
                                           [--workers 0,1,2] [--precision-queries 150] [--keep DIR]
+                                          [--image-transport render|bytes]
 
 For each number of workers (0: the serial build in this process, the default; N: a
 ``LocalCluster`` of N single-threaded processes, started once and reused for every size)
 and each size: a sweep of the poster-wall scene (seed 0) rendered at ``--width`` x
-``--height`` (one EGL simulator in this process, reused), built into a temporary
+``--height`` (one EGL simulator in this process, reused; with workers each worker renders
+its own views by default, ``--image-transport``), built into a temporary
 directory with the default settings. Prints per stage: images (render + features +
-storage), index (PCA + cKDTree + retrieval of every image's top-k), pairs (verification),
+storage), index (retrieval of every image's top-k), pairs (verification),
 total; images/s and pairs/s; the pairs verified against the ``n (n - 1) / 2`` of
 exhaustive matching; the speed-up of the whole build over 1 worker of the same size;
 and, with workers, the measured per-task costs (worker CPU milliseconds per image, per
@@ -99,12 +101,23 @@ def main() -> None:
     ap.add_argument("--precision-queries", type=int, default=150,
                     help="query images of the precision measure (serial builds; 0: skip)")
     ap.add_argument("--keep", metavar="DIR", help="keep the databases in DIR instead of deleting them")
+    ap.add_argument("--image-transport", default="render", choices=("render", "bytes"),
+                    help="with workers: each worker renders its views (render, the default of build-db "
+                         "--workers) or the client renders and sends PNG bytes (bytes)")
     args = ap.parse_args()
     worker_counts = _parse_workers(args.workers)
+    transport = {}
+    if max(worker_counts) > 0:
+        from relaynav.database import distributed
+
+        # a relaynav whose workers cannot render sends PNG bytes (its only way for a sweep)
+        if args.image_transport in getattr(distributed, "IMAGE_TRANSPORTS", ()):
+            transport = {"image_transport": args.image_transport}
     config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints), top_k=args.top_k)
     scene = load_scene("poster-wall")
     sim = Simulator(scene, robot="free", width=args.width, height=args.height)
     print(f"renderer {sim.renderer_name}, {args.width}x{args.height}, top_k {args.top_k}, "
+          f"image transport {transport.get('image_transport', 'bytes') if max(worker_counts) > 0 else '-'}, "
           f"{os.cpu_count()} cores, load average at start {os.getloadavg()[0]:.2f}")
     print(f"{'workers':>7} {'n':>6} {'images s':>9} {'index s':>8} {'pairs s':>8} {'total s':>8} {'img/s':>7} "
           f"{'pairs/s':>8} {'pairs':>7} {'n(n-1)/2':>9} {'ratio':>7} {'edges':>6} {'speedup':>7} "
@@ -136,7 +149,7 @@ def main() -> None:
                             costs = ("-", "-", "-")
                         else:
                             rep = build_database_distributed(source, tmp / "db", config,
-                                                             progress=False, client=client)
+                                                             progress=False, client=client, **transport)
                             costs = (f"{1e3 * rep.image_task_cpu_s / max(rep.n_images_added, 1):.1f}",
                                      f"{1e3 * rep.retrieval_task_cpu_s / max(rep.n_images, 1):.1f}",
                                      f"{1e3 * rep.pair_task_cpu_s / max(rep.n_pairs_added, 1):.1f}")

@@ -167,8 +167,10 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
             "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
-#: Per worker process: the sweep it renders ((scene, count, seed, width, height), SweepSource
-#: with its own simulator), kept from one task to the next.
+#: Per worker process: its simulator ((scene, width, height) -> Simulator: opening one
+#: costs about 2 s of CPU, kept for the next builds too) and the sweep it renders
+#: ((scene, count, seed, width, height) -> SweepSource on that simulator).
+_SIM_CACHE: dict[tuple, object] = {}
 _SWEEP_CACHE: dict[tuple, object] = {}
 
 
@@ -176,32 +178,43 @@ def _worker_sweep(sweep: dict):
     key = (sweep["scene"], int(sweep["count"]), int(sweep["seed"]), int(sweep["width"]), int(sweep["height"]))
     src = _SWEEP_CACHE.get(key)
     if src is None:
-        from relaynav.database.build import SweepSource
+        from relaynav.sim.scene import load_scene
+        from relaynav.sim.simulator import Simulator
 
-        for old in _SWEEP_CACHE.values():
-            old.close()
+        sim_key = (key[0], key[3], key[4])
+        sim = _SIM_CACHE.get(sim_key)
+        if sim is None:
+            for old in _SIM_CACHE.values():  # one simulator per process (EGL is shared by a process)
+                old.close()
+            _SIM_CACHE.clear()
+            sim = _SIM_CACHE[sim_key] = Simulator(load_scene(key[0]), robot="free", width=key[3], height=key[4])
         _SWEEP_CACHE.clear()
-        src = _SWEEP_CACHE[key] = SweepSource(*key)
+        src = _SWEEP_CACHE[key] = SweepSource(sim.scene, key[1], key[2], key[3], key[4], simulator=sim)
     return src
 
 
-def render_extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
+def render_extract_task(items: list[dict], build_settings: dict, whitening_arrays: dict,
                         vocabulary_array: np.ndarray | None, sweep: dict) -> dict:
-    """Render sweep view ``item["index"]`` here (this worker's own simulator), encode the
-    PNG the database will store, then :func:`extract_task` on it.
+    """Render the sweep views ``item["index"]`` of ``items`` here (this worker's own
+    simulator), encode the PNGs the database will store, then :func:`extract_task` on each.
 
     ``sweep``: ``SweepSource.settings()`` with ``scene`` the built-in name or the scene
-    file. Returns :func:`extract_task`'s dict with ``png`` (bytes) and the view's ``K``,
-    ``K_source`` and ``T_world_cam``.
+    file. Returns ``{"results": [...], "seconds", "cpu_seconds"}``, a result being
+    :func:`extract_task`'s dict with ``png`` (bytes) and the view's ``K``, ``K_source``,
+    ``T_world_cam`` and ``source``.
     """
     t0, c0 = time.perf_counter(), time.process_time()
-    img = _worker_sweep(sweep).get(int(item["index"]))
-    png = encode_png(img.bgr, image_name(int(item["image_id"])))
-    out = extract_task({"image_id": item["image_id"], "png": png}, build_settings, whitening_arrays,
-                       vocabulary_array)
-    out.update(png=png, K=np.asarray(img.K, np.float64), K_source=img.K_source, T_world_cam=img.T_world_cam,
-               source=img.source, seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
-    return out
+    src = _worker_sweep(sweep)
+    results = []
+    for item in items:
+        img = src.get(int(item["index"]))
+        png = encode_png(img.bgr, image_name(int(item["image_id"])))
+        out = extract_task({"image_id": item["image_id"], "png": png}, build_settings, whitening_arrays,
+                           vocabulary_array)
+        out.update(png=png, K=np.asarray(img.K, np.float64), K_source=img.K_source, T_world_cam=img.T_world_cam,
+                   source=img.source)
+        results.append(out)
+    return {"results": results, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 #: Per worker process: the retrieval index of the current build (token, index).
@@ -289,10 +302,7 @@ def clear_worker_cache() -> None:
     """Drop the cached retrieval index, shards and vocabulary of this worker process."""
     _INDEX_CACHE.clear()
     _SHARD_CACHE.clear()
-    _VOCABULARY_CACHE.clear()
-    for src in _SWEEP_CACHE.values():
-        src.close()
-    _SWEEP_CACHE.clear()
+    _VOCABULARY_CACHE.clear()  # (the simulator and sweep are kept: see _SIM_CACHE)
 
 
 def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], features: list[dict],
@@ -376,7 +386,7 @@ class DaskEngine:
     (see the module doc). ``window``: images in flight (submitted, not yet stored)."""
 
     def __init__(self, client, image_transport: str = "bytes", window: int | None = None,
-                 query_chunk: int = 32, pair_chunk: int = 16):
+                 query_chunk: int = 32, pair_chunk: int = 16, render_chunk: int = 4):
         if image_transport not in ("bytes", "path", "render"):
             raise InputError(f"image_transport must be 'bytes', 'path' or 'render', got {image_transport!r}")
         if query_chunk < 1 or pair_chunk < 1:
@@ -384,7 +394,10 @@ class DaskEngine:
         self.client = client
         self.n_workers = max(1, len(client.scheduler_info().get("workers", {})))
         self.image_transport = image_transport
-        self.window = int(window) if window else 4 * self.n_workers
+        if render_chunk < 1:
+            raise InputError(f"render_chunk must be >= 1, got {render_chunk}")
+        self.render_chunk = int(render_chunk) if image_transport == "render" else 1
+        self.window = int(window) if window else max(4, 2 * self.render_chunk) * self.n_workers
         self.query_chunk, self.pair_chunk = int(query_chunk), int(pair_chunk)
         self.stats = {"image": TaskStats(), "retrieval": TaskStats(), "pair": TaskStats()}
         self._futures: set = set()  # held on the cluster, released when consumed
@@ -413,12 +426,17 @@ class DaskEngine:
         n_submitted = n_yielded = 0
         while n_yielded < len(order):
             while n_submitted < len(order) and n_submitted - n_yielded < self.window:
+                if sweep is not None:  # a chunk of consecutive views per task
+                    chunk = todo[n_submitted:n_submitted + self.render_chunk]
+                    items = [{"image_id": i + 1, "index": i} for i in chunk]
+                    fut = self.client.submit(render_extract_task, items, settings, wh, voc, sweep, pure=False)
+                    self._futures.add(fut)
+                    pending.add(fut)
+                    n_submitted += len(chunk)
+                    continue
                 i = todo[n_submitted]
                 iid = i + 1
-                if sweep is not None:
-                    item = {"image_id": iid, "index": i}
-                    meta[iid] = (None, None, None, None, None)
-                elif by_path:
+                if by_path:
                     item = {"image_id": iid, "path": str(source.files[i].resolve())}
                     meta[iid] = (None, None, None, source.name(i), None)
                 else:
@@ -426,23 +444,21 @@ class DaskEngine:
                     png = encode_png(img.bgr, image_name(iid))
                     item = {"image_id": iid, "png": png}
                     meta[iid] = (png, img.K, img.K_source, img.source, img.T_world_cam)
-                if sweep is not None:
-                    fut = self.client.submit(render_extract_task, item, settings, wh, voc, sweep, pure=False)
-                else:
-                    fut = self.client.submit(extract_task, item, settings, wh, voc, pure=False)
+                fut = self.client.submit(extract_task, item, settings, wh, voc, pure=False)
                 self._futures.add(fut)
                 pending.add(fut)
                 n_submitted += 1
             while n_yielded < len(order) and order[n_yielded] in ready:
                 iid = order[n_yielded]
                 r = ready.pop(iid)
-                png, K, K_source, name, T = meta.pop(iid)
                 if sweep is not None:  # rendered by the worker
                     png, K, K_source, T = r["png"], r["K"], r["K_source"], r["T_world_cam"]
                     name = r["source"]
-                elif png is None:
-                    png = r["png"]
-                    K, K_source = source.camera(r["width"], r["height"])
+                else:
+                    png, K, K_source, name, T = meta.pop(iid)
+                    if png is None:
+                        png = r["png"]
+                        K, K_source = source.camera(r["width"], r["height"])
                 n_yielded += 1
                 words = None if r["words"] is None else np.asarray(r["words"], np.int64)
                 yield ImageUnit(iid, png, r["width"], r["height"], K, K_source, name, T,
@@ -452,8 +468,10 @@ class DaskEngine:
                 for fut in done:
                     r = fut.result()
                     self._futures.discard(fut)
-                    self.stats["image"].add(1, r)
-                    ready[r["image_id"]] = r
+                    rs = r["results"] if "results" in r else [r]
+                    self.stats["image"].add(len(rs), r)
+                    for one in rs:
+                        ready[one["image_id"]] = one
         self._futures.clear()
 
     # stage 2 (vocabulary builds)
