@@ -143,7 +143,7 @@ def main() -> None:
                     try:
                         source = SweepSource(scene, count=n, seed=0, width=args.width, height=args.height,
                                              simulator=sim)
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         if client is None:
                             rep = build_database(source, tmp / "db", config, progress=False)
                             costs = ("-", "-", "-")
@@ -154,9 +154,10 @@ def main() -> None:
                                      f"{1e3 * rep.retrieval_task_cpu_s / max(rep.n_images, 1):.1f}",
                                      f"{1e3 * rep.pair_task_cpu_s / max(rep.n_pairs_added, 1):.1f}")
                         total = time.perf_counter() - t0
+                        cpu_build = time.process_time() - c0  # this process, any relaynav
                         totals[(w, n)] = total
                         # CPU seconds of this process per stage (a relaynav without them: nan)
-                        cpu = [getattr(rep, f"cpu_{k}_s", float("nan")) for k in ("images", "index", "pairs", "total")]
+                        cpu = [getattr(rep, f"cpu_{k}_s", float("nan")) for k in ("images", "index", "pairs")] + [cpu_build]
                         # and the workers' (task CPU summed over the stages)
                         wcpu = sum(getattr(rep, f"{k}_task_cpu_s", 0.0) for k in ("image", "retrieval", "pair"))
                         cpu_totals[(w, n)] = cpu[3] + wcpu
