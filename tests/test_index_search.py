@@ -74,3 +74,20 @@ def test_nearest_words_equal_brute_force():
     gap = np.abs(np.take_along_axis(D, got, 1) - np.take_along_axis(D, ref, 1))
     assert np.all(gap[diff] < 1e-4 * D.max())
     assert diff.mean() < 1e-3
+
+
+def test_inverted_index_add_many_equals_one_by_one():
+    from relaynav.database.index import InvertedIndex
+
+    rng = np.random.default_rng(4)
+    words = [rng.integers(0, 500, size=(int(rng.integers(0, 300)), 2)) for _ in range(40)]
+    ids = list(range(7, 47))
+    one, many = InvertedIndex(500), InvertedIndex(500)
+    for i, w in zip(ids, words):
+        one.add(i, w)
+    many.add_many(ids, words)
+    assert (one._postings() != many._postings()).nnz == 0 and np.array_equal(one.image_ids, many.image_ids)
+    q = rng.integers(0, 500, size=(200, 2))
+    assert one.retrieve(q, 10) == many.retrieve(q, 10)
+    with pytest.raises(Exception, match="image 9: word ids outside"):
+        InvertedIndex(500).add_many([8, 9], [np.array([1, 2]), np.array([3, 500])])

@@ -629,8 +629,7 @@ class SerialEngine:
     def candidate_pairs_words(self, ids: list[int], words: list[np.ndarray], vocabulary_size: int,
                               config: BuildConfig, progress: bool) -> dict:
         index = InvertedIndex(vocabulary_size, config.index)
-        for iid, w in zip(ids, words):
-            index.add(iid, w)
+        index.add_many(ids, words)
         return candidate_pairs(index, ids, words, config.top_k, progress)
 
     def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,

@@ -290,8 +290,7 @@ def retrieve_words_task(token: str, shard: dict, vocabulary_size: int, build_set
     index = _SHARD_CACHE.get(token)
     if index is None:
         index = InvertedIndex(vocabulary_size, config.index)
-        for iid, w in zip(shard["image_ids"].tolist(), _payload_words(shard)):
-            index.add(iid, w)
+        index.add_many(shard["image_ids"].tolist(), _payload_words(shard))
         _SHARD_CACHE[token] = index
     hits = [(int(qid), index.retrieve(w, config.top_k, exclude_image_id=int(qid)))
             for qid, w in zip(queries["image_ids"].tolist(), _payload_words(queries))]

@@ -247,6 +247,33 @@ class InvertedIndex:
         self._words.append(np.unique(w.astype(np.int64)))
         self._matrix = None
 
+    def add_many(self, image_ids, words_list) -> None:
+        """:meth:`add` for many images at once (one sort of all their words instead of one
+        ``np.unique`` per image)."""
+        ids = [int(i) for i in image_ids]
+        cols = [np.asarray(w) for w in words_list]
+        cols = [w[:, 0] if w.ndim == 2 else w.reshape(-1) for w in cols]
+        if len(cols) != len(ids):
+            raise DatabaseError(f"add_many: {len(ids)} image ids for {len(cols)} word arrays")
+        if not ids:
+            return
+        counts = np.array([len(w) for w in cols], dtype=np.int64)
+        flat = np.concatenate(cols).astype(np.int64) if counts.sum() else np.zeros(0, np.int64)
+        if len(flat) and (flat.min() < 0 or flat.max() >= self.vocabulary_size):
+            bad = np.repeat(np.arange(len(ids)), counts)[(flat < 0) | (flat >= self.vocabulary_size)][0]
+            raise DatabaseError(f"image {ids[bad]}: word ids outside [0, {self.vocabulary_size})")
+        # (image position, word) codes sorted once and deduplicated: each image's sorted
+        # unique words (an explicit sort: numpy's hash-based unique was 100x slower here)
+        codes = np.repeat(np.arange(len(ids), dtype=np.int64), counts) * self.vocabulary_size + flat
+        codes.sort()
+        codes = codes[np.r_[True, codes[1:] != codes[:-1]]] if len(codes) else codes
+        pos, words = np.divmod(codes, self.vocabulary_size)
+        bounds = np.searchsorted(pos, np.arange(len(ids) + 1))
+        out = [words[bounds[j]:bounds[j + 1]] for j in range(len(ids))]
+        self._ids.extend(ids)
+        self._words.extend(out)
+        self._matrix = None
+
     def _postings(self) -> sparse.csr_matrix:
         """(N, K) 0/1 CSR: row j marks the words of image j (index position); its
         transpose is the inverted file."""

@@ -189,8 +189,9 @@ class ImageDatabase:
             cfg = self.config.index
             if cfg.method == "vocabulary":
                 index = InvertedIndex(self.vocabulary.size, cfg, self.vocabulary)
-                for iid, words in self._store.iter_words():
-                    index.add(iid, words)
+                stored = list(self._store.iter_words())
+                index.add_many([i for i, _ in stored], [w for _, w in stored])
+                del stored
                 if len(index) != self.n_images:
                     raise DatabaseError(f"{self.db_dir}: image_words holds {len(index)} images of {self.n_images}")
             else:
