@@ -529,11 +529,21 @@ def image_words(features: Features, vocabulary: Vocabulary | None, index: IndexC
     return vocabulary.nearest_words(features.descriptors, index.query_words)
 
 
+def png_pixels(png: bytes, bgr: np.ndarray | None = None, what: str = "image") -> np.ndarray:
+    """The pixels of ``png`` as stored: ``bgr`` itself when it is the uint8 (H, W, 3) image
+    the PNG was encoded from (PNG is lossless: decoding gives it back, 1.7 ms of a 320x240
+    view saved), else the decoded PNG."""
+    if bgr is not None and bgr.dtype == np.uint8 and bgr.ndim == 3 and bgr.shape[2] == 3:
+        return bgr
+    return decode_png(png, what)
+
+
 def image_unit(image_id: int, png: bytes, config: BuildConfig, whitening: Whitening,
                vocabulary: Vocabulary | None, K: np.ndarray, K_source: str, source: str,
-               T_world_cam: np.ndarray | None) -> ImageUnit:
-    """Decode ``png``, extract its features and their words: the pure part of stage 1."""
-    bgr = decode_png(png, image_name(image_id))  # features of exactly what is stored
+               T_world_cam: np.ndarray | None, bgr: np.ndarray | None = None) -> ImageUnit:
+    """Extract the features of the image ``png`` stores (``bgr``: the pixels it was encoded
+    from, if at hand, :func:`png_pixels`) and their words: the pure part of stage 1."""
+    bgr = png_pixels(png, bgr, image_name(image_id))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
     return ImageUnit(image_id, png, bgr.shape[1], bgr.shape[0], K, K_source, source, T_world_cam, feats,
                      image_words(feats, vocabulary, config.index))
@@ -562,7 +572,7 @@ def _encode_and_extract(image_id: int, img: SourceImage, config: BuildConfig, wh
                         vocabulary: Vocabulary | None) -> ImageUnit:
     png = encode_png(img.bgr, image_name(image_id))
     return image_unit(image_id, png, config, whitening, vocabulary, img.K, img.K_source, img.source,
-                      img.T_world_cam)
+                      img.T_world_cam, bgr=img.bgr)
 
 
 def _verify_item(item: tuple, by_id: dict, config: MatchConfig) -> PairResult:

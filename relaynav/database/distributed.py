@@ -75,8 +75,8 @@ import cv2
 import numpy as np
 
 from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, SweepSource, decode_png, encode_png, image_name,
-    image_words, run_build, verify_pair,
+    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, SweepSource, encode_png, image_name,
+    image_words, png_pixels, run_build, verify_pair,
 )
 from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary, merge_top
 from relaynav.database.schema import CONFIG_PLANAR
@@ -140,7 +140,7 @@ def _vocabulary(vocabulary_array: np.ndarray | None) -> Vocabulary | None:
 
 
 def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
-                 vocabulary_array: np.ndarray | None = None) -> dict:
+                 vocabulary_array: np.ndarray | None = None, bgr: np.ndarray | None = None) -> dict:
     """Features of one image and their words. ``item``: ``{"image_id", "png": bytes}`` or
     ``{"image_id", "path": str}`` (then the PNG is encoded here and returned).
 
@@ -159,7 +159,7 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
         if bgr is None:
             raise InputError(f"cannot read image {item['path']}")
         png = returned_png = encode_png(bgr, image_name(iid))
-    bgr = decode_png(png, image_name(iid))  # features of exactly what is stored
+    bgr = png_pixels(png, bgr, image_name(iid))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
     words = image_words(feats, _vocabulary(vocabulary_array), config.index)
     return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
@@ -210,7 +210,7 @@ def render_extract_task(items: list[dict], build_settings: dict, whitening_array
         img = src.get(int(item["index"]))
         png = encode_png(img.bgr, image_name(int(item["image_id"])))
         out = extract_task({"image_id": item["image_id"], "png": png}, build_settings, whitening_arrays,
-                           vocabulary_array)
+                           vocabulary_array, bgr=img.bgr)
         out.update(png=png, K=np.asarray(img.K, np.float64), K_source=img.K_source, T_world_cam=img.T_world_cam,
                    source=img.source)
         results.append(out)

@@ -180,7 +180,7 @@ def nearest_descriptors(D2: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]
 
 #: Extra neighbours screened in float32 before the exact float64 ranking of
 #: :func:`_refine_nearest`.
-_SCREEN_EXTRA = 3
+_SCREEN_EXTRA = 1
 
 #: Rows of the distance matrix screened at a time (a block stays in the CPU's cache
 #: through its repeated argmin).
@@ -225,9 +225,10 @@ def nearest_neighbours(A: np.ndarray, B: np.ndarray, k: int) -> tuple[np.ndarray
     idx (n, k) int64)``, nearest first, ties to the smaller index.
 
     A float32 screen (:func:`_screen_nearest`, BLAS products by blocks of rows) keeps
-    ``k + 3`` candidates per row, ranked then by their float64 distances; the same
-    neighbours as the full float64 distance matrix unless float32 rounding moved a true
-    neighbour past three others (about 1e-6 relative: not seen on 540 database pairs).
+    ``k + 1`` candidates per row, ranked then by their float64 distances; the same
+    neighbours as the full float64 distance matrix unless float32 rounding (about 1e-6
+    relative) moved a true neighbour past two others at once: not seen on 540 database
+    pairs (identical matches).
     """
     k = min(int(k), len(B))
     idx = _screen_nearest(A, B, min(k + _SCREEN_EXTRA, len(B)))
@@ -240,7 +241,6 @@ def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchCon
     k = min(config.n_neighbors, len(fb))
     # nearest B descriptors of each A one and (mutual) nearest A descriptor of each B one
     dist, idx = nearest_neighbours(fa.descriptors, fb.descriptors, k)
-    back_all = nearest_neighbours(fb.descriptors, fa.descriptors, 1)[1][:, 0] if config.mutual else None
     first = idx[:, 0]
     # Nearest neighbour lying elsewhere: skip neighbours at the first one's location.
     gap = np.linalg.norm(fb.keypoints_px[idx] - fb.keypoints_px[first][:, None, :], axis=2)
@@ -253,7 +253,9 @@ def candidate_matches(fa: Features, fb: Features, config: MatchConfig = MatchCon
     ok = dist[:, 0] < config.ratio * d2
     pairs = np.stack([np.arange(len(fa)), first], axis=1)[ok]
     if config.mutual and len(pairs):
-        back = back_all[pairs[:, 1]]
+        # nearest A descriptor of each B one that a kept match uses (only those)
+        cols, inv = np.unique(pairs[:, 1], return_inverse=True)
+        back = nearest_neighbours(fb.descriptors[cols], fa.descriptors, 1)[1][:, 0][inv.reshape(-1)]
         gap_a = np.linalg.norm(fa.keypoints_px[back] - fa.keypoints_px[pairs[:, 0]], axis=1)
         pairs = pairs[gap_a <= config.distinct_radius * fa.scale[pairs[:, 0]]]
     return pairs.astype(np.int64)
