@@ -101,8 +101,8 @@ def bench(db_dir: str, n_pairs: int, seed: int, repeat_open: int, variants: list
                 print(f"  query [n_neighbors {v}] ({len(times)}/{len(pairs)} answered): median "
                       f"{1e3 * statistics.median(times):.0f} ms, max {1e3 * max(times):.0f} ms (CPU time of "
                       f"this process, all its threads: median {1e3 * statistics.median(cpu):.0f} ms, "
-                      f"max {1e3 * max(cpu):.0f} ms); links per chain {np.bincount(links).tolist()} (count of chains with 0, 1, 2... links); load "
-                      f"{os.getloadavg()[0]:.2f}")
+                      f"max {1e3 * max(cpu):.0f} ms); links per chain {np.bincount(links).tolist()} "
+                      f"(count of chains with 0, 1, 2... links); load {os.getloadavg()[0]:.2f}")
             for f in fails[:5]:
                 print(f"  failed {f}")
         img = imgs[pairs[0][0]]
