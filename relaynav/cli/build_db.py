@@ -118,7 +118,8 @@ def register(subparsers) -> None:
                       help="compute the stages on the Dask cluster at ADDRESS, e.g. tcp://host:8786")
     p.add_argument("--image-transport", choices=("auto", "bytes", "path"), default="auto",
                    help="how images reach the workers: PNG bytes, or paths on shared storage (folder "
-                        "sources only); auto: paths for --images with --workers, bytes otherwise")
+                        "sources only); auto: with --workers, paths for --images and each worker "
+                        "rendering its views for --scene; bytes otherwise")
     p.set_defaults(func=run)
 
 
