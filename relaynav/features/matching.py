@@ -145,18 +145,6 @@ def project_points(H_b_a: np.ndarray, x_a_px: np.ndarray) -> np.ndarray:
     return x[:, :2] / x[:, 2:3]
 
 
-def _squared_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(n, m) float64 squared Euclidean distances of the rows of A (n, d) and B (m, d)
-    (``|a|^2 + |b|^2 - 2 a.b``; may be slightly negative for coincident rows)."""
-    A = np.asarray(A, dtype=np.float64)
-    B = np.asarray(B, dtype=np.float64)
-    D = np.empty((len(A), len(B)))
-    with one_blas_thread():
-        np.matmul(-2.0 * A, B.T, out=D)
-    D += np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None, :]
-    return D
-
-
 def nearest_descriptors(D2: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """``(dist (n, k), idx (n, k))``: the k nearest columns of each row of a squared
     distance matrix (n, m), nearest first (ties to the smaller index), by repeated argmin.
