@@ -82,6 +82,8 @@ from relaynav.geometry.camera import intrinsics_from_fov
 #: Image file suffixes accepted by ``--images``.
 from relaynav.image_files import IMAGE_SUFFIXES  # every format OpenCV reads
 
+log = logging.getLogger(__name__)
+
 #: Units (images, pairs) per transaction of a build's writer.
 COMMIT_EVERY = 64
 
