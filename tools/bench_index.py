@@ -4,13 +4,15 @@ Usage::
 
     .venv/bin/python tools/bench_index.py [--sizes 100 300 1000] [--top-k 8] [--width 320 --height 240]
                                           [--workers 0,1,2] [--precision-queries 150] [--keep DIR]
+                                          [--image-transport render|bytes]
 
 For each number of workers (0: the serial build in this process, the default; N: a
 ``LocalCluster`` of N single-threaded processes, started once and reused for every size)
 and each size: a sweep of the poster-wall scene (seed 0) rendered at ``--width`` x
-``--height`` (one EGL simulator in this process, reused), built into a temporary
+``--height`` (one EGL simulator in this process, reused; with workers each worker renders
+its own views by default, ``--image-transport``), built into a temporary
 directory with the default settings. Prints per stage: images (render + features +
-storage), index (PCA + cKDTree + retrieval of every image's top-k), pairs (verification),
+storage), index (retrieval of every image's top-k), pairs (verification),
 total; images/s and pairs/s; the pairs verified against the ``n (n - 1) / 2`` of
 exhaustive matching; the speed-up of the whole build over 1 worker of the same size;
 and, with workers, the measured per-task costs (worker CPU milliseconds per image, per
@@ -20,8 +22,11 @@ builds it then opens the database (``ImageDatabase.open``, timed) and measures t
 retrieval precision@5 of ``--precision-queries`` evenly spaced database images (each left
 out of its own query): the share of their 5 best retrieved images whose footprint IoU
 with them exceeds 0.5 (ground truth from the stored poses, as tools/eval_database.py),
-and the retrieval time per query image. A final line fits the build cost exponent
-``total ~ n^e`` over the sizes (least squares in log-log). ``--keep DIR`` keeps each
+and the retrieval time per query image. Each row also gives the CPU seconds of this process
+per stage and in total (``cpu``: all its threads, what a machine shared with other jobs
+does not inflate as it does the wall times) and the workers' task CPU (``wcpu``). A final
+line fits the build cost exponent ``total ~ n^e`` over the sizes (least squares in
+log-log), of the wall times and of the CPU times. ``--keep DIR`` keeps each
 database as ``DIR/db<n>-w<workers>`` instead of deleting it. Runs with any relaynav that
 has ``build_database`` and ``ImageDatabase`` (the baseline too).
 Feature-extraction throughput itself is measured by tools/bench_features.py.
@@ -96,17 +101,30 @@ def main() -> None:
     ap.add_argument("--precision-queries", type=int, default=150,
                     help="query images of the precision measure (serial builds; 0: skip)")
     ap.add_argument("--keep", metavar="DIR", help="keep the databases in DIR instead of deleting them")
+    ap.add_argument("--image-transport", default="render", choices=("render", "bytes"),
+                    help="with workers: each worker renders its views (render, the default of build-db "
+                         "--workers) or the client renders and sends PNG bytes (bytes)")
     args = ap.parse_args()
     worker_counts = _parse_workers(args.workers)
+    transport = {}
+    if max(worker_counts) > 0:
+        from relaynav.database import distributed
+
+        # a relaynav whose workers cannot render sends PNG bytes (its only way for a sweep)
+        if args.image_transport in getattr(distributed, "IMAGE_TRANSPORTS", ()):
+            transport = {"image_transport": args.image_transport}
     config = BuildConfig(feature=FeatureConfig(max_keypoints=args.max_keypoints), top_k=args.top_k)
     scene = load_scene("poster-wall")
     sim = Simulator(scene, robot="free", width=args.width, height=args.height)
     print(f"renderer {sim.renderer_name}, {args.width}x{args.height}, top_k {args.top_k}, "
+          f"image transport {transport.get('image_transport', 'bytes') if max(worker_counts) > 0 else '-'}, "
           f"{os.cpu_count()} cores, load average at start {os.getloadavg()[0]:.2f}")
     print(f"{'workers':>7} {'n':>6} {'images s':>9} {'index s':>8} {'pairs s':>8} {'total s':>8} {'img/s':>7} "
           f"{'pairs/s':>8} {'pairs':>7} {'n(n-1)/2':>9} {'ratio':>7} {'edges':>6} {'speedup':>7} "
-          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5} {'open s':>6} {'P@5':>6} {'ret ms':>6}")
+          f"{'ms/img':>7} {'ms/query':>8} {'ms/pair':>8} {'load':>5} {'cpu img':>7} {'cpu idx':>7} {'cpu pair':>8} "
+          f"{'cpu s':>7} {'wcpu s':>7} {'open s':>6} {'P@5':>6} {'ret ms':>6}")
     totals: dict[tuple[int, int], float] = {}
+    cpu_totals: dict[tuple[int, int], float] = {}
     try:
         for w in worker_counts:
             cluster = client = None
@@ -125,18 +143,24 @@ def main() -> None:
                     try:
                         source = SweepSource(scene, count=n, seed=0, width=args.width, height=args.height,
                                              simulator=sim)
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         if client is None:
                             rep = build_database(source, tmp / "db", config, progress=False)
                             costs = ("-", "-", "-")
                         else:
                             rep = build_database_distributed(source, tmp / "db", config,
-                                                             progress=False, client=client)
+                                                             progress=False, client=client, **transport)
                             costs = (f"{1e3 * rep.image_task_cpu_s / max(rep.n_images_added, 1):.1f}",
                                      f"{1e3 * rep.retrieval_task_cpu_s / max(rep.n_images, 1):.1f}",
                                      f"{1e3 * rep.pair_task_cpu_s / max(rep.n_pairs_added, 1):.1f}")
                         total = time.perf_counter() - t0
+                        cpu_build = time.process_time() - c0  # this process, any relaynav
                         totals[(w, n)] = total
+                        # CPU seconds of this process per stage (a relaynav without them: nan)
+                        cpu = [getattr(rep, f"cpu_{k}_s", float("nan")) for k in ("images", "index", "pairs")] + [cpu_build]
+                        # and the workers' (task CPU summed over the stages)
+                        wcpu = sum(getattr(rep, f"{k}_task_cpu_s", 0.0) for k in ("image", "retrieval", "pair"))
+                        cpu_totals[(w, n)] = cpu[3] + wcpu
                         base = totals.get((1, n), totals.get((worker_counts[0], n)))
                         full = n * (n - 1) // 2
                         load = os.getloadavg()[0]
@@ -148,7 +172,8 @@ def main() -> None:
                               f"{rep.time_pairs_s:>8.1f} {total:>8.1f} {n / rep.time_images_s:>7.1f} "
                               f"{rep.n_pairs_tried / max(rep.time_pairs_s, 1e-9):>8.1f} {rep.n_pairs_tried:>7} "
                               f"{full:>9} {rep.n_pairs_tried / full:>7.3f} {rep.n_edges:>6} {base / total:>7.2f} "
-                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {load:>5.2f}{extra}", flush=True)
+                              f"{costs[0]:>7} {costs[1]:>8} {costs[2]:>8} {load:>5.2f} {cpu[0]:>7.1f} {cpu[1]:>7.1f} "
+                              f"{cpu[2]:>8.1f} {cpu[3]:>7.1f} {wcpu:>7.1f}{extra}", flush=True)
                     finally:
                         if not args.keep:
                             shutil.rmtree(tmp, ignore_errors=True)
@@ -159,7 +184,11 @@ def main() -> None:
             sizes = [n for n in args.sizes if (w, n) in totals]
             if len(sizes) >= 2:
                 e = np.polyfit(np.log(sizes), np.log([totals[(w, n)] for n in sizes]), 1)[0]
-                print(f"{w if w else 'serial':>7} build cost exponent over sizes {sizes}: {e:.2f}", flush=True)
+                cs = [n for n in sizes if np.isfinite(cpu_totals[(w, n)])]
+                ec = (np.polyfit(np.log(cs), np.log([cpu_totals[(w, n)] for n in cs]), 1)[0]
+                      if len(cs) >= 2 else float("nan"))
+                print(f"{w if w else 'serial':>7} build cost exponent over sizes {sizes}: {e:.2f} (wall), "
+                      f"{ec:.2f} (CPU of this process and the workers)", flush=True)
     finally:
         sim.close()
 

@@ -82,6 +82,8 @@ from relaynav.geometry.camera import intrinsics_from_fov
 #: Image file suffixes accepted by ``--images``.
 from relaynav.image_files import IMAGE_SUFFIXES  # every format OpenCV reads
 
+log = logging.getLogger(__name__)
+
 #: Units (images, pairs) per transaction of a build's writer.
 COMMIT_EVERY = 64
 
@@ -335,6 +337,12 @@ class BuildReport:
     time_pairs_s: float
     time_total_s: float
     skipped: tuple = ()   # (name, reason) of the source's unreadable files, left out
+    # CPU seconds of this process (all its threads: on a machine shared with other jobs
+    # the wall times above also count theirs); a distributed build's workers are not in them
+    cpu_images_s: float = 0.0
+    cpu_index_s: float = 0.0
+    cpu_pairs_s: float = 0.0
+    cpu_total_s: float = 0.0
 
 
 #: ``meta`` key of a sweep's scene file (absent for a built-in scene): where a resume finds it.
@@ -523,11 +531,21 @@ def image_words(features: Features, vocabulary: Vocabulary | None, index: IndexC
     return vocabulary.nearest_words(features.descriptors, index.query_words)
 
 
+def png_pixels(png: bytes, bgr: np.ndarray | None = None, what: str = "image") -> np.ndarray:
+    """The pixels of ``png`` as stored: ``bgr`` itself when it is the uint8 (H, W, 3) image
+    the PNG was encoded from (PNG is lossless: decoding gives it back, 1.7 ms of a 320x240
+    view saved), else the decoded PNG."""
+    if bgr is not None and bgr.dtype == np.uint8 and bgr.ndim == 3 and bgr.shape[2] == 3:
+        return bgr
+    return decode_png(png, what)
+
+
 def image_unit(image_id: int, png: bytes, config: BuildConfig, whitening: Whitening,
                vocabulary: Vocabulary | None, K: np.ndarray, K_source: str, source: str,
-               T_world_cam: np.ndarray | None) -> ImageUnit:
-    """Decode ``png``, extract its features and their words: the pure part of stage 1."""
-    bgr = decode_png(png, image_name(image_id))  # features of exactly what is stored
+               T_world_cam: np.ndarray | None, bgr: np.ndarray | None = None) -> ImageUnit:
+    """Extract the features of the image ``png`` stores (``bgr``: the pixels it was encoded
+    from, if at hand, :func:`png_pixels`) and their words: the pure part of stage 1."""
+    bgr = png_pixels(png, bgr, image_name(image_id))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
     return ImageUnit(image_id, png, bgr.shape[1], bgr.shape[0], K, K_source, source, T_world_cam, feats,
                      image_words(feats, vocabulary, config.index))
@@ -556,7 +574,7 @@ def _encode_and_extract(image_id: int, img: SourceImage, config: BuildConfig, wh
                         vocabulary: Vocabulary | None) -> ImageUnit:
     png = encode_png(img.bgr, image_name(image_id))
     return image_unit(image_id, png, config, whitening, vocabulary, img.K, img.K_source, img.source,
-                      img.T_world_cam)
+                      img.T_world_cam, bgr=img.bgr)
 
 
 def _verify_item(item: tuple, by_id: dict, config: MatchConfig) -> PairResult:
@@ -623,8 +641,7 @@ class SerialEngine:
     def candidate_pairs_words(self, ids: list[int], words: list[np.ndarray], vocabulary_size: int,
                               config: BuildConfig, progress: bool) -> dict:
         index = InvertedIndex(vocabulary_size, config.index)
-        for iid, w in zip(ids, words):
-            index.add(iid, w)
+        index.add_many(ids, words)
         return candidate_pairs(index, ids, words, config.top_k, progress)
 
     def candidate_pairs(self, ids: list[int], features: list[Features], mean: np.ndarray,
@@ -747,7 +764,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
     ``commit_every`` units (1 with a callback), in the same order whatever the engine:
     images by id, pairs as they come (their rows do not depend on the order), then the
     graph."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if int(commit_every) < 1:
         raise InputError(f"commit_every must be >= 1, got {commit_every}")
     every = 1 if callback is not None else int(commit_every)
@@ -796,7 +813,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                                     f"({len(stored_voc)} words stored, {vocabulary.size} in this relaynav)")
 
         # 1. images
-        t_img = time.perf_counter()
+        t_img, c_img = time.perf_counter(), time.process_time()
         have = set(store.image_ids())
         name_of = getattr(source, "name", None)
         if name_of is not None and have:
@@ -821,10 +838,10 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                             callback("image", added)
         finally:
             source.close()
-        t_img = time.perf_counter() - t_img
+        t_img, c_img = time.perf_counter() - t_img, time.process_time() - c_img
 
         # 2. index
-        t_idx = time.perf_counter()
+        t_idx, c_idx = time.perf_counter(), time.process_time()
         ids = store.image_ids()
         if len(ids) < 2:
             raise DatabaseError(f"a database needs at least 2 images, only {len(ids)} of the source's "
@@ -843,10 +860,10 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
             store.write_array("index_mean", mean)
             store.write_array("index_projection", projection)
             pairs = engine.candidate_pairs(ids, feats_all, mean, projection, config, progress)
-        t_idx = time.perf_counter() - t_idx
+        t_idx, c_idx = time.perf_counter() - t_idx, time.process_time() - c_idx
 
         # 3. pairs
-        t_pairs = time.perf_counter()
+        t_pairs, c_pairs = time.perf_counter(), time.process_time()
         tried = store.tried_pairs()
         by_id = dict(zip(ids, feats_all))
         todo_pairs = sorted((pair_id_from_image_ids(a, b), a, b, votes) for (a, b), votes in pairs.items()
@@ -861,7 +878,7 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
                     store.commit()
                     if callback is not None:
                         callback("pair", n_added)
-        t_pairs = time.perf_counter() - t_pairs
+        t_pairs, c_pairs = time.perf_counter() - t_pairs, time.process_time() - c_pairs
 
         # 4. graph
         edges = [(a, b, n, 1.0 / n) for a, b, n in store.verified_pairs() if n >= config.min_inliers]
@@ -870,7 +887,8 @@ def run_build(source, out_dir: str | Path, config: BuildConfig, resume: bool, pr
         localize_built_database(out_dir)
         return BuildReport(out_dir, len(ids), added, store.count("matches"), n_added,
                            store.count("two_view_geometries"), len(edges), t_img, t_idx, t_pairs,
-                           time.perf_counter() - t0, tuple(getattr(source, "skipped", ())))
+                           time.perf_counter() - t0, tuple(getattr(source, "skipped", ())),
+                           c_img, c_idx, c_pairs, time.process_time() - c0)
     finally:
         try:
             engine.close()

@@ -37,7 +37,15 @@ they return dicts of arrays. Images travel as
   source file itself, encodes the PNG and returns its bytes with the features (the
   client writes the file). Only for storage every worker sees at the same path; the
   default for a folder on a ``LocalCluster`` started here (same machine). Workers must
-  run the same OpenCV as the client, or the stored PNG bytes (not the pixels) may differ.
+  run the same OpenCV as the client, or the stored PNG bytes (not the pixels) may differ;
+- **rendered by the worker** (``image_transport="render"``, sweeps only): each worker
+  opens its own free-camera simulator (one per worker process, kept between tasks),
+  renders the view, encodes the PNG and returns it with the features, the view's K and
+  pose. The render (about 25 ms of CPU per 320x240 view with the software EGL renderer,
+  as much as the features) is then spread over the workers instead of being done by the
+  client alone, which otherwise bounds the images stage whatever the number of workers.
+  The default for a sweep on a ``LocalCluster`` started here. Workers need the renderer
+  the client would use (the same pixels: ``tests/test_distributed_build.py``).
 
 Determinism (the same database whatever the number of workers): image ids are the
 source indices + 1 and images are written in id order (results are buffered until their
@@ -67,8 +75,8 @@ import cv2
 import numpy as np
 
 from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, decode_png, encode_png, image_name, image_words,
-    run_build, verify_pair,
+    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, SweepSource, encode_png, image_name,
+    image_words, png_pixels, run_build, verify_pair,
 )
 from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary, merge_top
 from relaynav.database.schema import CONFIG_PLANAR
@@ -80,7 +88,7 @@ from relaynav.features import Features, Whitening, extract_features
 DASK_INSTALL_HINT = 'pip install "relaynav[dask]"'
 
 #: ``image_transport`` values.
-IMAGE_TRANSPORTS = ("auto", "bytes", "path")
+IMAGE_TRANSPORTS = ("auto", "bytes", "path", "render")
 
 
 class MissingDependencyError(RelaynavError):
@@ -132,7 +140,7 @@ def _vocabulary(vocabulary_array: np.ndarray | None) -> Vocabulary | None:
 
 
 def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
-                 vocabulary_array: np.ndarray | None = None) -> dict:
+                 vocabulary_array: np.ndarray | None = None, bgr: np.ndarray | None = None) -> dict:
     """Features of one image and their words. ``item``: ``{"image_id", "png": bytes}`` or
     ``{"image_id", "path": str}`` (then the PNG is encoded here and returned).
 
@@ -151,12 +159,62 @@ def extract_task(item: dict, build_settings: dict, whitening_arrays: dict,
         if bgr is None:
             raise InputError(f"cannot read image {item['path']}")
         png = returned_png = encode_png(bgr, image_name(iid))
-    bgr = decode_png(png, image_name(iid))  # features of exactly what is stored
+    bgr = png_pixels(png, bgr, image_name(iid))  # features of exactly what is stored
     feats = extract_features(bgr, config.feature, whitening)
     words = image_words(feats, _vocabulary(vocabulary_array), config.index)
     return {"image_id": iid, "png": returned_png, "width": int(bgr.shape[1]), "height": int(bgr.shape[0]),
             "features": features_to_arrays(feats), "words": None if words is None else words.astype(np.uint32),
             "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
+
+
+#: Per worker process: its simulator ((scene, width, height) -> Simulator: opening one
+#: costs about 2 s of CPU, kept for the next builds too) and the sweep it renders
+#: ((scene, count, seed, width, height) -> SweepSource on that simulator).
+_SIM_CACHE: dict[tuple, object] = {}
+_SWEEP_CACHE: dict[tuple, object] = {}
+
+
+def _worker_sweep(sweep: dict):
+    key = (sweep["scene"], int(sweep["count"]), int(sweep["seed"]), int(sweep["width"]), int(sweep["height"]))
+    src = _SWEEP_CACHE.get(key)
+    if src is None:
+        from relaynav.sim.scene import load_scene
+        from relaynav.sim.simulator import Simulator
+
+        sim_key = (key[0], key[3], key[4])
+        sim = _SIM_CACHE.get(sim_key)
+        if sim is None:
+            for old in _SIM_CACHE.values():  # one simulator per process (EGL is shared by a process)
+                old.close()
+            _SIM_CACHE.clear()
+            sim = _SIM_CACHE[sim_key] = Simulator(load_scene(key[0]), robot="free", width=key[3], height=key[4])
+        _SWEEP_CACHE.clear()
+        src = _SWEEP_CACHE[key] = SweepSource(sim.scene, key[1], key[2], key[3], key[4], simulator=sim)
+    return src
+
+
+def render_extract_task(items: list[dict], build_settings: dict, whitening_arrays: dict,
+                        vocabulary_array: np.ndarray | None, sweep: dict) -> dict:
+    """Render the sweep views ``item["index"]`` of ``items`` here (this worker's own
+    simulator), encode the PNGs the database will store, then :func:`extract_task` on each.
+
+    ``sweep``: ``SweepSource.settings()`` with ``scene`` the built-in name or the scene
+    file. Returns ``{"results": [...], "seconds", "cpu_seconds"}``, a result being
+    :func:`extract_task`'s dict with ``png`` (bytes) and the view's ``K``, ``K_source``,
+    ``T_world_cam`` and ``source``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    src = _worker_sweep(sweep)
+    results = []
+    for item in items:
+        img = src.get(int(item["index"]))
+        png = encode_png(img.bgr, image_name(int(item["image_id"])))
+        out = extract_task({"image_id": item["image_id"], "png": png}, build_settings, whitening_arrays,
+                           vocabulary_array, bgr=img.bgr)
+        out.update(png=png, K=np.asarray(img.K, np.float64), K_source=img.K_source, T_world_cam=img.T_world_cam,
+                   source=img.source)
+        results.append(out)
+    return {"results": results, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 #: Per worker process: the retrieval index of the current build (token, index).
@@ -232,8 +290,7 @@ def retrieve_words_task(token: str, shard: dict, vocabulary_size: int, build_set
     index = _SHARD_CACHE.get(token)
     if index is None:
         index = InvertedIndex(vocabulary_size, config.index)
-        for iid, w in zip(shard["image_ids"].tolist(), _payload_words(shard)):
-            index.add(iid, w)
+        index.add_many(shard["image_ids"].tolist(), _payload_words(shard))
         _SHARD_CACHE[token] = index
     hits = [(int(qid), index.retrieve(w, config.top_k, exclude_image_id=int(qid)))
             for qid, w in zip(queries["image_ids"].tolist(), _payload_words(queries))]
@@ -244,7 +301,7 @@ def clear_worker_cache() -> None:
     """Drop the cached retrieval index, shards and vocabulary of this worker process."""
     _INDEX_CACHE.clear()
     _SHARD_CACHE.clear()
-    _VOCABULARY_CACHE.clear()
+    _VOCABULARY_CACHE.clear()  # (the simulator and sweep are kept: see _SIM_CACHE)
 
 
 def verify_task(pairs: list[tuple[int, int, float]], image_ids: list[int], features: list[dict],
@@ -277,8 +334,13 @@ def _pair_result(r: dict) -> PairResult:
 
 
 def limit_threads() -> None:
-    """One OpenCV thread per worker process (workers are single-threaded processes)."""
+    """One thread per worker process (workers are single-threaded processes): OpenCV's,
+    and the software EGL renderer's (Mesa llvmpipe, ``LP_NUM_THREADS``, read when the
+    worker's first simulator starts; the same pixels with any number of threads)."""
+    import os
+
     cv2.setNumThreads(1)
+    os.environ["LP_NUM_THREADS"] = "1"
 
 
 # ------------------------------------------------------------------ the engine
@@ -323,15 +385,18 @@ class DaskEngine:
     (see the module doc). ``window``: images in flight (submitted, not yet stored)."""
 
     def __init__(self, client, image_transport: str = "bytes", window: int | None = None,
-                 query_chunk: int = 32, pair_chunk: int = 16):
-        if image_transport not in ("bytes", "path"):
-            raise InputError(f"image_transport must be 'bytes' or 'path', got {image_transport!r}")
+                 query_chunk: int = 32, pair_chunk: int = 16, render_chunk: int = 4):
+        if image_transport not in ("bytes", "path", "render"):
+            raise InputError(f"image_transport must be 'bytes', 'path' or 'render', got {image_transport!r}")
         if query_chunk < 1 or pair_chunk < 1:
             raise InputError(f"query_chunk and pair_chunk must be >= 1, got {query_chunk}, {pair_chunk}")
         self.client = client
         self.n_workers = max(1, len(client.scheduler_info().get("workers", {})))
         self.image_transport = image_transport
-        self.window = int(window) if window else 4 * self.n_workers
+        if render_chunk < 1:
+            raise InputError(f"render_chunk must be >= 1, got {render_chunk}")
+        self.render_chunk = int(render_chunk) if image_transport == "render" else 1
+        self.window = int(window) if window else max(4, 2 * self.render_chunk) * self.n_workers
         self.query_chunk, self.pair_chunk = int(query_chunk), int(pair_chunk)
         self.stats = {"image": TaskStats(), "retrieval": TaskStats(), "pair": TaskStats()}
         self._futures: set = set()  # held on the cluster, released when consumed
@@ -347,6 +412,12 @@ class DaskEngine:
             [voc] = self.client.scatter([vocabulary.to_array()], broadcast=True, hash=False)
             self._futures.add(voc)
         by_path = self.image_transport == "path" and isinstance(source, FolderSource)
+        sweep = None
+        if self.image_transport == "render":
+            if not isinstance(source, SweepSource):
+                raise InputError("image_transport 'render' is for a rendered sweep (--scene), not "
+                                 f"{source.describe()}")
+            sweep = dict(source.settings(), scene=source.scene_file or source.scene.name)
         meta: dict[int, tuple] = {}
         ready: dict[int, dict] = {}
         pending: set = set()
@@ -354,6 +425,14 @@ class DaskEngine:
         n_submitted = n_yielded = 0
         while n_yielded < len(order):
             while n_submitted < len(order) and n_submitted - n_yielded < self.window:
+                if sweep is not None:  # a chunk of consecutive views per task
+                    chunk = todo[n_submitted:n_submitted + self.render_chunk]
+                    items = [{"image_id": i + 1, "index": i} for i in chunk]
+                    fut = self.client.submit(render_extract_task, items, settings, wh, voc, sweep, pure=False)
+                    self._futures.add(fut)
+                    pending.add(fut)
+                    n_submitted += len(chunk)
+                    continue
                 i = todo[n_submitted]
                 iid = i + 1
                 if by_path:
@@ -371,10 +450,14 @@ class DaskEngine:
             while n_yielded < len(order) and order[n_yielded] in ready:
                 iid = order[n_yielded]
                 r = ready.pop(iid)
-                png, K, K_source, name, T = meta.pop(iid)
-                if png is None:
-                    png = r["png"]
-                    K, K_source = source.camera(r["width"], r["height"])
+                if sweep is not None:  # rendered by the worker
+                    png, K, K_source, T = r["png"], r["K"], r["K_source"], r["T_world_cam"]
+                    name = r["source"]
+                else:
+                    png, K, K_source, name, T = meta.pop(iid)
+                    if png is None:
+                        png = r["png"]
+                        K, K_source = source.camera(r["width"], r["height"])
                 n_yielded += 1
                 words = None if r["words"] is None else np.asarray(r["words"], np.int64)
                 yield ImageUnit(iid, png, r["width"], r["height"], K, K_source, name, T,
@@ -384,8 +467,10 @@ class DaskEngine:
                 for fut in done:
                     r = fut.result()
                     self._futures.discard(fut)
-                    self.stats["image"].add(1, r)
-                    ready[r["image_id"]] = r
+                    rs = r["results"] if "results" in r else [r]
+                    self.stats["image"].add(len(rs), r)
+                    for one in rs:
+                        ready[one["image_id"]] = one
         self._futures.clear()
 
     # stage 2 (vocabulary builds)
@@ -538,9 +623,10 @@ def build_database_distributed(source, out_dir: str | Path, config: BuildConfig 
         Address of an existing scheduler (``tcp://host:8786``).
     client : distributed.Client, optional
         An existing client (left open).
-    image_transport : {"auto", "bytes", "path"}
-        How images reach the workers (module doc); ``auto``: paths for a folder source on
-        a ``LocalCluster`` started here, PNG bytes otherwise.
+    image_transport : {"auto", "bytes", "path", "render"}
+        How images reach the workers (module doc); ``auto``: on a ``LocalCluster`` started
+        here, paths for a folder source and rendering in the workers for a sweep; PNG bytes
+        otherwise.
     query_chunk, pair_chunk : int
         Retrieval queries and pair verifications per task.
 
@@ -569,7 +655,9 @@ def build_database_distributed(source, out_dir: str | Path, config: BuildConfig 
         except (OSError, TimeoutError) as exc:
             raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}") from None
     if image_transport == "auto":
-        image_transport = "path" if cluster is not None and isinstance(source, FolderSource) else "bytes"
+        local = cluster is not None
+        image_transport = ("path" if local and isinstance(source, FolderSource) else
+                           "render" if local and isinstance(source, SweepSource) else "bytes")
     try:
         engine = DaskEngine(client, image_transport, query_chunk=query_chunk, pair_chunk=pair_chunk)
         rep = run_build(source, out_dir, config, resume, progress, callback, engine)
