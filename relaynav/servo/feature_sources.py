@@ -18,12 +18,90 @@ that is not measured is NaN, never a number.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, RelaynavError
 from relaynav.geometry.interpolation import smoothstep
 from relaynav.servo.controllers import ControlOutput, ServoGains, mean_distance_px
 from relaynav.servo.interaction import interaction_matrix, limit_twist
+
+
+@dataclass(frozen=True, eq=False)
+class LinkMatch:
+    """One link's points as the sources measure them (:func:`match_link`).
+
+    x_prev_px, x_next_px : (n, 2) the points in ``I_{i-1}`` and ``I_i``; G_prev_next : (3, 3)
+    the plane's collineation (``x_prev ~ G x_next``); on_plane : (n,) bool, the plane's
+    points (placed on G in ``I_{i-1}``), the others a surface off it (a block's).
+    """
+
+    x_prev_px: np.ndarray
+    x_next_px: np.ndarray
+    G_prev_next: np.ndarray
+    on_plane: np.ndarray
+
+
+#: residual (px) of a point's own alignment to the link's collineation under which it is the plane's
+LINK_PLANE_TOL_PX = 0.5
+
+
+def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
+    """The points of the link ``(I_{i-1}, I_i)``: a grid of ``I_i``'s textured pixels found in
+    ``I_{i-1}`` each by its own alignment, the plane's collineation fitted on them.
+
+    The SIFT collineation of the dominant plane predicts every point; the image ``I_i`` is
+    warped by it into ``I_{i-1}``'s view and each point aligned there by KLT (the patch as
+    ``I_{i-1}`` sees it: exact for the plane's points); the collineation is refitted
+    robustly on the alignments that agree with it within :data:`LINK_PLANE_TOL_PX` and the
+    warp-and-align repeated from it. Each alignment is local: a textured surface off the
+    plane (a block standing on it) cannot pull the plane's collineation, as it pulls one
+    photometric alignment of the whole view (measured on relief-blocks: 1.5-5 px off the
+    plane over the view with ECC, 0.1 px with this). The plane's points are placed on the
+    final collineation; the points off it are the SIFT matches of the other surfaces, each
+    refined by KLT and checked forward-backward
+    (:func:`relaynav.features.alignment.match_start_goal_dense` finds them the same way).
+
+    Raises :class:`DegenerateGeometryError` when the images share too little.
+    """
+    import cv2
+
+    from relaynav.features.alignment import (AlignConfig, _off_plane_points, align_points, apply_collineation,
+                                             fit_plane_collineation, grid_points, sift_collineation, to_gray,
+                                             visible_region)
+
+    cfg = cfg or AlignConfig()
+    gp, gn = to_gray(img_prev), to_gray(img_next)
+    G, _, (xn_sift, xp_sift, _) = sift_collineation(gn, gp, cfg, with_matches=True)  # x_prev ~ G x_next
+    xn = grid_points(gn, visible_region(G, gn.shape, gp.shape, cfg.border_px), cfg)
+    if len(xn) < cfg.min_matches:
+        raise DegenerateGeometryError(f"only {len(xn)} textured points of I_i are seen in I_(i-1)")
+    plane = np.zeros(len(xn), dtype=bool)
+    for k in range(passes):
+        x, ok = align_points(gn, gp, G, xn, cfg=cfg)
+        with np.errstate(invalid="ignore"):
+            res = np.linalg.norm(x - apply_collineation(G, xn), axis=1)
+        # the first pass from SIFT's collineation (within a pixel or two), the others from the fit's
+        near = ok & (res < (4.0 if k == 0 else 2.0) * LINK_PLANE_TOL_PX)
+        G_new, inl = fit_plane_collineation(xn[near], x[near], LINK_PLANE_TOL_PX)
+        if G_new is None:
+            raise DegenerateGeometryError(f"only {int(near.sum())} points of I_i align with the plane in I_(i-1)")
+        G = G_new
+        plane = np.zeros(len(xn), dtype=bool)
+        plane[np.flatnonzero(near)[inl]] = True
+    if plane.sum() < cfg.min_matches:
+        raise DegenerateGeometryError(f"only {int(plane.sum())} points of I_i are on the plane in I_(i-1)")
+    # the plane's region in I_i: a cell around each of its points; the off-plane points are
+    # SIFT matches farther than a KLT window from it
+    region = np.zeros(gn.shape, np.uint8)
+    for u, v in np.round(xn[plane]).astype(int):
+        cv2.circle(region, (int(u), int(v)), cfg.grid_cell_px, 1, -1)
+    xn_off, xp_off = _off_plane_points(gn, gp, G, region, xn_sift, xp_sift, cfg)
+    x_next = np.vstack([xn[plane], xn_off])
+    x_prev = np.vstack([apply_collineation(G, xn[plane]), xp_off])
+    on = np.concatenate([np.ones(int(plane.sum()), bool), np.zeros(len(xn_off), bool)])
+    return LinkMatch(x_prev, x_next, G, on)
 
 
 class WeightedPlannedController:
@@ -212,4 +290,4 @@ class SourceImageFeatures:
         return s, valid
 
 
-__all__ = ["SourceImageFeatures", "WeightedPlannedController"]
+__all__ = ["LINK_PLANE_TOL_PX", "LinkMatch", "SourceImageFeatures", "WeightedPlannedController", "match_link"]

@@ -182,6 +182,25 @@ def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relay
     return ctrl, feats, diagnostics, summary
 
 
+def _link_points(relay_path: str, relay_imgs):
+    """The chain's matched points (:class:`relaynav.planning.relay.RelayChainData`) between
+    consecutive images of ``relay_imgs`` (start, relays, goal), by the front end of the
+    servo of ``relay_path`` (see :func:`run_relay_task`)."""
+    from relaynav.planning.relay import RelayChainData
+
+    pairs = list(zip(relay_imgs[:-1], relay_imgs[1:]))
+    if relay_path == "optimal":
+        from relaynav.servo.feature_sources import match_link
+
+        links = [match_link(a, b) for a, b in pairs]
+        return RelayChainData(tuple(m.x_prev_px for m in links), tuple(m.x_next_px for m in links),
+                              G=tuple(m.G_prev_next for m in links), plane_mask=tuple(m.on_plane for m in links))
+    from relaynav.features.tracking import match_start_goal
+
+    links = [match_start_goal(a, b) for a, b in pairs]
+    return RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
+
+
 def _bend_where_needed(plan, ep, cfg, kinematics):
     """The optimal plan bent where the straight path lacks coverage or the arm cannot follow
     it (:func:`relaynav.planning.bends.bend_where_needed`). The goal's place in the world
@@ -216,9 +235,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     """
     from relaynav.database import ImageDatabase
     from relaynav.database.localization import NoConsistentChainError
-    from relaynav.features.tracking import match_start_goal
     from relaynav.planning.optimal_relay import plan_optimal_relay
-    from relaynav.planning.relay import RelayChainData, plan_relay
+    from relaynav.planning.relay import plan_relay
     if cfg.controller != "planned":
         raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")
     if cfg.features != "image":
@@ -269,14 +287,20 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
                                        K_hat, None, k_source=used)
 
-            # The database chose the images; the servo's own front end (Harris corners
-            # matched through a SIFT homography, the corners its tracker snaps to) gives
-            # each link's points, so that tracked and planned points are the same corners.
+            # The database chose the images; the servo's own front end gives each link's
+            # points, so that tracked and planned points are the same points. On the optimal
+            # path the sources are measured by warp-and-align against the source images
+            # (relaynav.servo.feature_sources): each link is the photometric (ECC) alignment
+            # of the plane, a grid of I_i's plane points placed on its collineation in
+            # I_{i-1}, and the points off the plane (a block's) matched apart from it
+            # (relaynav.features.alignment.match_start_goal_dense), the collineation and the
+            # plane points given to the chain as such. The paper's path tracks corners: its
+            # links are Harris corners matched through a SIFT homography, the corners its
+            # tracker snaps to.
             try:
-                links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
+                chain_data = _link_points(cfg.relay_path, relay_imgs)
             except DegenerateGeometryError as exc:
                 return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
-            chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
             try:
                 if cfg.relay_path == "optimal":
                     plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
