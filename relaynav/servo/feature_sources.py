@@ -47,6 +47,45 @@ class LinkMatch:
 LINK_PLANE_TOL_PX = 0.5
 
 
+#: grid (px) of the off-plane points kept: one per cell, dense enough to outline a block
+OFF_PLANE_CELL_PX = 6
+
+
+def _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg):
+    """``(x_next (k, 2), x_prev (k, 2))``: the surfaces off the plane (a block's top and
+    sides) in a link: the SIFT matches that the plane's collineation misses by more than
+    twice :data:`LINK_PLANE_TOL_PX` and the epipolar geometry of all matches keeps (a
+    wrong match is neither), at most one per :data:`OFF_PLANE_CELL_PX` cell, each refined
+    by KLT of ``I_i``'s patch warped by the plane's collineation from its SIFT position (a
+    block's top is parallel to the plane: the warp is its own up to the parallax) and
+    kept when it aligns back within ``fb_max_px``, agrees with SIFT within 2 px and stays
+    off the plane. Enough of them outline each block for the occlusion model
+    (:mod:`relaynav.planning.occlusion`)."""
+    import cv2
+
+    from relaynav.features.alignment import align_points, apply_collineation
+
+    none = np.zeros((0, 2)), np.zeros((0, 2))
+    if len(xn_sift) < 8:
+        return none
+    F, fm = cv2.findFundamentalMat(xn_sift, xp_sift, cv2.USAC_MAGSAC, 1.0, 0.999, 5000)
+    if F is None or F.shape != (3, 3):
+        return none
+    par = np.linalg.norm(apply_collineation(G, xn_sift) - xp_sift, axis=1)
+    cand = fm.ravel().astype(bool) & (par > 2.0 * LINK_PLANE_TOL_PX)
+    if not cand.any():
+        return none
+    xn, xp0 = xn_sift[cand], xp_sift[cand]
+    cell = (xn // OFF_PLANE_CELL_PX).astype(int)
+    _, first = np.unique(cell[:, 0] * 100000 + cell[:, 1], return_index=True)
+    xn, xp0 = xn[first], xp0[first]
+    x, ok = align_points(gn, gp, G, xn, xp0, cfg=cfg, check_back=np.ones(len(xn), bool))
+    with np.errstate(invalid="ignore"):
+        ok &= np.linalg.norm(x - xp0, axis=1) < 2.0
+        ok &= np.linalg.norm(x - apply_collineation(G, xn), axis=1) > 2.0 * LINK_PLANE_TOL_PX
+    return xn[ok], x[ok]
+
+
 def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
     """The points of the link ``(I_{i-1}, I_i)``: a grid of ``I_i``'s textured pixels found in
     ``I_{i-1}`` each by its own alignment, the plane's collineation fitted on them.
@@ -60,16 +99,12 @@ def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
     photometric alignment of the whole view (measured on relief-blocks: 1.5-5 px off the
     plane over the view with ECC, 0.1 px with this). The plane's points are placed on the
     final collineation; the points off it are the SIFT matches of the other surfaces, each
-    refined by KLT and checked forward-backward
-    (:func:`relaynav.features.alignment.match_start_goal_dense` finds them the same way).
+    refined by KLT and checked forward-backward (:func:`_off_plane_matches`).
 
     Raises :class:`DegenerateGeometryError` when the images share too little.
     """
-    import cv2
-
-    from relaynav.features.alignment import (AlignConfig, _off_plane_points, align_points, apply_collineation,
-                                             fit_plane_collineation, grid_points, sift_collineation, to_gray,
-                                             visible_region)
+    from relaynav.features.alignment import (AlignConfig, align_points, apply_collineation, fit_plane_collineation,
+                                             grid_points, sift_collineation, to_gray, visible_region)
 
     cfg = cfg or AlignConfig()
     gp, gn = to_gray(img_prev), to_gray(img_next)
@@ -92,12 +127,7 @@ def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
         plane[np.flatnonzero(near)[inl]] = True
     if plane.sum() < cfg.min_matches:
         raise DegenerateGeometryError(f"only {int(plane.sum())} points of I_i are on the plane in I_(i-1)")
-    # the plane's region in I_i: a cell around each of its points; the off-plane points are
-    # SIFT matches farther than a KLT window from it
-    region = np.zeros(gn.shape, np.uint8)
-    for u, v in np.round(xn[plane]).astype(int):
-        cv2.circle(region, (int(u), int(v)), cfg.grid_cell_px, 1, -1)
-    xn_off, xp_off = _off_plane_points(gn, gp, G, region, xn_sift, xp_sift, cfg)
+    xn_off, xp_off = _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg)
     x_next = np.vstack([xn[plane], xn_off])
     x_prev = np.vstack([apply_collineation(G, xn[plane]), xp_off])
     on = np.concatenate([np.ones(int(plane.sum()), bool), np.zeros(len(xn_off), bool)])
@@ -185,8 +215,10 @@ class SourceImageFeatures:
     measures them each frame against the source image itself, from the collineation of the
     last frames (:class:`relaynav.features.alignment.WarpAlignTracker`): no frame-to-frame
     drift, and a feature that left the view or failed once is measured again when it is
-    seen. Features that the first alignment finds off the source's plane are measured by
-    KLT alone; the others are placed on the refitted collineation.
+    seen. Every feature is a plane point, placed on the refitted collineation; one whose own
+    alignment the collineation does not explain (hidden by a block, or a surface's edge
+    crossing its patch) is not measured in that frame, never taken for a point off the
+    plane (it would then be measured by KLT alone, on whatever now covers it).
     """
 
     name = "image"
@@ -249,7 +281,7 @@ class SourceImageFeatures:
             return None, np.zeros(len(self.rows[r]), dtype=bool)
         tr = WarpAlignTracker(self.images[r], self.plan.x_source_px[self.rows[r]], pred, G, cfg=self.cfg,
                               first_is_measured=False)
-        _, found = tr.align(gray, G_pred=G, classify=True)
+        _, found = tr.align(gray, G_pred=G)
         return tr, found
 
     def measure(self, T_world_cam, frame=None, t_s=0.0):
