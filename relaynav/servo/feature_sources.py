@@ -51,7 +51,7 @@ LINK_PLANE_TOL_PX = 0.5
 OFF_PLANE_CELL_PX = 6
 
 
-def _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg):
+def _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg, x_plane=None):
     """``(x_next (k, 2), x_prev (k, 2))``: the surfaces off the plane (a block's top and
     sides) in a link: the SIFT matches that the plane's collineation misses by more than
     twice :data:`LINK_PLANE_TOL_PX` and the epipolar geometry of all matches keeps (a
@@ -83,7 +83,51 @@ def _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg):
     with np.errstate(invalid="ignore"):
         ok &= np.linalg.norm(x - xp0, axis=1) < 2.0
         ok &= np.linalg.norm(x - apply_collineation(G, xn), axis=1) > 2.0 * LINK_PLANE_TOL_PX
-    return xn[ok], x[ok]
+    xn, x = xn[ok], x[ok]
+    if len(xn) and x_plane is not None:
+        xn2, x2 = _grow_off_plane(gn, gp, G, F, xn, x, x_plane, cfg)
+        xn, x = np.vstack([xn, xn2]), np.vstack([x, x2])
+    return xn, x
+
+
+def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
+    """More points of the surfaces the off-plane matches ``(xn_seed, xp_seed)`` lie on: the
+    textured pixels of ``I_i`` (a grid of :data:`OFF_PLANE_CELL_PX` cells) away from the
+    plane's points ``x_plane`` and within 3 cells of a seed, each aligned by KLT from the
+    plane's prediction plus its nearest seed's parallax (a block's top moves as one), kept
+    when it aligns back, lies on its epipolar line within a pixel and stays off the plane,
+    else placed at its seed's parallax. A block is then outlined by its whole visible top
+    in ``I_i``, not by its few SIFT matches."""
+    import dataclasses
+
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from relaynav.features.alignment import align_points, apply_collineation, grid_points
+
+    h, w = gn.shape
+    mask = np.ones((h, w), np.uint8)
+    for u, v in np.round(x_plane).astype(int):
+        cv2.circle(mask, (int(u), int(v)), OFF_PLANE_CELL_PX, 0, -1)
+    cand = grid_points(gn, mask, dataclasses.replace(cfg, grid_cell_px=OFF_PLANE_CELL_PX, max_points=2000))
+    if not len(cand):
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    dist, idx = cKDTree(xn_seed).query(cand)
+    near = dist < 3 * OFF_PLANE_CELL_PX
+    cand, idx = cand[near], idx[near]
+    par = xp_seed - apply_collineation(G, xn_seed)
+    init = apply_collineation(G, cand) + par[idx]
+    x, ok = align_points(gn, gp, G, cand, init, cfg=cfg, check_back=np.ones(len(cand), bool))
+    with np.errstate(invalid="ignore"):
+        lines = np.column_stack([cand, np.ones(len(cand))]) @ F.T  # x_prev^T F x_next = 0
+        epi = np.abs(np.sum(lines * np.column_stack([x, np.ones(len(x))]), axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
+        ok &= (epi < 1.0) & (np.linalg.norm(x - init, axis=1) < 3.0)
+        ok &= np.linalg.norm(x - apply_collineation(G, cand), axis=1) > 2.0 * LINK_PLANE_TOL_PX
+    # the others (too little texture, a side of the block at another parallax): at their
+    # seed's parallax, where the block's top would put them; their only use is to outline
+    # the block (on the side of the camera for a side's pixel: the block then hides more,
+    # never less)
+    return cand, np.where(ok[:, None], x, init)
 
 
 def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
@@ -127,7 +171,7 @@ def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
         plane[np.flatnonzero(near)[inl]] = True
     if plane.sum() < cfg.min_matches:
         raise DegenerateGeometryError(f"only {int(plane.sum())} points of I_i are on the plane in I_(i-1)")
-    xn_off, xp_off = _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg)
+    xn_off, xp_off = _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg, x_plane=xn[plane])
     x_next = np.vstack([xn[plane], xn_off])
     x_prev = np.vstack([apply_collineation(G, xn[plane]), xp_off])
     on = np.concatenate([np.ones(int(plane.sum()), bool), np.zeros(len(xn_off), bool)])
@@ -204,6 +248,11 @@ class WeightedPlannedController:
                              goal_err, sat)
 
 
+#: a source's features are measured in a frame only when this many agree on its collineation
+#: (the least the tracker fits one on: relaynav.features.alignment.fit_plane_collineation)
+MIN_SOURCE_MEASURED = 8
+
+
 class SourceImageFeatures:
     """Measures the features of every source image whose weight is, or is about to be, non-zero.
 
@@ -218,18 +267,25 @@ class SourceImageFeatures:
     seen. Every feature is a plane point, placed on the refitted collineation; one whose own
     alignment the collineation does not explain (hidden by a block, or a surface's edge
     crossing its patch) is not measured in that frame, never taken for a point off the
-    plane (it would then be measured by KLT alone, on whatever now covers it).
+    plane (it would then be measured by KLT alone, on whatever now covers it). The bound is
+    tight (``fit_tol_px``: an alignment within twice it of the refitted collineation; 99 %
+    of the visible features' alignments are within 0.5 px, measured on relief-blocks) so
+    that a feature hidden by a block, whose KLT wanders on the block's texture, is seldom
+    taken; and a source is measured only in a frame where at least
+    :data:`MIN_SOURCE_MEASURED` of its features agree on one collineation (fewer cannot
+    check each other: KLT alone, gated by the prediction, follows whatever is there).
     """
 
     name = "image"
 
     def __init__(self, plan, duration_s: float, source_images, start_frame_rgb, lead_s: float = 0.5,
-                 tracker_config=None, find_radius_px: float = 4.0):
+                 tracker_config=None, find_radius_px: float = 4.0, fit_tol_px: float = 0.25):
         import dataclasses
 
         from relaynav.features.alignment import AlignConfig, WarpAlignTracker
 
-        self.cfg = dataclasses.replace(tracker_config or AlignConfig(), gate_px=float(find_radius_px))
+        self.cfg = dataclasses.replace(tracker_config or AlignConfig(), gate_px=float(find_radius_px),
+                                       fit_tol_px=float(fit_tol_px))
         self.plan, self.duration_s, self.lead_s = plan, float(duration_s), float(lead_s)
         self.images = list(source_images)
         if len(self.images) != plan.n_sources:
@@ -301,8 +357,9 @@ class SourceImageFeatures:
             if tr is not None and found.any():
                 self.trackers[r] = tr
                 fresh.add(r)
-                s[self.rows[r]] = np.where(found[:, None], tr.pts, np.nan)
-                valid[self.rows[r]] = found
+                if found.sum() >= MIN_SOURCE_MEASURED:
+                    s[self.rows[r]] = np.where(found[:, None], tr.pts, np.nan)
+                    valid[self.rows[r]] = found
         for r in [r for r in self.trackers if r not in need]:
             self.lost[r] = dict(self.trackers[r].lost)
             del self.trackers[r]  # weight back to zero: stop measuring (found again if it rises)
@@ -318,8 +375,9 @@ class SourceImageFeatures:
                 x, v = tr.align(gray, G_pred=G_plan)
             else:
                 x, v = tr.measure(T_world_cam, frame)
-            s[self.rows[r]], valid[self.rows[r]] = x, v
+            if v.sum() >= MIN_SOURCE_MEASURED:
+                s[self.rows[r]], valid[self.rows[r]] = x, v
         return s, valid
 
 
-__all__ = ["LINK_PLANE_TOL_PX", "LinkMatch", "SourceImageFeatures", "WeightedPlannedController", "match_link"]
+__all__ = ["LINK_PLANE_TOL_PX", "LinkMatch", "MIN_SOURCE_MEASURED", "SourceImageFeatures", "WeightedPlannedController", "match_link"]
