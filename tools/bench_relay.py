@@ -7,19 +7,21 @@ start-to-goal path and/or the paper's path through the relays, on the same pairs
 pair and in summary: success, relays, path length and rotation travelled against the
 straight distance and the geodesic angle, the camera centre's distance from the line,
 the tracking error, the final image error and the final pose error against the
-simulator's ground truth. Every failure is named with its reason, every bend of an
-optimal path with its own (the interval lacking coverage, the joint near its limit, the
+simulator's ground truth; on a scene with blocks, the features used while a block hides
+them (ray casting against the scene's boxes). Every failure is named with its reason,
+every bend of an optimal path with its own (the interval lacking coverage, the joint near its limit, the
 links touching).
 
 ``--hole U V R`` leaves a region of the sweep out of the database: the images whose
 optical axis meets the plane within R m of the plane point (U, V) (offsets along the
 plane's u and v axes from its centre, as the sweep's) are excluded from every query.
-``--no-bends`` keeps the optimal path straight (to compare); ``--relief`` plans the links'
-off-plane points and lets the blocks they show hide the plane points behind them.
+``--no-bends`` keeps the optimal path straight (to compare); ``--no-relief`` plans the plane's
+points only (by default the links' off-plane points are planned too and the blocks they show
+hide the plane points behind them).
 
     python tools/bench_relay.py --db DB_DIR [--scene poster-wall] [--pairs 30] [--seed 1]
         [--path optimal,relays] [--workers 2] [--k-error 0.3 --k-source db] [--out R.json]
-        [--hole 0 0.025 0.15] [--no-bends] [--relief]
+        [--hole 0 0.025 0.15] [--no-bends] [--no-relief]
 """
 
 from __future__ import annotations
@@ -97,6 +99,51 @@ def hole_image_ids(db_dir, scene_name: str, u_m: float, v_m: float, radius_m: fl
     return sorted(out)
 
 
+def _slab(o, d, T_world_box, half):
+    """(n,) entry parameter of the rays ``o + s d`` (o (3,), d (n, 3)) into a box (inf: missed)."""
+    R, c = T_world_box[:3, :3], T_world_box[:3, 3]
+    ob, db = (o - c) @ R, d @ R
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - ob) / db, (half - ob) / db
+    near = np.nanmax(np.minimum(t1, t2), axis=1)
+    far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.where((near <= far) & (far > 0), np.maximum(near, 0.0), np.inf)
+
+
+def hidden_features_used(scene, r, db_dir, T_world_start, T_world_goal, inset_m: float = 0.0):
+    """``(used while hidden, hidden on the way)``: feature x steps of an optimal-path run whose
+    feature a block hides (the segment from the camera to its physical point crosses one of
+    the scene's boxes, shrunk by ``inset_m``), used with weight > 0 / in all. A feature's
+    physical point: the first scene point (plane or box) on the ray of its pixel in its source
+    image, from the true poses (start, goal, the database's stored ones). Evaluation only."""
+    from relaynav.database import ImageDatabase
+
+    plan = r.plan
+    with ImageDatabase.open(db_dir) as db:
+        poses = [T_world_start] + [db.images[i].T_world_cam for i in r.relay_ids] + [T_world_goal]
+    K_inv = np.linalg.inv(np.asarray(r.K_hat, float))
+    P = np.full((plan.n_points, 3), np.nan)
+    n, p0 = scene.plane_normal_world, scene.plane_point_world
+    for k, T in enumerate(poses):
+        rows = np.flatnonzero(plan.source_of == k)
+        d = (np.column_stack([plan.x_source_px[rows], np.ones(len(rows))]) @ K_inv.T) @ T[:3, :3].T
+        t = (p0 - T[:3, 3]) @ n / (d @ n)
+        for b in scene.blocks:
+            t = np.minimum(t, _slab(T[:3, 3], d, b.T_world_block, b.size_m / 2))
+        P[rows] = T[:3, 3] + t[:, None] * d
+    used = np.all(np.isfinite(r.servo.s_star_px), axis=2)
+    n_used = n_all = 0
+    for k, T in enumerate(r.servo.T_world_cam):
+        d = P - T[:3, 3]
+        s = np.full(len(P), np.inf)
+        for b in scene.blocks:
+            s = np.minimum(s, _slab(T[:3, 3], d, b.T_world_block, b.size_m / 2 - inset_m))
+        hidden = s < 1.0 - 1e-6
+        n_all += int(hidden.sum())
+        n_used += int(np.sum(hidden & used[k]))
+    return n_used, n_all
+
+
 def run_one(job):
     """One relay run (in a worker process): the metrics of the run and its path against the truth."""
     k, goal, disp, straight, path, db, scene, k_error, k_source, exclude, bends, relief = job
@@ -125,6 +172,17 @@ def run_one(job):
     if r.servo is not None and len(r.servo.t_s) > 1:
         Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
         row["rotation_travelled_deg"] = float(np.degrees(np.sum((Rs[:-1].inv() * Rs[1:]).magnitude())))
+    if path == "optimal" and r.plan is not None and r.servo is not None:
+        from relaynav.sim.scene import load_scene
+        from relaynav.tasks.config import pose_from_6
+
+        sc = load_scene(scene)
+        if sc.blocks:
+            T_goal = pose_from_6(goal, "goal pose")
+            T_start = T_goal @ pose_from_6(disp, "displacement")
+            row["hidden_used"], row["hidden_on_the_way"] = hidden_features_used(sc, r, db, T_start, T_goal)
+            row["hidden_used_1mm"] = hidden_features_used(sc, r, db, T_start, T_goal, inset_m=1e-3)[0]
+            row["hidden_used_2mm"] = hidden_features_used(sc, r, db, T_start, T_goal, inset_m=2e-3)[0]
     if path == "optimal" and r.plan_diagnostics:
         row["covered_everywhere"] = r.plan_diagnostics.get("covered_everywhere")
         row["blocks"] = len(r.plan_diagnostics.get("blocks") or [])
@@ -154,8 +212,8 @@ def main() -> None:
     ap.add_argument("--hole", type=float, nargs=3, metavar=("U", "V", "R"),
                     help="leave out the database images aimed within R m of the plane point (U, V) m")
     ap.add_argument("--no-bends", action="store_true", help="keep the optimal path straight")
-    ap.add_argument("--relief", action="store_true",
-                    help="plan the off-plane points and let the blocks hide the points behind them")
+    ap.add_argument("--relief", action=argparse.BooleanOptionalAction, default=True,
+                    help="plan the off-plane points and let the blocks hide the points behind them (default)")
     args = ap.parse_args()
     import multiprocessing as mp
 
@@ -211,6 +269,11 @@ def main() -> None:
             rel = {r["pair"]: r for r in rows if r["path"] == "relays" and r["status"] == "converged"}
             for r in [r for r in ok if r.get("bent") and r["pair"] in rel]:
                 print(f"  pair {r['pair']}: bent path {r['path_m']:.3f} m, relays path {rel[r['pair']]['path_m']:.3f} m")
+        if any("hidden_used" in r for r in rp):
+            print(f"  features used while a block hides them (feature x steps, ray casting): "
+                  f"{sum(r.get('hidden_used', 0) for r in rp)} of {sum(r.get('hidden_on_the_way', 0) for r in rp)} "
+                  f"hidden on the way; hidden by more than 1 mm: {sum(r.get('hidden_used_1mm', 0) for r in rp)}, "
+                  f"2 mm: {sum(r.get('hidden_used_2mm', 0) for r in rp)}")
         for key, label in (("length_ratio", "path length / straight distance"),
                            ("rotation_excess_deg", "rotation travelled - geodesic angle (deg)"),
                            ("deviation", "camera centre off the line (fraction of the distance)"),

@@ -90,6 +90,54 @@ def block_prisms(X_goal, n, rows, margin: float = DEFAULT_MARGIN, min_height: fl
     return tuple(out)
 
 
+def seen_prisms(X_goal, n, rows, seen, cameras, margin: float = DEFAULT_MARGIN, max_rounds: int = 50) -> tuple:
+    """The prisms of the off-plane features ``rows`` that hide no feature from the camera that
+    saw it: ``seen`` (k,) rows of features each seen by camera ``cameras`` (k, 3) (centres,
+    units of d^f), e.g. every plane point from its own source camera.
+
+    A wrong off-plane point (a plane pixel taken for a block's, a depth gone astray) widens
+    its block's hull over the plane; the views themselves say where it cannot be. While a
+    prism hides a feature from the camera that saw it, the prism's point nearest to that
+    segment is dropped (for up to 8 segments at once) and the prisms built again (at most
+    ``max_rounds`` times).
+    """
+    rows = np.asarray(rows, dtype=int)
+    seen = np.asarray(seen, dtype=int)
+    cameras = np.asarray(cameras, dtype=float).reshape(-1, 3)
+    for _ in range(max_rounds):
+        prisms = block_prisms(X_goal, n, rows, margin=margin)
+        drop = set()
+        for pr in prisms:
+            w = _segment_weights(pr, X_goal[seen], cameras, margin)
+            bad = np.flatnonzero(w < 0.5)
+            # the prism's point nearest to each offending segment (a few at a time)
+            P = X_goal[pr.rows]
+            for k in bad[:: max(1, len(bad) // 8)]:
+                c, y = cameras[k], X_goal[seen[k]]
+                u = np.clip((P - c) @ (y - c) / max(float((y - c) @ (y - c)), 1e-300), 0.0, 1.0)
+                dist = np.linalg.norm(P - (c + u[:, None] * (y - c)), axis=1)
+                drop.add(int(pr.rows[int(np.argmin(dist))]))
+        if not drop:
+            return prisms
+        rows = np.setdiff1d(rows, np.fromiter(drop, int))
+    return block_prisms(X_goal, n, rows, margin=margin)
+
+
+def _segment_weights(pr, Y, C, margin):
+    """(k,) occlusion weight of prism ``pr`` on the segments from ``C`` (k, 3) to ``Y`` (k, 3)."""
+    D = Y - C
+    num = pr.b[None, :] - C @ pr.A.T
+    den = D @ pr.A.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sv = num / den
+    lo = np.where(den < 0, sv, -np.inf).max(axis=1)
+    hi = np.where(den > 0, sv, np.inf).min(axis=1)
+    never = np.any((np.abs(den) < 1e-15) & (num < 0), axis=1)
+    inside = np.where(never, 0.0, np.maximum(np.clip(hi, 0, 1) - np.clip(lo, 0, 1), 0.0)) * np.linalg.norm(D, axis=1)
+    u = np.clip(inside / margin, 0.0, 1.0)
+    return 1.0 - u * u * (3.0 - 2.0 * u)
+
+
 def occlusion_weights(prisms, X_goal, c, margin: float = DEFAULT_MARGIN) -> np.ndarray:
     """(m, n_feat) weights in [0, 1] of features ``X_goal`` (n_feat, 3) seen from camera
     centres ``c`` (m, 3): 0 where the segment to the feature runs ``margin`` or more
@@ -116,4 +164,4 @@ def occlusion_weights(prisms, X_goal, c, margin: float = DEFAULT_MARGIN) -> np.n
     return w
 
 
-__all__ = ["DEFAULT_MARGIN", "Prism", "block_prisms", "occlusion_weights"]
+__all__ = ["DEFAULT_MARGIN", "Prism", "block_prisms", "occlusion_weights", "seen_prisms"]

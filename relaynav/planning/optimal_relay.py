@@ -326,7 +326,8 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
         from their scaled depths (spec section 8, off-plane points): estimated on the pair
         ``(I_{i-1}, I_i)`` in units of its plane distance ``d_i`` and brought to the goal
         frame with ``d_i / d^f = 1 - n^T c̄_i`` (spec section 4); the blocks they show
-        then hide the features behind them (:mod:`relaynav.planning.occlusion`).
+        then hide the features behind them (:mod:`relaynav.planning.occlusion`), except
+        from the camera that saw a feature (:func:`relaynav.planning.occlusion.seen_prisms`).
 
     Raises
     ------
@@ -366,10 +367,12 @@ def plan_optimal_relay(chain: RelayChainData, K, d_goal: float = 1.0, criterion:
     X, src, xs = np.vstack(X)[order], np.concatenate(src)[order], np.vstack(xs)[order]
     prisms = ()
     if on_plane is not None:
-        from relaynav.planning.occlusion import block_prisms
+        from relaynav.planning.occlusion import seen_prisms
 
         on_plane = on_plane[order]
-        prisms = block_prisms(X, poses.n, np.flatnonzero(~on_plane))
+        # every plane point is seen from its own source camera: no block hides it there
+        plane_rows = np.flatnonzero(on_plane)
+        prisms = seen_prisms(X, poses.n, np.flatnonzero(~on_plane), plane_rows, poses.c[src[plane_rows]])
     return OptimalRelayPlan(
         K=K, d_goal=float(d_goal), criterion=criterion, R0=poses.R[0], c0_scaled=poses.c[0], n=poses.n,
         X_goal=X, source_of=src, x_source_px=xs, on_plane=on_plane, prisms=prisms,

@@ -95,9 +95,8 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
     textured pixels of ``I_i`` (a grid of :data:`OFF_PLANE_CELL_PX` cells) away from the
     plane's points ``x_plane`` and within 3 cells of a seed, each aligned by KLT from the
     plane's prediction plus its nearest seed's parallax (a block's top moves as one), kept
-    when it aligns back, lies on its epipolar line within a pixel and stays off the plane,
-    else placed at its seed's parallax. A block is then outlined by its whole visible top
-    in ``I_i``, not by its few SIFT matches."""
+    when it aligns back, lies on its epipolar line within a pixel and stays off the plane.
+    A block is then outlined by its textured top, not by its few SIFT matches."""
     import dataclasses
 
     import cv2
@@ -123,11 +122,7 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
         epi = np.abs(np.sum(lines * np.column_stack([x, np.ones(len(x))]), axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
         ok &= (epi < 1.0) & (np.linalg.norm(x - init, axis=1) < 3.0)
         ok &= np.linalg.norm(x - apply_collineation(G, cand), axis=1) > 2.0 * LINK_PLANE_TOL_PX
-    # the others (too little texture, a side of the block at another parallax): at their
-    # seed's parallax, where the block's top would put them; their only use is to outline
-    # the block (on the side of the camera for a side's pixel: the block then hides more,
-    # never less)
-    return cand, np.where(ok[:, None], x, init)
+    return cand[ok], x[ok]
 
 
 def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:

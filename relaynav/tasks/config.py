@@ -50,7 +50,9 @@ class TaskConfig:
         arm cannot follow it (:mod:`relaynav.planning.bends`); False keeps it straight.
     relay_relief : on the optimal path, plan the links' off-plane points from their depths
         and let the blocks they show hide the plane's points behind them
-        (:mod:`relaynav.planning.occlusion`); the servo tracks the plane's points.
+        (:mod:`relaynav.planning.occlusion`); the servo tracks the plane's points. On by
+        default: on a planar scene the links have no off-plane points, and the plan is the
+        same as without it.
     v_max, w_max : camera speed limits, m/s and rad/s.
     faults : ``KIND=VALUE`` strings of the faults injected into the run (``occlusion=0.3``,
         ``dropout=0.1``, ``latency=2``, ``noise=5``, ``light=0.2``; :mod:`relaynav.sim.faults`),
@@ -83,7 +85,7 @@ class TaskConfig:
     k_db: str | None = None
     relay_path: str = "optimal"
     relay_bends: bool = True
-    relay_relief: bool = False
+    relay_relief: bool = True
     goal_image: str | None = None
     start_pose: tuple | None = None
     # self-calibration on the way (relaynav/tasks/self_calibrating.py): "off", "auto", "explore"

@@ -39,7 +39,11 @@ MAX_REROUTES = 3
 
 @dataclass(frozen=True)
 class RelayTaskResult:
-    """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures."""
+    """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures.
+
+    ``plan``: the plan the servo followed (None without one); ``relay_ids``: the database
+    ids of its relay images, in the chain's order (start and goal excluded).
+    """
 
     metrics: RunMetrics
     message: str
@@ -52,6 +56,8 @@ class RelayTaskResult:
     log_path: Path | None
     servo: object = None
     k_source: str = "user"
+    plan: object = None
+    relay_ids: tuple = ()
 
     def to_dict(self) -> dict:
         d = self.metrics.to_dict()
@@ -148,6 +154,8 @@ def arm_path_check(kinematics, T_world_goal):
     T_wg = np.asarray(T_world_goal, dtype=float)
 
     def check(T_goal_cam, q_rad):
+        if q_rad is None:  # the segment before this one ended where the arm cannot reach
+            return ArmVerdict(False, ("the arm does not reach the segment's start",), None)
         chk = check_arm_path(kinematics, T_wg @ T_goal_cam, q_rad)
         return ArmVerdict(chk.ok, tuple(i.describe() for i in chk.issues), chk.q_end)
 
@@ -348,7 +356,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             chain_info = {**chain_info, "handover_found": feats.handover_found,
                           "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
         return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, diagnostics,
-                               duration, K_hat, Path(log_path) if log_path else None, res, k_source=used)
+                               duration, K_hat, Path(log_path) if log_path else None, res, k_source=used, plan=plan,
+                               relay_ids=tuple(int(i) for i in relay_ids))
 
 
 __all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "arm_path_check", "run_relay_task"]

@@ -1,0 +1,104 @@
+"""Relay navigation on the non-planar scene: blocks standing on the poster.
+
+A small relief-blocks database is rendered and indexed; a relay run along the optimal path
+(relief on by default: the links' off-plane points outline the blocks, which hide the plane's
+points behind them) must reach the goal pose and never use a feature while a block hides it.
+
+Ground truth, independent of the planner: the simulator's camera poses and the scene's own
+geometry, its plane and its boxes (``Scene.blocks``). Each feature's physical point is where
+the ray through its pixel in its source image first meets the scene (ray casting against the
+plane and the boxes); it is hidden from a camera when the segment from the camera centre to
+it passes through a box.
+"""
+
+import numpy as np
+import pytest
+
+from relaynav.database import ImageDatabase
+from relaynav.database.build import BuildConfig, SweepSource, build_database
+from relaynav.sim.scene import load_scene, sweep_pose
+from relaynav.tasks import TaskConfig
+from relaynav.tasks.relay import run_relay_task
+
+SCENE = "relief-blocks"
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reliefdb") / "db"
+    src = SweepSource(SCENE, count=40, seed=0)
+    try:
+        build_database(src, out, BuildConfig(), progress=False)
+    finally:
+        src.close()
+    return out
+
+
+def _slab(o, d, centre_T, half):
+    """(n,) entry parameter of rays ``o + s d`` (o (3,), d (n, 3)) into a box (inf: missed)."""
+    R, c = centre_T[:3, :3], centre_T[:3, 3]
+    ob, db_ = (o - c) @ R, d @ R
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - ob) / db_, (half - ob) / db_
+    near = np.nanmax(np.minimum(t1, t2), axis=1)
+    far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.where((near <= far) & (far > 0), np.maximum(near, 0.0), np.inf)
+
+
+def physical_points(scene, K, T_world_cam, x_px):
+    """(n, 3) first scene point on the ray of each pixel (the plane or a box face)."""
+    d = (np.column_stack([x_px, np.ones(len(x_px))]) @ np.linalg.inv(K).T) @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    n, p0 = scene.plane_normal_world, scene.plane_point_world
+    t = (p0 - o) @ n / (d @ n)
+    for b in scene.blocks:
+        t = np.minimum(t, _slab(o, d, b.T_world_block, b.size_m / 2))
+    return o + t[:, None] * d
+
+
+def hidden_by_blocks(scene, c_world, P_world, inset_m=0.0):
+    """(n,) the segment from the camera centre to each point passes through a box (each box
+    shrunk by ``inset_m`` on every side: hidden by more than that)."""
+    d = P_world - c_world
+    s = np.full(len(P_world), np.inf)
+    for b in scene.blocks:
+        s = np.minimum(s, _slab(c_world, d, b.T_world_block, b.size_m / 2 - inset_m))
+    return s < 1.0 - 1e-6
+
+
+def test_relief_relay_run_reaches_the_goal_and_uses_no_hidden_feature(db):
+    scene = load_scene(SCENE)
+    # start and goal low over opposite sides of the blocks (their footprints do not overlap)
+    T_goal = sweep_pose(scene, -0.12, 0.02, 0.3, 5.0, 30.0, 20.0)
+    T_start = sweep_pose(scene, 0.12, 0.0, 0.3, 5.0, 200.0, -40.0)
+    from relaynav.geometry.rotations import rotvec_from_matrix
+
+    def six(T):
+        return tuple(map(float, np.concatenate([T[:3, 3], np.degrees(rotvec_from_matrix(T[:3, :3]))])))
+
+    cfg = TaskConfig(scene=SCENE, goal_pose=six(T_goal), start_pose=six(T_start), features="image", robot="free",
+                     max_time_s=40.0)
+    r = run_relay_task(cfg, db)
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert r.relays >= 1
+    assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
+    plan = r.plan
+    assert len(plan.prisms) >= 1   # the blocks were seen
+    # every source's pose from the simulator and the database's stored (true) poses
+    with ImageDatabase.open(db) as dbh:
+        poses = [T_start] + [dbh.images[i].T_world_cam for i in r.relay_ids] + [T_goal]
+    assert len(poses) == plan.n_sources
+    K = np.array(r.K_hat)
+    P = np.full((plan.n_points, 3), np.nan)
+    for k, T in enumerate(poses):
+        rows = plan.source_of == k
+        P[rows] = physical_points(scene, K, T, plan.x_source_px[rows])
+    used = np.all(np.isfinite(r.servo.s_star_px), axis=2)  # the law's weight > 0
+    n_hidden_on_the_way = n_used_hidden = 0
+    for k, T in enumerate(r.servo.T_world_cam):
+        hidden = hidden_by_blocks(scene, T[:3, 3], P, inset_m=1e-3)
+        n_hidden_on_the_way += int(hidden.sum())
+        n_used_hidden += int(np.sum(hidden & used[k]))
+    assert n_hidden_on_the_way > 0     # the blocks do hide features of the plan on the way
+    assert n_used_hidden == 0
