@@ -95,8 +95,10 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
     textured pixels of ``I_i`` (a grid of :data:`OFF_PLANE_CELL_PX` cells) away from the
     plane's points ``x_plane`` and within 3 cells of a seed, each aligned by KLT from the
     plane's prediction plus its nearest seed's parallax (a block's top moves as one), kept
-    when it aligns back, lies on its epipolar line within a pixel and stays off the plane.
-    A block is then outlined by its textured top, not by its few SIFT matches."""
+    when it aligns back, lies on its epipolar line within a pixel and stays off the plane;
+    the others whose patch does not align on the plane either are placed at their seed's
+    parallax. A block is then outlined by its top as ``I_i`` sees it, not by its few SIFT
+    matches."""
     import dataclasses
 
     import cv2
@@ -122,7 +124,16 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
         epi = np.abs(np.sum(lines * np.column_stack([x, np.ones(len(x))]), axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
         ok &= (epi < 1.0) & (np.linalg.norm(x - init, axis=1) < 3.0)
         ok &= np.linalg.norm(x - apply_collineation(G, cand), axis=1) > 2.0 * LINK_PLANE_TOL_PX
-    return cand[ok], x[ok]
+    # the others that are not the plane's either (their patch does not align on the plane's
+    # collineation: a block's side at another parallax, its top's plainer parts): at their
+    # seed's parallax, where the block's top would put them; their only use is to outline
+    # the block (towards the camera for a side's pixel: the block then hides more, never
+    # less; :func:`relaynav.planning.occlusion.seen_prisms` keeps it off what the cameras saw)
+    x_pl, ok_pl = align_points(gn, gp, G, cand, cfg=cfg)
+    with np.errstate(invalid="ignore"):
+        plane = ok_pl & (np.linalg.norm(x_pl - apply_collineation(G, cand), axis=1) < 2.0 * LINK_PLANE_TOL_PX)
+    keep = ok | ~plane
+    return cand[keep], np.where(ok[:, None], x, init)[keep]
 
 
 def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
