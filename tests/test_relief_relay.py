@@ -16,7 +16,7 @@ import pytest
 
 from relaynav.database import ImageDatabase
 from relaynav.database.build import BuildConfig, SweepSource, build_database
-from relaynav.sim.scene import load_scene, sweep_pose
+from relaynav.sim.scene import load_scene
 from relaynav.tasks import TaskConfig
 from relaynav.tasks.relay import run_relay_task
 
@@ -66,39 +66,47 @@ def hidden_by_blocks(scene, c_world, P_world, inset_m=0.0):
     return s < 1.0 - 1e-6
 
 
+#: a start and a goal on opposite sides of the blocks, low over the poster (their poster
+#: footprints do not overlap), as tools/bench_relay.py draws them (seed 1): goal (x, y, z m,
+#: rotation vector deg) and the start in the goal camera's frame (the same units)
+GOAL = (0.234334, -0.034392, 0.324821, 134.352316, -106.604336, 4.358914)
+START_IN_GOAL = (-0.009673, -0.309259, 0.001378, 13.053658, -7.022123, 7.453755)
+#: a feature counts as hidden when its segment runs through a box shrunk by this much on
+#: every side (1.4 px at 0.3 m): at a block's very silhouette the feature's patch is mostly
+#: the plane's, and found there as it should be
+HIDDEN_INSET_M = 0.002
+
+
 def test_relief_relay_run_reaches_the_goal_and_uses_no_hidden_feature(db):
+    from relaynav.tasks.config import pose_from_6
+
     scene = load_scene(SCENE)
-    # start and goal low over opposite sides of the blocks (their footprints do not overlap)
-    T_goal = sweep_pose(scene, -0.12, 0.02, 0.3, 5.0, 30.0, 20.0)
-    T_start = sweep_pose(scene, 0.12, 0.0, 0.3, 5.0, 200.0, -40.0)
-    from relaynav.geometry.rotations import rotvec_from_matrix
-
-    def six(T):
-        return tuple(map(float, np.concatenate([T[:3, 3], np.degrees(rotvec_from_matrix(T[:3, :3]))])))
-
-    cfg = TaskConfig(scene=SCENE, goal_pose=six(T_goal), start_pose=six(T_start), features="image", robot="free",
+    cfg = TaskConfig(scene=SCENE, goal_pose=GOAL, displacement=START_IN_GOAL, features="image", robot="free",
                      max_time_s=40.0)
-    r = run_relay_task(cfg, db)
+    r = run_relay_task(cfg, db)   # relief is on by default
     m = r.metrics
     assert m.status == "converged", r.message
     assert r.relays >= 1
     assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
     plan = r.plan
     assert len(plan.prisms) >= 1   # the blocks were seen
-    # every source's pose from the simulator and the database's stored (true) poses
+    # every source's true pose: the task's start and goal, the database's stored poses
+    T_goal = pose_from_6(GOAL, "goal")
+    T_start = T_goal @ pose_from_6(START_IN_GOAL, "start")
     with ImageDatabase.open(db) as dbh:
         poses = [T_start] + [dbh.images[i].T_world_cam for i in r.relay_ids] + [T_goal]
     assert len(poses) == plan.n_sources
-    K = np.array(r.K_hat)
+    K = np.array(r.K_hat)   # the renderer's own K (no K error in this task)
     P = np.full((plan.n_points, 3), np.nan)
     for k, T in enumerate(poses):
         rows = plan.source_of == k
         P[rows] = physical_points(scene, K, T, plan.x_source_px[rows])
-    used = np.all(np.isfinite(r.servo.s_star_px), axis=2)  # the law's weight > 0
-    n_hidden_on_the_way = n_used_hidden = 0
+    assert np.all(np.isfinite(P))
+    used = np.all(np.isfinite(r.servo.s_star_px), axis=2)  # the law's weight > 0 (else NaN)
+    n_hidden = n_used_hidden = 0
     for k, T in enumerate(r.servo.T_world_cam):
-        hidden = hidden_by_blocks(scene, T[:3, 3], P, inset_m=1e-3)
-        n_hidden_on_the_way += int(hidden.sum())
+        hidden = hidden_by_blocks(scene, T[:3, 3], P, inset_m=HIDDEN_INSET_M)
+        n_hidden += int(hidden.sum())
         n_used_hidden += int(np.sum(hidden & used[k]))
-    assert n_hidden_on_the_way > 0     # the blocks do hide features of the plan on the way
-    assert n_used_hidden == 0
+    assert n_hidden > 1000     # the blocks do hide features of the plan on the way (feature x steps)
+    assert n_used_hidden == 0, f"{n_used_hidden} feature x steps used while a block hides them"

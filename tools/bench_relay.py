@@ -168,6 +168,7 @@ def run_one(job):
                path_m=m.path_length_m, deviation=m.straight_line_deviation,
                position_error_mm=None if m.final_position_error_m is None else 1e3 * m.final_position_error_m,
                rotation_error_deg=m.final_rotation_error_deg, true_tracking=m.true_tracking_error_max_px,
+               true_tracking_median=m.true_tracking_error_median_px,
                measurement=m.measurement_error_median_px, wall_s=time.time() - t0)
     if r.servo is not None and len(r.servo.t_s) > 1:
         Rs = Rotation.from_matrix(r.servo.T_world_cam[:, :3, :3])
@@ -279,6 +280,7 @@ def main() -> None:
                            ("deviation", "camera centre off the line (fraction of the distance)"),
                            ("tracking", "max tracking error (px)"),
                            ("true_tracking", "max true tracking error, true vs planned (px)"),
+                           ("true_tracking_median", "median true tracking error, true vs planned (px)"),
                            ("measurement", "median measurement error, measured vs true (px)"),
                            ("final", "final error (px)"),
                            ("position_error_mm", "final position error (mm)"),

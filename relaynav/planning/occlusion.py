@@ -97,18 +97,21 @@ def seen_prisms(X_goal, n, rows, seen, cameras, margin: float = DEFAULT_MARGIN, 
 
     A wrong off-plane point (a plane pixel taken for a block's, a depth gone astray) widens
     its block's hull over the plane; the views themselves say where it cannot be. While a
-    prism hides a feature from the camera that saw it, the prism's point nearest to that
+    prism (not inflated) hides a feature from the camera that saw it, the prism's point nearest to that
     segment is dropped (for up to 8 segments at once) and the prisms built again (at most
     ``max_rounds`` times).
     """
     rows = np.asarray(rows, dtype=int)
     seen = np.asarray(seen, dtype=int)
     cameras = np.asarray(cameras, dtype=float).reshape(-1, 3)
+    # the check on the blocks themselves (not inflated): a feature seen just past a block's
+    # edge is no contradiction
+    tight = 0.1 * margin
     for _ in range(max_rounds):
-        prisms = block_prisms(X_goal, n, rows, margin=margin)
+        prisms = block_prisms(X_goal, n, rows, margin=tight)
         drop = set()
         for pr in prisms:
-            w = _segment_weights(pr, X_goal[seen], cameras, margin)
+            w = _segment_weights(pr, X_goal[seen], cameras, tight)
             bad = np.flatnonzero(w < 0.5)
             # the prism's point nearest to each offending segment (a few at a time)
             P = X_goal[pr.rows]
@@ -118,7 +121,7 @@ def seen_prisms(X_goal, n, rows, seen, cameras, margin: float = DEFAULT_MARGIN, 
                 dist = np.linalg.norm(P - (c + u[:, None] * (y - c)), axis=1)
                 drop.add(int(pr.rows[int(np.argmin(dist))]))
         if not drop:
-            return prisms
+            break
         rows = np.setdiff1d(rows, np.fromiter(drop, int))
     return block_prisms(X_goal, n, rows, margin=margin)
 
