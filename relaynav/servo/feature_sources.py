@@ -259,6 +259,15 @@ class WeightedPlannedController:
 MIN_SOURCE_MEASURED = 8
 
 
+def _on_collineation(tracker, x, valid) -> bool:
+    """The tracker placed its measured features on a collineation it refitted on them this
+    frame (it had enough agreeing alignments); False when it fell back to KLT alone."""
+    from relaynav.features.alignment import apply_collineation
+
+    x = np.asarray(x, dtype=float)[valid]
+    return bool(np.allclose(x, apply_collineation(tracker.G, tracker.x_ref_px[valid]), atol=1e-6))
+
+
 class SourceImageFeatures:
     """Measures the features of every source image whose weight is, or is about to be, non-zero.
 
@@ -278,8 +287,9 @@ class SourceImageFeatures:
     of the visible features' alignments are within 0.5 px, measured on relief-blocks) so
     that a feature hidden by a block, whose KLT wanders on the block's texture, is seldom
     taken; and a source is measured only in a frame where at least
-    :data:`MIN_SOURCE_MEASURED` of its features agree on one collineation (fewer cannot
-    check each other: KLT alone, gated by the prediction, follows whatever is there).
+    :data:`MIN_SOURCE_MEASURED` of its features agree on one collineation, refitted on them
+    (fewer cannot check each other: KLT alone, gated by the prediction, follows whatever
+    is there).
     """
 
     name = "image"
@@ -363,7 +373,7 @@ class SourceImageFeatures:
             if tr is not None and found.any():
                 self.trackers[r] = tr
                 fresh.add(r)
-                if found.sum() >= MIN_SOURCE_MEASURED:
+                if found.sum() >= MIN_SOURCE_MEASURED and _on_collineation(tr, tr.pts, found):
                     s[self.rows[r]] = np.where(found[:, None], tr.pts, np.nan)
                     valid[self.rows[r]] = found
         for r in [r for r in self.trackers if r not in need]:
@@ -381,7 +391,7 @@ class SourceImageFeatures:
                 x, v = tr.align(gray, G_pred=G_plan)
             else:
                 x, v = tr.measure(T_world_cam, frame)
-            if v.sum() >= MIN_SOURCE_MEASURED:
+            if v.sum() >= MIN_SOURCE_MEASURED and _on_collineation(tr, x, v):
                 s[self.rows[r]], valid[self.rows[r]] = x, v
         return s, valid
 
