@@ -8,7 +8,9 @@ is hidden in a view when the segment from the camera centre to it passes through
 prism; to keep the weights smooth (spec section 8, continuity) each prism is inflated by
 ``margin`` and the feature's occlusion weight falls from 1 to 0 as the length of the
 segment inside the inflated prism grows from 0 to ``margin``. A prism's own points are
-not tested against it (their visibility on the block is the viewing-angle limit's).
+not tested against it (their visibility on the block is the viewing-angle limit's). The
+views that saw the plane's points bound the blocks: :func:`seen_prisms` drops the
+off-plane points that would make a block hide a point from the camera that saw it.
 
 Units are those of the plan's goal frame (``d^f``); the plane is ``n^T X = 1`` there and
 a point's height above it (towards the cameras) is ``1 - n^T X``.
@@ -97,9 +99,9 @@ def seen_prisms(X_goal, n, rows, seen, cameras, margin: float = DEFAULT_MARGIN, 
 
     A wrong off-plane point (a plane pixel taken for a block's, a depth gone astray) widens
     its block's hull over the plane; the views themselves say where it cannot be. While a
-    prism (not inflated) hides a feature from the camera that saw it, the prism's point nearest to that
-    segment is dropped (for up to 8 segments at once) and the prisms built again (at most
-    ``max_rounds`` times).
+    prism (not inflated) hides a feature from the camera that saw it, the prism's point
+    nearest to that segment is dropped (for up to 8 segments at once) and the prisms built
+    again (at most ``max_rounds`` times).
     """
     rows = np.asarray(rows, dtype=int)
     seen = np.asarray(seen, dtype=int)

@@ -13,7 +13,8 @@ once, and near the goal the goal image's own features take over from the other s
 (theirs are predicted through the chain, with its error). :class:`SourceImageFeatures`
 measures each source's features from the moment their weight rises (found in the live
 image from the source image, then tracked) until it has fallen back to zero. A feature
-that is not measured is NaN, never a number.
+that is not measured is NaN, never a number. :func:`match_link` gives the chain's links
+their points the same way: each found by its own alignment against the relay image.
 """
 
 from __future__ import annotations
@@ -146,8 +147,11 @@ def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
     robustly on the alignments that agree with it within :data:`LINK_PLANE_TOL_PX` and the
     warp-and-align repeated from it. Each alignment is local: a textured surface off the
     plane (a block standing on it) cannot pull the plane's collineation, as it pulls one
-    photometric alignment of the whole view (measured on relief-blocks: 1.5-5 px off the
-    plane over the view with ECC, 0.1 px with this). The plane's points are placed on the
+    photometric alignment of the whole view (the mean distance to the true collineation
+    over the view, per link of relief-blocks chains, measured: 0.01-0.06 px with this,
+    0.07-5.3 px with the ECC alignment of
+    :func:`relaynav.features.alignment.match_start_goal_dense`, 0.16-1.7 px with Harris
+    corners matched through SIFT). The plane's points are placed on the
     final collineation; the points off it are the SIFT matches of the other surfaces, each
     refined by KLT and checked forward-backward (:func:`_off_plane_matches`).
 
