@@ -122,7 +122,8 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
     x, ok = align_points(gn, gp, G, cand, init, cfg=cfg, check_back=np.ones(len(cand), bool))
     with np.errstate(invalid="ignore"):
         lines = np.column_stack([cand, np.ones(len(cand))]) @ F.T  # x_prev^T F x_next = 0
-        epi = np.abs(np.sum(lines * np.column_stack([x, np.ones(len(x))]), axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
+        epi = (np.abs(np.sum(lines * np.column_stack([x, np.ones(len(x))]), axis=1))
+               / np.linalg.norm(lines[:, :2], axis=1))
         ok &= (epi < 1.0) & (np.linalg.norm(x - init, axis=1) < 3.0)
         ok &= np.linalg.norm(x - apply_collineation(G, cand), axis=1) > 2.0 * LINK_PLANE_TOL_PX
     # the others that are not the plane's either (their patch does not align on the plane's
@@ -400,4 +401,5 @@ class SourceImageFeatures:
         return s, valid
 
 
-__all__ = ["LINK_PLANE_TOL_PX", "LinkMatch", "MIN_SOURCE_MEASURED", "SourceImageFeatures", "WeightedPlannedController", "match_link"]
+__all__ = ["LINK_PLANE_TOL_PX", "LinkMatch", "MIN_SOURCE_MEASURED", "SourceImageFeatures", "WeightedPlannedController",
+           "match_link"]
