@@ -39,7 +39,11 @@ MAX_REROUTES = 3
 
 @dataclass(frozen=True)
 class RelayTaskResult:
-    """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures."""
+    """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures.
+
+    ``plan``: the plan the servo followed (None without one); ``relay_ids``: the database
+    ids of its relay images, in the chain's order (start and goal excluded).
+    """
 
     metrics: RunMetrics
     message: str
@@ -52,6 +56,8 @@ class RelayTaskResult:
     log_path: Path | None
     servo: object = None
     k_source: str = "user"
+    plan: object = None
+    relay_ids: tuple = ()
 
     def to_dict(self) -> dict:
         d = self.metrics.to_dict()
@@ -148,6 +154,8 @@ def arm_path_check(kinematics, T_world_goal):
     T_wg = np.asarray(T_world_goal, dtype=float)
 
     def check(T_goal_cam, q_rad):
+        if q_rad is None:  # the segment before this one ended where the arm cannot reach
+            return ArmVerdict(False, ("the arm does not reach the segment's start",), None)
         chk = check_arm_path(kinematics, T_wg @ T_goal_cam, q_rad)
         return ArmVerdict(chk.ok, tuple(i.describe() for i in chk.issues), chk.q_end)
 
@@ -180,6 +188,25 @@ def _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb, relay
         summary = {"relays": relays, "path": "relays",
                    "segment_times_s": [t * duration for t in plan.segment_times]}
     return ctrl, feats, diagnostics, summary
+
+
+def _link_points(relay_path: str, relay_imgs):
+    """The chain's matched points (:class:`relaynav.planning.relay.RelayChainData`) between
+    consecutive images of ``relay_imgs`` (start, relays, goal), by the front end of the
+    servo of ``relay_path`` (see :func:`run_relay_task`)."""
+    from relaynav.planning.relay import RelayChainData
+
+    pairs = list(zip(relay_imgs[:-1], relay_imgs[1:]))
+    if relay_path == "optimal":
+        from relaynav.servo.feature_sources import match_link
+
+        links = [match_link(a, b) for a, b in pairs]
+        return RelayChainData(tuple(m.x_prev_px for m in links), tuple(m.x_next_px for m in links),
+                              G=tuple(m.G_prev_next for m in links), plane_mask=tuple(m.on_plane for m in links))
+    from relaynav.features.tracking import match_start_goal
+
+    links = [match_start_goal(a, b) for a, b in pairs]
+    return RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
 
 
 def _bend_where_needed(plan, ep, cfg, kinematics):
@@ -216,9 +243,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
     """
     from relaynav.database import ImageDatabase
     from relaynav.database.localization import NoConsistentChainError
-    from relaynav.features.tracking import match_start_goal
     from relaynav.planning.optimal_relay import plan_optimal_relay
-    from relaynav.planning.relay import RelayChainData, plan_relay
+    from relaynav.planning.relay import plan_relay
     if cfg.controller != "planned":
         raise SimulationError(f"a relay run needs the planned controller, got {cfg.controller!r}")
     if cfg.features != "image":
@@ -269,14 +295,20 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
                                        K_hat, None, k_source=used)
 
-            # The database chose the images; the servo's own front end (Harris corners
-            # matched through a SIFT homography, the corners its tracker snaps to) gives
-            # each link's points, so that tracked and planned points are the same corners.
+            # The database chose the images; the servo's own front end gives each link's
+            # points, so that tracked and planned points are the same points. On the optimal
+            # path the sources are measured by warp-and-align against the source images
+            # (relaynav.servo.feature_sources): each link is the photometric (ECC) alignment
+            # of the plane, a grid of I_i's plane points placed on its collineation in
+            # I_{i-1}, and the points off the plane (a block's) matched apart from it
+            # (relaynav.features.alignment.match_start_goal_dense), the collineation and the
+            # plane points given to the chain as such. The paper's path tracks corners: its
+            # links are Harris corners matched through a SIFT homography, the corners its
+            # tracker snaps to.
             try:
-                links = [match_start_goal(a, b) for a, b in zip(relay_imgs[:-1], relay_imgs[1:])]
+                chain_data = _link_points(cfg.relay_path, relay_imgs)
             except DegenerateGeometryError as exc:
                 return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
-            chain_data = RelayChainData(tuple(m.x_start_px for m in links), tuple(m.x_goal_px for m in links))
             try:
                 if cfg.relay_path == "optimal":
                     plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,
@@ -324,7 +356,8 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             chain_info = {**chain_info, "handover_found": feats.handover_found,
                           "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
         return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, diagnostics,
-                               duration, K_hat, Path(log_path) if log_path else None, res, k_source=used)
+                               duration, K_hat, Path(log_path) if log_path else None, res, k_source=used, plan=plan,
+                               relay_ids=tuple(int(i) for i in relay_ids))
 
 
 __all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "arm_path_check", "run_relay_task"]
