@@ -46,10 +46,22 @@ from relaynav.planning.timing import check_criterion, timing_q
 #: half-width of a corner's window, as a fraction of the shorter adjacent segment (in σ);
 #: below 0.5 so that the windows of a segment's two ends never overlap.
 DEFAULT_BLEND = 0.35
-#: a segment's poses are sampled at least this densely for its checks.
-SAMPLE_STEP_M = 0.01
-SAMPLE_STEP_DEG = 2.0
+#: a segment's poses (and the rounded path's) are sampled at least this densely for their
+#: checks: coverage changes as features cross their weights' thresholds, and a dip between
+#: samples goes unseen (measured on poster-narrow: a 6 mm stretch of a rounded path at 8 %
+#: spread, under the 10 % bound, fell between samples 1 cm apart). 2 mm is ~2.5 px of
+#: image motion at 0.3 m with a 36 degree lens.
+SAMPLE_STEP_M = 0.002
+SAMPLE_STEP_DEG = 0.5
 MIN_SAMPLES = 11
+#: the rounded path's coverage is checked on at least this many samples.
+MIN_ROUNDED_SAMPLES = 201
+#: the arm is checked more sparsely (each sample is an inverse-kinematics solve and a
+#: collision query; joints and links move smoothly along the path): at this step, and on
+#: ARM_ROUNDED_SAMPLES samples of the rounded path.
+ARM_STEP_M = 0.01
+ARM_STEP_DEG = 2.0
+ARM_ROUNDED_SAMPLES = 201
 #: the rounded path's windows are halved at most this many times when it fails its check.
 MAX_NARROWINGS = 3
 
@@ -274,16 +286,46 @@ def candidate_poses(plan: OptimalRelayPlan, extra=()) -> tuple:
     return tuple(out[:-1]) + tuple(extra) + (out[-1],)
 
 
-def _samples(plan, a: Waypoint, b: Waypoint) -> int:
+def _samples(plan, a: Waypoint, b: Waypoint, step_m: float = SAMPLE_STEP_M, step_deg: float = SAMPLE_STEP_DEG) -> int:
     dist_m = plan.d_goal * float(np.linalg.norm(b.c - a.c))
     ang = float(np.degrees(np.linalg.norm(rotvec_from_matrix(a.R.T @ b.R))))
-    return int(max(MIN_SAMPLES, np.ceil(dist_m / SAMPLE_STEP_M) + 1, np.ceil(ang / SAMPLE_STEP_DEG) + 1))
+    return int(max(MIN_SAMPLES, np.ceil(dist_m / step_m) + 1, np.ceil(ang / step_deg) + 1))
+
+
+def sampled_coverage(plan: OptimalRelayPlan, R, c):
+    """``(n_usable (m,), area_fraction (m,), covered (m,))`` of consecutive poses ``(R, c)``
+    (m, 3, 3), (m, 3) along a path, counting at each sample only the features usable
+    (weight >= 0.5) there AND at its neighbours on the path.
+
+    Why not each sample alone (:meth:`OptimalRelayPlan.coverage_at`): the spread is the
+    convex hull of the usable features, which jumps when one at its corner leaves; where
+    one feature leaves and another enters between two samples, both samples see a full
+    hull and the stretch between them, which has neither, goes unseen (measured: a 1 mm
+    stretch at 8 % spread between samples 1.6 mm apart). A feature usable at two
+    consecutive samples is usable between them (its weight's ramps change by well under
+    0.5 over one sample step), so this count holds over each interval, not only at the
+    samples."""
+    import cv2
+
+    w = plan.weights_at(R, c)
+    x = plan._pixels(plan._cam_points_at(R, c))
+    use = w >= 0.5
+    both = use.copy()
+    both[1:] &= use[:-1]
+    both[:-1] &= use[1:]
+    n = both.sum(axis=1)
+    area = np.zeros(len(w))
+    for k in np.flatnonzero(n >= 3):
+        hull = cv2.convexHull(x[k][both[k]].astype(np.float32))
+        area[k] = float(cv2.contourArea(hull)) / (plan.image_size[0] * plan.image_size[1])
+    return n, area, (n >= COVERAGE_MIN_FEATURES) & (area >= COVERAGE_AREA)
 
 
 def coverage_gaps(plan: OptimalRelayPlan, R, c, t, what: str) -> tuple[tuple, float]:
     """``(lines, uncovered fraction)``: one line per interval of the poses ``(R, c)`` at times
-    ``t`` (m,) whose view is not covered (spec section 8 bounds), naming what lacks."""
-    n, area, covered = plan.coverage_at(R, c)
+    ``t`` (m,) whose view is not covered (spec section 8 bounds, counted over each interval
+    between samples: :func:`sampled_coverage`), naming what lacks."""
+    n, area, covered = sampled_coverage(plan, R, c)
     lines = []
     bad = ~covered
     k = 0
@@ -317,7 +359,8 @@ def check_segment(plan, nodes, a: int, b: int, arm_check: ArmCheck | None, state
     gaps, frac = coverage_gaps(plan, R, c, u, what)
     reasons, end, checked = (), None, False
     if arm_check is not None and (arm_always or not gaps):
-        v = arm_check(plan.poses_matrix(R, c), state)
+        u_arm = np.linspace(0.0, 1.0, _samples(plan, A, B, ARM_STEP_M, ARM_STEP_DEG))
+        v = arm_check(plan.poses_matrix(*_segment_poses(A.R, A.c, B.R, B.c, u_arm)), state)
         checked, end = True, v.end_state
         reasons = tuple(f"arm on {what}: {r}" for r in v.reasons)
     return SegmentVerdict(a, b, segment_cost(A, B, plan.d_goal, v_max, w_max), gaps, frac, checked, reasons, end)
@@ -369,14 +412,26 @@ def _route_search(plan, nodes, arm_check, state0, v_max, w_max, verdicts, relaxe
     return route[::-1]
 
 
-def _check_rounded(plan, path_plan, arm_check, state0, n: int = 201) -> tuple:
-    """What the rounded path still fails: coverage gaps and the arm, over the whole path."""
-    t = np.linspace(0.0, 1.0, n)
+def _rounded_samples(plan, path_plan) -> int:
+    """Samples of the rounded path so that consecutive ones are at most SAMPLE_STEP_M and
+    SAMPLE_STEP_DEG apart (measured on a fine sampling of its arc parameter)."""
+    R, c = path_plan.path.poses(np.linspace(0.0, 1.0, 2001))
+    dist_m = plan.d_goal * float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+    ang = float(np.degrees(np.sum(Rotation.from_matrix(np.einsum("mji,mjk->mik", R[:-1], R[1:])).magnitude())))
+    # sampled in normalized time: the timing law's speed peaks at 1.5x its mean (the
+    # acceleration law), hence 2x the samples
+    return int(max(MIN_ROUNDED_SAMPLES, 2 * np.ceil(dist_m / SAMPLE_STEP_M) + 1, 2 * np.ceil(ang / SAMPLE_STEP_DEG) + 1))
+
+
+def _check_rounded(plan, path_plan, arm_check, state0) -> tuple:
+    """What the rounded path still fails: coverage gaps and the arm, over the whole path
+    (sampled in normalized time, as the servo follows it)."""
+    t = np.linspace(0.0, 1.0, _rounded_samples(plan, path_plan))
     R, c = path_plan._poses(t)
     gaps, _ = coverage_gaps(plan, R, c, t, "the rounded path")
     arm = ()
     if arm_check is not None:
-        v = arm_check(path_plan.poses_matrix(R, c), state0)
+        v = arm_check(path_plan.poses_matrix(*path_plan._poses(np.linspace(0.0, 1.0, ARM_ROUNDED_SAMPLES))), state0)
         arm = tuple(f"arm on the rounded path: {r}" for r in v.reasons)
     return gaps + arm
 
@@ -442,4 +497,5 @@ def bend_where_needed(plan: OptimalRelayPlan, *, v_max: float, w_max: float, arm
 
 
 __all__ = ["DEFAULT_BLEND", "ArmCheck", "ArmVerdict", "Bend", "BendReport", "BentPath", "SegmentVerdict",
-           "Waypoint", "bend_where_needed", "candidate_poses", "check_segment", "coverage_gaps", "segment_cost"]
+           "Waypoint", "bend_where_needed", "candidate_poses", "check_segment", "coverage_gaps", "sampled_coverage",
+           "segment_cost"]
