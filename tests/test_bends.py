@@ -353,3 +353,37 @@ def test_a_stored_pose_nearer_the_line_gives_a_shorter_bend():
     for T in bent.camera_pose(np.linspace(0, 1, 61)):
         n, area = true_coverage(ch, T)
         assert n >= 12 and area >= 0.10
+
+
+
+def test_a_coverage_dip_between_two_samples_is_caught():
+    """The spread jumps when the feature at a corner of the hull leaves: here feature A
+    leaves the image (right border) at t = 0.5015 and B enters (left border) at 0.5045,
+    and the other features span 2.6 % of the image. Views at t = 0.50 and 0.51 each see
+    A or B (22 %), the view at 0.503 neither; the bends' count on samples 0.01 apart
+    (features usable at a sample and its neighbours) finds the gap, a view-by-view count
+    does not. A camera 1 m over the plane translating 0.2 m along x, f = 500 px."""
+    from relaynav.planning.bends import coverage_gaps, sampled_coverage
+    from relaynav.planning.optimal_relay import OptimalRelayPlan
+
+    f, W, H = 500.0, 640, 480
+    K = np.array([[f, 0, 320.0], [0, f, 240.0], [0, 0, 1]])
+    c0 = np.array([0.2, 0.0, 0.0])
+    # image positions at t = 0 (the image moves 100 px to the right by t = 1)
+    x0 = [(x, y) for y in np.linspace(40, 440, 11) for x in (310.0, 330.0)] + [(579.35, 240.0), (-40.95, 240.0)]
+    X = np.array([[(x - 320) / f + c0[0], (y - 240) / f, 1.0] for x, y in x0])
+    plan = OptimalRelayPlan(K=K, d_goal=1.0, criterion="energy", R0=np.eye(3), c0_scaled=c0, n=np.array([0, 0, 1.0]),
+                            X_goal=X, source_of=np.ones(len(X), int), x_source_px=X[:, :2] * f + [320, 240],
+                            source_R=np.stack([np.eye(3)] * 2), source_c=np.stack([c0, np.zeros(3)]),
+                            chain_error_px=np.zeros(1), image_size=(W, H), margin_px=20.0,
+                            max_angle_deg=45.0, max_scale=2.0)
+    t = np.linspace(0.0, 1.0, 101)
+    R, c = plan._poses(t)
+    assert plan.coverage_at(R, c)[2].all()                      # every view by itself: covered
+    _, area_dip, covered_dip = plan.coverage_at(*plan._poses(np.array([0.503])))
+    assert not covered_dip[0] and area_dip[0] < 0.03            # the view in between is not
+    n, area, covered = sampled_coverage(plan, R, c)
+    assert np.flatnonzero(~covered).tolist() == [50, 51]
+    gaps, frac = coverage_gaps(plan, R, c, t, "start -> goal")
+    assert gaps == ("coverage lacking on start -> goal over t in [0.500, 0.510]: their spread 2.6 % of the image "
+                    "at worst (10 % needed)",) and frac == pytest.approx(2 / 101)
