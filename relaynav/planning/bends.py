@@ -47,10 +47,11 @@ from relaynav.planning.timing import check_criterion, timing_q
 #: below 0.5 so that the windows of a segment's two ends never overlap.
 DEFAULT_BLEND = 0.35
 #: a segment's poses (and the rounded path's) are sampled at least this densely for their
-#: checks: coverage changes as features cross their weights' thresholds, and a dip between
-#: samples goes unseen (measured on poster-narrow: a 6 mm stretch of a rounded path at 8 %
-#: spread, under the 10 % bound, fell between samples 1 cm apart). 2 mm is ~2.5 px of
-#: image motion at 0.3 m with a 36 degree lens.
+#: checks: coverage changes as features cross their weights' thresholds (measured on
+#: poster-narrow: a 1 mm stretch of a rounded path at 8 % spread, under the 10 % bound, lay
+#: between two of its 201 samples, 3 mm apart; :func:`sampled_coverage` counts over each
+#: interval, which catches such a stretch, and this step keeps each feature's weight
+#: monotone between samples). 2 mm is ~2.5 px of image motion at 0.3 m with a 36 degree lens.
 SAMPLE_STEP_M = 0.002
 SAMPLE_STEP_DEG = 0.5
 MIN_SAMPLES = 11
