@@ -143,3 +143,37 @@ def test_optimal_relay_path_is_straight_smooth_and_exact(db, tmp_path):
     # full coverage: the straight path is kept, and the log says so (no bend, no reason)
     assert r.plan_diagnostics["straight"] and run.plan_info["bends"]["straight"]
     assert run.plan_info["bends"]["bends"] == [] and run.plan_info["bends"]["straight_reasons"] == []
+
+
+def test_relay_run_with_a_wrong_K_calibrates_from_an_uncalibrated_database(db, tmp_path):
+    """K 50 % off, a database never calibrated: ``calibrate_on_the_way`` self-calibrates from the
+    database's views before the run (starting from the wrong K), the run converges on the
+    simulator's truth, and the database is not written. Without it the chain is refused."""
+    import shutil
+    import sqlite3
+
+    from relaynav.database.calibrate import META_KEY
+
+    db_dir, K_true = db
+    copy = tmp_path / "uncalibrated"
+    shutil.copytree(db_dir, copy)
+    with sqlite3.connect(copy / "database.sqlite") as con:           # as it was before `db calibrate`
+        con.execute("DELETE FROM meta WHERE key = ?", (META_KEY,))
+    goal6, disp = demo_poses()
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
+                     max_time_s=40)
+    off = run_relay_task(cfg, copy, k_source="user")
+    assert off.metrics.status != "converged"
+    import dataclasses
+
+    r = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), copy, k_source="user")
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
+    cal = r.calibration
+    fx, fy = cal["K_final_px"][:2]
+    assert abs(fx / K_true[0, 0] - 1) < 0.01 and abs(fy / K_true[1, 1] - 1) < 0.01
+    assert abs(cal["K_user_px"][0] / K_true[0, 0] - 1) > 0.05                # it started from a wrong K
+    assert cal["accepted_t_s"] == 0.0 and cal["n_replans"] == 0 and "database" in cal["note"]
+    assert r.k_source == "db" and np.allclose(r.K_hat[0, 0], fx)
+    assert read_calibrated_K(copy) is None                                   # the database is not written

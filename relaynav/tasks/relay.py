@@ -58,12 +58,15 @@ class RelayTaskResult:
     k_source: str = "user"
     plan: object = None
     relay_ids: tuple = ()
+    calibration: dict | None = None   # OnlineCalibrationReport.to_dict() of --calibrate-on-the-way
 
     def to_dict(self) -> dict:
         d = self.metrics.to_dict()
         d.update(message=self.message, relays=self.relays, handovers=self.handovers, chain=self.chain,
                  plan_duration_s=self.plan_duration_s, k_source=self.k_source,
                  log=str(self.log_path) if self.log_path else None)
+        if self.calibration is not None:
+            d["calibration"] = self.calibration
         return d
 
 
@@ -259,10 +262,19 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             goal = load_goal_image(cfg.goal_image, db, db_dir)   # localized in the database
         ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height, goal=goal)
         K_hat, used = controller_intrinsics(cfg, ep.K_true)
+        calibration, db_cal = None, None
+        if cfg.calibrate_on_the_way != "off":
+            # The user does not trust their K: the database's views determine it before the
+            # run (relaynav.tasks.relay_calibration).
+            from relaynav.tasks.relay_calibration import relay_intrinsics
+
+            chosen = relay_intrinsics(cfg.calibrate_on_the_way, K_hat, db_dir)
+            K_hat, used, calibration = chosen.K, chosen.source, chosen.report.to_dict()
+            db_cal = chosen.database_calibration
         if used == "db":
             from relaynav.database.calibrate import read_calibrated_K
 
-            _check_db_camera(read_calibrated_K(cfg.k_db), ep.K_true, ep.scene, cfg.k_db, ep.sim, ep.width_px,
+            _check_db_camera(db_cal or read_calibrated_K(cfg.k_db), ep.K_true, ep.scene, cfg.k_db, ep.sim, ep.width_px,
                              ep.height_px)
         d_hat = ep.d_true_m * cfg.depth_error
         start_rgb, goal_rgb = ep.start_frame.rgb, ep.goal_frame.rgb
@@ -286,14 +298,15 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 # chain check's), and why no route avoids it
                 why = f"{broken} ({exc})" if broken is not None else f"relay chain refused by the database: {exc}"
                 return RelayTaskResult(no_run_metrics(cfg, "no_plan"), f"no plan: {why}", relays, 0,
-                                       chain_info, None, None, K_hat, None, k_source=used)
+                                       chain_info, None, None, K_hat, None, k_source=used,
+                                       calibration=calibration)
             chain_info = {**chain.to_dict(), "rerouted_around": reroutes}
             relay_imgs, relay_ids = _relay_images(chain, start_rgb, goal_rgb)
             relays = len(relay_imgs) - 2
 
             def refused(message):
                 return RelayTaskResult(no_run_metrics(cfg, "no_plan"), message, relays, 0, chain_info, None, None,
-                                       K_hat, None, k_source=used)
+                                       K_hat, None, k_source=used, calibration=calibration)
 
             # The database chose the images; the servo's own front end gives each link's
             # points, so that tracked and planned points are the same points. On the optimal
@@ -346,7 +359,9 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
                                    plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
                                    log_path=log_path, log=log, progress=progress, live=live,
-                                   truth=truth)
+                                   truth=truth,
+                                   before_finish=(None if calibration is None else
+                                                  (lambda writer: writer.log_calibration(calibration))))
         if cfg.relay_path == "optimal":
             chain_info = {**chain_info, "sources_found": feats.found,
                           "tracks_lost": {str(k): v for k, v in feats.lost.items()}}
@@ -357,7 +372,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                           "tracks_lost": {str(k): v for k, v in feats.lost_per_segment.items()}}
         return RelayTaskResult(metrics, res.message, relays, ctrl.handovers, chain_info, diagnostics,
                                duration, K_hat, Path(log_path) if log_path else None, res, k_source=used, plan=plan,
-                               relay_ids=tuple(int(i) for i in relay_ids))
+                               relay_ids=tuple(int(i) for i in relay_ids), calibration=calibration)
 
 
 __all__ = ["RELAY_CONTROLLER", "RelayTaskResult", "arm_path_check", "run_relay_task"]
