@@ -1,8 +1,9 @@
 """Self-calibration on the way (``calibrate_on_the_way``): the two-view task with K off by
 50 % and the plane distance off by 2, no database.
 
-Free camera in PyBullet, ideal (projected) features. Truth: the simulator's own K and
-poses, which the controller never sees.
+Free camera in PyBullet, ideal (projected) features, or the kinematic camera where the
+simulator adds nothing. Truth: the simulator's own K and poses, which the controller never
+sees.
 """
 
 import numpy as np
@@ -21,39 +22,108 @@ def _task(displacement, mode, seed=1, **kw):
                       depth_error=2.0, seed=seed, gain=10.0, calibrate_on_the_way=mode, **kw)
 
 
-def _focal_error(r) -> float:
-    K = r.K_true
-    fx, fy = r.calibration["K_final_px"][:2]
-    return max(abs(fx / K[0, 0] - 1), abs(fy / K[1, 1] - 1))
+def _focal_error(K_true, K_px) -> float:
+    return max(abs(K_px[0] / K_true[0, 0] - 1), abs(K_px[1] / K_true[1, 1] - 1))
 
 
-def test_explore_calibrates_a_path_whose_views_do_not_and_converges_within_8_px():
-    """A roll about the optical axis of a fronto-parallel view never changes the orientation to
-    the plane: the excursion does, K is found to 2 %, and the servo tracks within 8 px."""
-    r = run_task(_task(ROLL_AND_SHIFT, "explore"))
-    m, c = r.metrics, r.calibration
+def _switch_steps(s, replans, blend):
+    """(largest command step during a switch, the plan's own largest step after the last
+    switch: its start, cruise and stop), translation and rotation apart."""
+    step_v = np.linalg.norm(np.diff(s.twist_cam[:, :3], axis=0), axis=1)
+    step_w = np.linalg.norm(np.diff(s.twist_cam[:, 3:], axis=0), axis=1)
+    t1 = s.t_s[1:]
+    own = t1 >= replans[-1] + blend
+    win = np.zeros(len(t1), bool)
+    for tr in replans:
+        win |= (t1 >= tr - 1e-9) & (t1 <= tr + blend)
+    return (step_v[win].max(), step_w[win].max()), (step_v[own].max(), step_w[own].max())
+
+
+def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
+    """K 50 % off and d x2 on a tilted path: the plan made with that K loses its image
+    trajectory by tens of pixels; auto turns the camera first, finds K to 2 %, and every
+    plan of the run is tracked within 8 px (the turn follows no image reference)."""
+    r = run_task(_task(TILTED, "auto"))
+    m, c, s = r.metrics, r.calibration, r.servo
     assert m.status == "converged", r.message
     assert m.max_tracking_error_px < 8.0
     assert m.final_error_px < 0.5 and m.final_position_error_m < 1e-3
-    assert c["accepted_t_s"] is not None and _focal_error(r) < 0.02
-    assert 1 <= c["n_replans"] <= 5
-    # the user's K was 50 % off: the K used at the end is not it
-    assert abs(c["K_user_px"][0] / r.K_true[0, 0] - 1) == pytest.approx(0.5)
-    assert [e["event"] for e in c["events"]][0] == "start"
-    assert any(e["event"] == "excursion_end" and e["replanned"] for e in c["events"])
+    assert c["accepted_t_s"] is not None and _focal_error(r.K_true, c["K_final_px"]) < 0.02
+    assert abs(c["K_user_px"][0] / r.K_true[0, 0] - 1) == pytest.approx(0.5)  # the user's K was 50 % off
+    events = [e["event"] for e in c["events"]]
+    assert events[0] == "start" and "excursion_end" in events
+    # auto turns back at acceptance: the turn is short, the full cone would take 11.6 s
+    turn_end = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_end")
+    assert turn_end < 5.0
+    # the tracking error is of the plans only: undefined during the turn, defined after it
+    assert np.all(np.isnan(s.tracking_error_px[s.t_s < turn_end - 0.05]))
+    assert np.all(np.isfinite(s.tracking_error_px[s.t_s > turn_end + 0.05]))
+    # no velocity jump at a switch: the largest command step there is within 2x the plan's own
+    replans = [e["t_s"] for e in c["events"] if e["replanned"]]
+    assert 1 <= len(replans) <= 5 and c["n_replans"] <= 5
+    (sv, sw), (ov, ow) = _switch_steps(s, replans, OnlineCalibrationSettings().blend_s)
+    assert sv <= 2 * ov and sw <= 2 * ow
 
 
-def test_auto_on_a_roll_keeps_the_user_K_and_says_so():
-    """Seed 0 (fx, fy, cx x1.5, cy x0.5): the camera follows the roll closely enough that the
-    views stay degenerate. (With seed 1 the wrong K makes the camera wobble off the roll, and
-    those views do determine K: the refusal rules decide, not the task's name.)"""
+def test_with_pixel_noise_the_estimate_stays_within_3_percent():
+    """0.5 px of Gaussian noise on every feature: the turn's estimate (refined on the path)
+    is within 3 % in focal length and 10 px in principal point, and the run still converges
+    within 8 px of tracking."""
+    r = run_task(_task(TILTED, "auto", noise_px=0.5))
+    m, c = r.metrics, r.calibration
+    assert m.status == "converged", r.message
+    assert c["accepted_t_s"] is not None
+    assert _focal_error(r.K_true, c["K_final_px"]) < 0.03
+    assert max(abs(c["K_final_px"][2] - r.K_true[0, 2]), abs(c["K_final_px"][3] - r.K_true[1, 2])) < 10.0
+    assert m.max_tracking_error_px < 8.0
+
+
+def test_a_roll_and_shift_is_calibrated_by_the_turn():
+    """A roll about the optical axis of a fronto-parallel view never changes the orientation
+    to the plane: the path's own views do not determine K, the turn does."""
     r = run_task(_task(ROLL_AND_SHIFT, "auto", seed=0))
-    c = r.calibration
-    assert c["accepted_t_s"] is None and c["n_replans"] == 0
-    assert c["K_final_px"] == c["K_user_px"]
-    assert "user's K was kept" in c["note"]
-    assert any(e["event"] == "kept_user_K" for e in c["events"])
-    assert c["n_refused"] == c["n_estimates"] > 0  # the refusal rules, not a shortcut, decided
+    m, c = r.metrics, r.calibration
+    assert m.status == "converged", r.message
+    assert m.max_tracking_error_px < 8.0 and m.final_error_px < 0.5
+    assert c["accepted_t_s"] is not None and _focal_error(r.K_true, c["K_final_px"]) < 0.02
+
+
+def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
+    """A 1 deg turn with 0.5 px of noise on the features does not determine K (the refusal
+    rules refuse it; exact features would): the plan is made with the user's K and the
+    report says so. Kinematic camera: only the calibration matters here."""
+    from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
+    from relaynav.geometry.rotations import matrix_from_rotvec_deg
+    from relaynav.geometry.synthetic import perturb_intrinsics
+    from relaynav.planning import plan_two_view
+    from relaynav.servo.controllers import ServoGains
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.servo.loop import ServoConfig, run_servo
+    from relaynav.tasks.self_calibrating import wrap_with_online_calibration
+
+    K = intrinsics_from_fov(640, 480, 60.0)
+    K_user = perturb_intrinsics(K, 0.5, 1)
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-0.2, 0.2, 60), rng.uniform(-0.15, 0.15, 60), np.full(60, 0.45)])  # goal frame
+    T_start = make_pose(matrix_from_rotvec_deg(TILTED[3:]), TILTED[:3])
+    x_goal, x_start = project_points(K, np.eye(4), P)[0], project_points(K, T_start, P)[0]
+    ok = np.all((x_start > 8) & (x_start < [632, 472]), axis=1)
+    P, x_goal, x_start = P[ok], x_goal[ok], x_start[ok]
+    plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
+    gains = ServoGains(gain=10.0, v_max=0.1, w_max=0.6)
+    ctrl, _, calib = wrap_with_online_calibration(
+        "auto", plan, None, x_goal[plan.kept_rows], K_user, 0.9, (640, 480), criterion="energy", plan_v_max=0.06,
+        plan_w_max=0.36, gains=gains, period_s=0.04, plan_end_s=0.0,
+        settings=OnlineCalibrationSettings(excursion_tilt_deg=1.0, keep_px=1.0))
+    run_servo(KinematicCamera(T_start), IdealFeatures(P[plan.kept_rows], K, 640, 480, noise_px=0.5),
+              ctrl,
+              ServoConfig(max_time_s=4.0), T_world_goal=np.eye(4))
+    rep = calib.report().to_dict()
+    assert rep["accepted_t_s"] is None and rep["n_replans"] == 0
+    assert rep["K_final_px"] == rep["K_user_px"]
+    assert "user's K was kept" in rep["note"]
+    assert any(e["event"] == "kept_user_K" and e["replanned"] for e in rep["events"])
+    assert rep["n_refused"] == rep["n_estimates"] > 0  # the refusal rules, not a shortcut, decided
 
 
 def test_a_pure_roll_needs_no_calibration():
@@ -66,32 +136,8 @@ def test_a_pure_roll_needs_no_calibration():
     assert [e["event"] for e in c["events"]] == ["not_needed"] and "does not depend on K" in c["note"]
 
 
-def test_auto_calibrates_on_the_way_and_replans_without_a_velocity_jump():
-    r = run_task(_task(TILTED, "auto"))
-    m, c, s = r.metrics, r.calibration, r.servo
-    assert m.status == "converged", r.message
-    assert m.final_error_px < 0.5 and m.final_position_error_m < 1e-3
-    assert c["accepted_t_s"] is not None and _focal_error(r) < 0.02
-    replans = [e["t_s"] for e in c["events"] if e["replanned"]]
-    assert 1 <= len(replans) <= 5 and c["n_replans"] <= 5
-    blend = OnlineCalibrationSettings().blend_s
-    # after the smooth switch the plan made with the self-calibrated K is tracked within 8 px
-    after = s.t_s >= replans[-1] + blend
-    assert np.nanmax(s.tracking_error_px[after]) < 8.0
-    # No velocity jump: the largest step of the command during a switch is within 2x the
-    # largest step of the plan's own (the run after the last switch, its stop at the end included).
-    step_v = np.linalg.norm(np.diff(s.twist_cam[:, :3], axis=0), axis=1)
-    step_w = np.linalg.norm(np.diff(s.twist_cam[:, 3:], axis=0), axis=1)
-    t1 = s.t_s[1:]
-    own = t1 >= replans[-1] + blend
-    for tr in replans:
-        win = (t1 >= tr - 1e-9) & (t1 <= tr + blend)
-        assert step_v[win].max() <= 2 * step_v[own].max()
-        assert step_w[win].max() <= 2 * step_w[own].max()
-
-
 def test_bad_mode_is_refused():
     with pytest.raises(InputError, match="calibrate_on_the_way"):
         TaskConfig(calibrate_on_the_way="always")
-    with pytest.raises(InputError, match="slow_speed"):
-        OnlineCalibrationSettings(slow_speed=0.0)
+    with pytest.raises(InputError, match="excursion_speed"):
+        OnlineCalibrationSettings(excursion_speed=0.0)

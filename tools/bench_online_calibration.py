@@ -1,14 +1,24 @@
-"""Self-calibration on the way: the planned controller with K off by 50 % and d x2, no database.
+"""Self-calibration on the way: the planned and potential-field controllers with K off by 50 %
+and d x2, no database, against the same starts with the true K.
 
 The seeded random starts of ``tools/bench_servo.py`` (rotation 90-160 deg mostly about the
-optical axis plus 0.15-0.2 m, xArm6, ideal features), run with ``calibrate_on_the_way``
-off, auto and explore, and once with the true K. Per mode: success, median final and
-tracking errors, the tracking error after the first accepted K, the K error after
-calibration (median, max of max(|fx|, |fy|) relative), the time K was accepted, replans,
-and the straight-line deviation of the camera centre from its position at the last
-replan to the goal (the true-K runs' figure alongside).
+optical axis plus 0.15-0.2 m, xArm6), the first ``--count`` with ideal features and the
+first ``--image-count`` with image features (rendered, tracked), each run per controller
+with the true K ("true K"), with the true K and d x2 ("d x2": what no calibration of K
+fixes), and with K off by 50 % and d x2 in every ``--modes`` of ``calibrate_on_the_way``
+("off", "auto", "explore"). Per group (features, controller,
+mode): success, final error, the tracking error over the whole run (max over the run,
+median and max over the converged runs; the calibrating turn follows no image reference,
+so it is the plans' tracking error) and after K was accepted, the K error after
+calibration (max of |fx|, |fy| relative; median, max), the time K was accepted, replans,
+the largest command step at a plan switch over the plan's own largest step, and the
+straight-line deviation of the camera centre from its position at the last replan to the
+goal (the same start's true-K run, from its start, alongside). With ``--db`` the
+self-calibrated K of that database (``relaynav db calibrate``; a sweep of the same
+camera) is printed beside the true, the user's and the calibrated K.
 
-    python tools/bench_online_calibration.py --count 50 --workers 2 --out results.json
+    python tools/bench_online_calibration.py --count 50 --image-count 20 --workers 2 \
+        --controllers planned,potential --modes auto --out results.json
 """
 
 from __future__ import annotations
@@ -31,19 +41,31 @@ def run_one(kw):
         r = run_task(TaskConfig(**kw))
     except RelaynavError as exc:
         return dict(kw=kw, ok=False, error=str(exc))
+    except Exception as exc:  # a bug: keep the suite going, report it
+        import traceback
+
+        return dict(kw=kw, ok=False, error=f"BUG {type(exc).__name__}: {exc} | {traceback.format_exc()[-600:]}")
     m, c, s = r.metrics.to_dict(), r.calibration, r.servo
-    out = dict(kw=kw, ok=True, metrics=m, calibration=c, wall_s=time.perf_counter() - t0)
+    K = r.K_true
+    out = dict(kw=kw, ok=True, metrics=m, calibration=c, wall_s=time.perf_counter() - t0,
+               K_true_px=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+               K_user_px=[r.K_hat[0, 0], r.K_hat[1, 1], r.K_hat[0, 2], r.K_hat[1, 2]])
     if s is None or not len(s.t_s):
         return out
-    K = r.K_true
+    events = (c or {}).get("events", [])
     if c and c.get("accepted_t_s") is not None:
         kf = c["K_final_px"]
+        out["K_calibrated_px"] = list(kf)
         out["k_error_pct"] = 100 * max(abs(kf[0] / K[0, 0] - 1), abs(kf[1] / K[1, 1] - 1))
-        after = s.t_s >= c["accepted_t_s"] + 1.0  # after the smooth switch
+        out["pp_error_px"] = float(max(abs(kf[2] - K[0, 2]), abs(kf[3] - K[1, 2])))
+        after = s.t_s >= c["accepted_t_s"]
         te = s.tracking_error_px[after]
         out["tracking_after_accept_px"] = float(np.nanmax(te)) if np.any(np.isfinite(te)) else None
+    # the share of the run without an image reference (the calibrating turn)
+    out["no_reference_s"] = float(np.sum(~np.isfinite(s.tracking_error_px)) * kw.get("dt_s", 0.04))
     # straight-line deviation from the camera centre at the last replan (or the start) to the goal
-    t_last = max([e["t_s"] for e in (c or {}).get("events", []) if e["replanned"]], default=0.0)
+    switches = [e["t_s"] for e in events if e["replanned"]]
+    t_last = max(switches, default=0.0)
     k0 = int(np.searchsorted(s.t_s, t_last))
     p = s.T_world_cam[k0:, :3, 3]
     goal = r.T_world_goal[:3, 3]
@@ -52,42 +74,80 @@ def run_one(kw):
         d = p - p[0]
         off = np.linalg.norm(d - np.outer(d @ u, u), axis=1)
         out["line_dev_from_last_replan"] = float(off.max() / np.linalg.norm(goal - p[0]))
-    dtw = np.linalg.norm(np.diff(s.twist_cam, axis=0), axis=1)
-    out["max_twist_step"] = float(dtw.max()) if len(dtw) else None
+    # the command's largest step at a plan switch (over the blend) against the plan's own
+    # largest step after the last switch (its start from rest and its stop included)
+    step = np.linalg.norm(np.diff(s.twist_cam, axis=0), axis=1)
+    t1 = s.t_s[1:]
+    if switches and len(step):
+        blend = 1.0
+        own = t1 >= t_last + blend
+        at = np.zeros(len(t1), bool)
+        for tr in switches:
+            at |= (t1 >= tr - 1e-9) & (t1 <= tr + blend)
+        if own.any() and at.any():
+            out["switch_step_ratio"] = float(step[at].max() / max(step[own].max(), 1e-12))
     return out
 
 
-def med(v):
+def stat(v, f):
     v = [x for x in v if x is not None and np.isfinite(x)]
-    return (float(np.median(v)), float(np.max(v))) if v else (float("nan"), float("nan"))
+    return float(f(v)) if v else float("nan")
 
 
 def summarize(results) -> list:
     rows = []
-    print(f"\n{'mode':>9} {'runs':>4} {'success':>7} {'final px':>8} {'track px':>8} {'track after K':>13} "
-          f"{'K err % med/max':>15} {'accepted s':>10} {'replans':>7} {'line dev':>8}  statuses")
-    for mode in ("true K", "off", "auto", "explore"):
-        rs = [r for r in results if r["ok"] and r["label"] == mode]
-        if not rs:
-            continue
+    true_dev = {(r["kw"]["features"], r["kw"]["controller"], tuple(r["kw"]["displacement"])):
+                r.get("line_dev_from_last_replan") for r in results
+                if r["ok"] and r["label"] == "true K" and r["metrics"]["status"] == "converged"}
+    print(f"\n{'features':>8} {'ctrl':>9} {'mode':>7} {'runs':>4} {'succ':>5} {'final px':>13} {'track px':>13} "
+          f"{'track after K':>13} {'K err %':>13} {'accepted s':>10} {'repl':>4} {'step':>5} {'line dev':>15}  "
+          "statuses")
+    print(f"{'':>8} {'':>9} {'':>7} {'':>4} {'':>5} {'med / max':>13} {'med / max':>13} {'med / max':>13} "
+          f"{'med / max':>13} {'median':>10} {'max':>4} {'max':>5} {'med (true K)':>15}")
+    groups = sorted({(r["kw"]["features"], r["kw"]["controller"], r["label"]) for r in results if r["ok"]},
+                    key=lambda g: (g[0] != "ideal", g[1], g[2] != "true K", g[2]))
+    for feat, ctrl, mode in groups:
+        rs = [r for r in results if r["ok"] and (r["kw"]["features"], r["kw"]["controller"], r["label"])
+              == (feat, ctrl, mode)]
         ok = [r for r in rs if r["metrics"]["status"] == "converged"]
         st = {}
         for r in rs:
             st[r["metrics"]["status"]] = st.get(r["metrics"]["status"], 0) + 1
-        ke = med([r.get("k_error_pct") for r in rs])
-        row = dict(mode=mode, runs=len(rs), success=len(ok) / len(rs),
-                   final_px=med([r["metrics"]["final_error_px"] for r in ok])[0],
-                   tracking_px=med([r["metrics"]["max_tracking_error_px"] for r in ok])[0],
-                   tracking_after_accept_px=med([r.get("tracking_after_accept_px") for r in ok])[0],
-                   k_error_pct_median=ke[0], k_error_pct_max=ke[1],
-                   accepted_s=med([(r["calibration"] or {}).get("accepted_t_s") for r in rs])[0],
-                   replans=med([(r["calibration"] or {}).get("n_replans") for r in rs])[0],
-                   line_dev_from_last_replan=med([r.get("line_dev_from_last_replan") for r in ok])[0],
+        key = lambda r: (r["kw"]["features"], r["kw"]["controller"], tuple(r["kw"]["displacement"]))  # noqa: E731
+        row = dict(features=feat, controller=ctrl, mode=mode, runs=len(rs), success=len(ok) / len(rs),
+                   final_px_median=stat([r["metrics"]["final_error_px"] for r in ok], np.median),
+                   final_px_max=stat([r["metrics"]["final_error_px"] for r in ok], np.max),
+                   tracking_px_median=stat([r["metrics"]["max_tracking_error_px"] for r in ok], np.median),
+                   tracking_px_max=stat([r["metrics"]["max_tracking_error_px"] for r in ok], np.max),
+                   tracking_px_max_all_runs=stat([r["metrics"]["max_tracking_error_px"] for r in rs], np.max),
+                   tracking_after_accept_px_median=stat([r.get("tracking_after_accept_px") for r in ok], np.median),
+                   tracking_after_accept_px_max=stat([r.get("tracking_after_accept_px") for r in ok], np.max),
+                   k_error_pct_median=stat([r.get("k_error_pct") for r in rs], np.median),
+                   k_error_pct_max=stat([r.get("k_error_pct") for r in rs], np.max),
+                   pp_error_px_max=stat([r.get("pp_error_px") for r in rs], np.max),
+                   n_accepted=sum(r.get("k_error_pct") is not None for r in rs),
+                   accepted_s_median=stat([(r["calibration"] or {}).get("accepted_t_s") for r in rs], np.median),
+                   accepted_s_max=stat([(r["calibration"] or {}).get("accepted_t_s") for r in rs], np.max),
+                   no_reference_s_median=stat([r.get("no_reference_s") for r in rs], np.median),
+                   replans_max=stat([(r["calibration"] or {}).get("n_replans") for r in rs], np.max),
+                   switch_step_ratio_max=stat([r.get("switch_step_ratio") for r in rs], np.max),
+                   line_dev_median=stat([r.get("line_dev_from_last_replan") for r in ok], np.median),
+                   line_dev_max=stat([r.get("line_dev_from_last_replan") for r in ok], np.max),
+                   line_dev_true_K_same_starts_median=stat([true_dev.get(key(r)) for r in ok], np.median),
+                   line_dev_over_true_K_median=stat([r["line_dev_from_last_replan"] / true_dev[key(r)] for r in ok
+                                                     if true_dev.get(key(r)) and
+                                                     r.get("line_dev_from_last_replan") is not None], np.median),
+                   sim_time_s_median=stat([r["metrics"].get("sim_time_s") for r in ok], np.median),
+                   wall_s_median=stat([r.get("wall_s") for r in rs], np.median),
                    statuses=st)
         rows.append(row)
-        print(f"{mode:>9} {len(rs):4d} {100 * row['success']:6.0f}% {row['final_px']:8.3f} {row['tracking_px']:8.2f} "
-              f"{row['tracking_after_accept_px']:13.2f} {ke[0]:7.3f}/{ke[1]:7.3f} {row['accepted_s']:10.2f} "
-              f"{row['replans']:7.0f} {row['line_dev_from_last_replan']:8.4f}  {st}")
+        print(f"{feat:>8} {ctrl:>9} {mode:>7} {len(rs):4d} {100 * row['success']:4.0f}% "
+              f"{row['final_px_median']:6.3f}/{row['final_px_max']:6.3f} "
+              f"{row['tracking_px_median']:6.2f}/{row['tracking_px_max']:6.2f} "
+              f"{row['tracking_after_accept_px_median']:6.2f}/{row['tracking_after_accept_px_max']:6.2f} "
+              f"{row['k_error_pct_median']:6.3f}/{row['k_error_pct_max']:6.3f} {row['accepted_s_median']:10.2f} "
+              f"{row['replans_max']:4.0f} {row['switch_step_ratio_max']:5.2f} "
+              f"{row['line_dev_median']:7.4f} ({row['line_dev_true_K_same_starts_median']:.4f})  {st}")
     return rows
 
 
@@ -98,12 +158,17 @@ def main() -> None:
     from bench_servo import random_displacements
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--count", type=int, default=50)
+    ap.add_argument("--count", type=int, default=50, help="starts with ideal features")
+    ap.add_argument("--image-count", type=int, default=0, help="of those, the first N also with image features")
+    ap.add_argument("--controllers", default="planned", help="planned, potential or both (comma-separated)")
     ap.add_argument("--modes", default="true K,off,auto,explore")
     ap.add_argument("--robot", default="xarm6", choices=["xarm6", "free"])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise-px", type=float, default=0.0, help="pixel noise on the ideal features")
     ap.add_argument("--max-time", type=float, default=60.0)
+    ap.add_argument("--db", metavar="DB_DIR", help="a calibrated database of the same camera: its K is printed "
+                    "beside the others")
     ap.add_argument("--out")
     args = ap.parse_args()
     from relaynav.errors import SimulationError
@@ -118,16 +183,24 @@ def main() -> None:
             starts.append(d)
         except SimulationError:
             continue
-    print(f"{len(starts)} reachable random starts (seed {args.seed}), robot {args.robot}, ideal features")
+    print(f"{len(starts)} reachable random starts (seed {args.seed}), robot {args.robot}; the first "
+          f"{min(args.image_count, len(starts))} also with image features", flush=True)
     jobs = []
     for i, d in enumerate(starts):
-        for mode in args.modes.split(","):
-            base = dict(displacement=d, robot=args.robot, features="ideal", renderer="tiny", seed=i,
-                        max_time_s=args.max_time)
-            if mode == "true K":
-                jobs.append(("true K", dict(base, gain=5.0)))
-            else:
-                jobs.append((mode, dict(base, k_error=0.5, depth_error=2.0, gain=10.0, calibrate_on_the_way=mode)))
+        for feat in ("ideal", "image") if i < args.image_count else ("ideal",):
+            for ctrl in args.controllers.split(","):
+                for mode in args.modes.split(","):
+                    base = dict(displacement=d, robot=args.robot, features=feat, controller=ctrl, seed=i,
+                                max_time_s=args.max_time)
+                    if feat == "ideal":
+                        base.update(renderer="tiny", noise_px=args.noise_px)
+                    if mode == "true K":
+                        jobs.append(("true K", dict(base, gain=5.0)))
+                    elif mode == "d x2":  # the true K, only the plane distance off: what K leaves
+                        jobs.append(("d x2", dict(base, depth_error=2.0, gain=10.0)))
+                    else:
+                        jobs.append((mode, dict(base, k_error=0.5, depth_error=2.0, gain=10.0,
+                                                calibrate_on_the_way=mode)))
     t0 = time.time()
     results = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:
@@ -139,10 +212,37 @@ def main() -> None:
                 if args.out:
                     Path(args.out).write_text(json.dumps({"partial": results}, default=float))
     rows = summarize(results)
+    failed = [r for r in results if not r["ok"]]
+    if failed:
+        print(f"\n{len(failed)} runs raised: " + "; ".join(sorted({f['error'][:100] for f in failed})))
+    # true, the user's and the calibrated K side by side (the database's when given)
+    K_db = None
+    if args.db:
+        from relaynav.database.calibrate import read_calibrated_K
+
+        cal = read_calibrated_K(args.db)
+        K_db = None if cal is None else [cal.K[0, 0], cal.K[1, 1], cal.K[0, 2], cal.K[1, 2]]
+    print("\nK (fx, fy, cx, cy) px: true, the user's (50 % off), self-calibrated on the way"
+          + (", the database's" if K_db else "") + " (first runs of each group)")
+    sides = []
+    for row in rows:
+        if row["mode"] == "true K":
+            continue
+        for r in [r for r in results if r["ok"] and (r["kw"]["features"], r["kw"]["controller"], r["label"])
+                  == (row["features"], row["controller"], row["mode"])][:3]:
+            side = dict(features=row["features"], controller=row["controller"], mode=row["mode"],
+                        seed=r["kw"]["seed"], K_true_px=r["K_true_px"], K_user_px=r["K_user_px"],
+                        K_calibrated_px=r.get("K_calibrated_px"), K_database_px=K_db)
+            sides.append(side)
+            fmt = lambda k: "-" if k is None else "(" + ", ".join(f"{v:.1f}" for v in k) + ")"  # noqa: E731
+            print(f"  {row['features']:>5} {row['controller']:>9} {row['mode']:>7} seed {side['seed']:2d}: "
+                  f"true {fmt(side['K_true_px'])}  user {fmt(side['K_user_px'])}  "
+                  f"calibrated {fmt(side['K_calibrated_px'])}" + (f"  database {fmt(K_db)}" if K_db else ""))
     print(f"\ntotal {time.time() - t0:.0f} s")
     if args.out:
-        Path(args.out).write_text(json.dumps({"starts": starts, "summary": rows, "runs": results}, indent=1,
-                                             default=float))
+        Path(args.out).write_text(json.dumps({"command": " ".join(sys.argv[1:]), "starts": starts,
+                                              "summary": rows, "K_side_by_side": sides, "K_database_px": K_db,
+                                              "runs": results}, indent=1, default=float))
 
 
 if __name__ == "__main__":

@@ -1,29 +1,34 @@
 """Self-calibration on the way: the two-view task with an uncalibrated camera (spec section 9).
 
-The planned controller is wrapped by :class:`SelfCalibratingController`, which
+A plan made with a wrong K is a wrong path: the features leave the plan's image trajectory
+(60 px with K off by 50 %, measured) before the path's own views determine K. So when the
+plan depends on K, the servo first turns the camera about its own centre, a motion whose
+image stays near the start image whatever K is, and calibrates from that turn:
+:class:`SelfCalibratingController`
 
-1. keeps views along the path: a frame whose tracked points moved by ``keep_px`` (mean)
+1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
+   features) and then around that cone (the orientation to the plane must change in two
+   directions: views whose tilts lie along one axis leave K undetermined,
+   ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as K is accepted
+   (a few seconds), ``explore`` completes the cone (more views, a better K when the
+   features are noisy);
+2. keeps views on the way: a frame whose tracked points moved by ``keep_px`` (mean)
    since the last kept one gives the plane's collineation ``G_k_goal`` (``x_k ~ G x_goal``,
    robust, from the tracked points);
-2. estimates K from the kept collineations with the planar self-calibration
+3. estimates K from the kept collineations with the planar self-calibration
    (:func:`relaynav.geometry.self_calibration.estimate_intrinsics_planar`, reference view
    the goal image), as soon as its refusal rules accept the views;
-3. replans from the current image to the goal with the new K when K changed by more than
-   its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
-   ``max_replans`` times; the switch is bumpless: the new plan's twist plus the difference
-   to the last command, decaying to zero on a smoothstep over ``blend_s``, so the command
-   has no jump;
-4. until K is accepted, follows the first plan (made with the user's K) slowly
-   (``slow_speed`` of the plan's speed) for ``slow_fraction`` of it, so the features stay
-   in view on a plan that the wrong K distorts; if K is still refused then, the rest of the
-   path runs at full speed with the user's K, and the report says so.
+4. plans from where the turn ends (at rest, back at the start orientation) with the new
+   K, then keeps views along the plan's path and replans when K changed by more than its
+   standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
+   ``max_replans`` times; such a switch is bumpless: the new plan's twist plus the
+   difference to the last command, decaying to zero on a smoothstep over ``blend_s``.
 
-With ``explore``, the task starts with a calibrating excursion: the camera turns about its
-own centre, out to ``excursion_tilt_deg``, once around that cone and back (the orientation
-to the plane must change in two directions: views whose tilts lie along one axis leave K
-undetermined, ``tools/eval_self_calibration.py`` (c)), then plans from where it is.
-Plans of pure rotations and pure translations do not depend on K (spec section 3): they
-get no calibration and the report says the user's K was kept.
+If the turn does not determine K (the features leave the image, the refusal rules refuse)
+the plan is made with the user's K and the report says so. Plans of pure rotations and
+pure translations do not depend on K (spec section 3): they get no calibration and the
+report says the user's K was kept. The plans may be the optimal ones or the potential
+field's (``make_plan``).
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from relaynav.geometry.interpolation import smoothstep
 from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
 from relaynav.servo.controllers import ControlOutput, PlannedController, ServoGains, mean_distance_px
 from relaynav.servo.interaction import limit_twist
+from relaynav.servo.safety import SafeStopRequest
 
 #: ``--calibrate-on-the-way``: calibrate from the path's views; never; with an excursion first.
 CALIBRATE_MODES = ("auto", "off", "explore")
@@ -59,9 +65,6 @@ class OnlineCalibrationSettings:
         the last kept view. min_points : fewest tracked points for a view's collineation.
     max_views : views kept at most. refine_every : after acceptance, estimate again every
         this many new views.
-    slow_speed : speed of the first plan (fraction of the plan's own) until K is accepted;
-        slow_fraction : the share of that plan run slowly before the user's K is kept;
-        slow_gain : the factor on the control gain meanwhile.
     blend_s : duration of the bumpless switch between two plans (s).
     max_replans : replans for a new K, at most.
     std_floor_rel : the standard deviation a change of K is compared with is at least this
@@ -76,13 +79,10 @@ class OnlineCalibrationSettings:
         the image.
     """
 
-    keep_px: float = 6.0
+    keep_px: float = 8.0
     min_points: int = 8
-    max_views: int = 40
+    max_views: int = 24
     refine_every: int = 3
-    slow_speed: float = 0.35
-    slow_gain: float = 1.0
-    slow_fraction: float = 0.4
     blend_s: float = 1.0
     max_replans: int = 5
     std_floor_rel: float = 2e-3
@@ -94,7 +94,7 @@ class OnlineCalibrationSettings:
         for name in ("keep_px", "blend_s", "std_floor_rel", "excursion_tilt_deg"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("slow_speed", "slow_fraction", "slow_gain", "excursion_speed", "excursion_max_lost"):
+        for name in ("excursion_speed", "excursion_max_lost"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
         if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
@@ -111,7 +111,7 @@ class CalibrationEvent:
     """One change of the K the servo uses, or a decision not to change it.
 
     t_s : time of the run. event : "start", "accepted" (first accepted estimate),
-    "refined", "slow_phase_end", "excursion_end", "kept_user_K", "not_needed",
+    "refined", "excursion_cut", "excursion_end", "kept_user_K", "not_needed",
     "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
     1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
     included); replanned : a new plan starts here; reason : why, in words.
@@ -136,8 +136,8 @@ class OnlineCalibrationReport:
     mode : the ``--calibrate-on-the-way`` mode. K_user_px, K_final_px : (fx, fy, cx, cy)
     given and last used; K_final_std_px : the last accepted estimate's 1-sigma, None if
     none was accepted. accepted_t_s : time of the first accepted estimate. n_replans :
-    replans for a new K; n_plan_switches : every switch of plan (with the retiming at
-    the end of the slow phase and after an excursion). n_views_kept, n_estimates,
+    replans for a new K; n_plan_switches : every switch of plan (the first plan, at the
+    excursion's end, included). n_views_kept, n_estimates,
     n_refused : views, estimation attempts and refusals. events : the
     :class:`CalibrationEvent` list. note : one sentence for the user.
     """
@@ -183,12 +183,14 @@ class _Excursion:
     """Open-loop turn about the camera centre: out to ``tilt``, once around the cone, back.
 
     The rotation vector of the camera relative to its start is ``θ (cos φ, sin φ, 0)``:
-    θ rises 0 -> tilt (φ = 0), φ turns 0 -> 2π, θ falls back to 0, each phase on a
+    θ rises 0 -> tilt (φ = φ0), φ turns φ0 -> φ0 + 2π, θ falls back to 0, each phase on a
     smoothstep (zero velocity at every phase boundary, so the command is continuous).
+    :meth:`return_now` cuts it short. There is no image reference: the image motion of a
+    rotation depends on K, which is what is not known yet.
     """
 
-    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float):
-        self.tilt, self.n, self.dt = tilt_rad, n, period_s
+    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0):
+        self.tilt, self.n, self.dt, self.phi0 = tilt_rad, n, period_s, float(phi0_rad)
         self.t_out = 1.5 * tilt_rad / w_rad_s  # peak of the smoothstep's slope: 1.5
         self.t_around = 1.5 * 2 * np.pi * tilt_rad / w_rad_s
         self.duration_s = 2 * self.t_out + self.t_around
@@ -216,11 +218,12 @@ class _Excursion:
             u = min((t_s - t0) / T, 1.0)
             return (2 * u ** 3 - 3 * u ** 2 + 1) * r0 + (u ** 3 - 2 * u ** 2 + u) * T * dr
         if t_s < self.t_out:
-            theta, phi = self.tilt * smoothstep(t_s / self.t_out), 0.0
+            theta, phi = self.tilt * smoothstep(t_s / self.t_out), self.phi0
         elif t_s < self.t_out + self.t_around:
-            theta, phi = self.tilt, 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
+            theta, phi = self.tilt, self.phi0 + 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
         else:
-            theta, phi = self.tilt * (1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out)), 0.0
+            theta = self.tilt * (1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out))
+            phi = self.phi0
         return theta * np.array([np.cos(phi), np.sin(phi), 0.0])
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
@@ -241,16 +244,19 @@ class SelfCalibratingController:
         those rows; K_user : (3, 3) the user's K; d_goal : the plane distance given;
     image_size : (W, H) px; criterion : the plans' timing law; plan_v_max, plan_w_max :
         the speeds plans are timed at (m/s, rad/s); gains : the control gains and limits;
-    period_s : the loop's period; explore : start with a calibrating excursion;
-    settings : :class:`OnlineCalibrationSettings`; mode : reported only.
+    period_s : the loop's period; full_excursion : complete the calibrating cone
+        (``explore``) rather than turn back as soon as K is accepted (``auto``);
+    settings : :class:`OnlineCalibrationSettings`; mode : reported only; make_plan :
+        ``make_plan(x_px, x_goal_px, K) -> plan`` for (m, 2) current and goal positions of
+        the tracked rows (the plan's ``kept_rows`` index them), default the optimal plan
+        (:func:`relaynav.planning.plan_two_view` with ``d_goal`` and ``criterion``);
+    name : the controller's name in the log.
     """
-
-    name = "planned"
 
     def __init__(self, plan, x_goal_px: np.ndarray, K_user: np.ndarray, d_goal: float, image_size, *,
                  criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains, period_s: float,
-                 explore: bool = False, settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
-                 mode: str = "auto"):
+                 full_excursion: bool = False, settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
+                 mode: str = "auto", make_plan=None, name: str = "planned"):
         self.s_goal_px = np.asarray(x_goal_px, dtype=float)
         self.n = len(self.s_goal_px)
         self.K_user = np.array(K_user, dtype=float)
@@ -268,21 +274,32 @@ class SelfCalibratingController:
         self._blend = None  # (twist offset at the switch, switch time)
         self._last_twist = np.zeros(6)
         self._n_start = None  # points tracked at the first step
-        full = plan.duration(plan_v_max, plan_w_max)
-        if explore:
-            tilt = np.deg2rad(settings.excursion_tilt_deg)
-            self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s)
-            self.phase = "explore"
-            why = (f"calibrating excursion first: {settings.excursion_tilt_deg:g} deg around a cone "
-                   f"({self.seg.duration_s:.1f} s), the user's K until then")
-        else:
-            slow_gains = dataclasses.replace(gains, gain=gains.gain * settings.slow_gain)
-            self.seg = _PlanSegment(plan, self.K_user, np.arange(self.n), self.n, slow_gains,
-                                    full / settings.slow_speed, 0.0, period_s)
-            self.phase = "slow"
-            why = (f"the user's K; the first {100 * settings.slow_fraction:.0f} % of the plan at "
-                   f"{100 * settings.slow_speed:.0f} % speed until the path's views determine K")
+        self.name, self.full_excursion = name, bool(full_excursion)
+        self._make_plan = make_plan or self._optimal_plan
+        self._x_start_px = np.asarray(plan.points(0.0), dtype=float)  # (n, 2): where the plan starts
+        tilt = np.deg2rad(settings.excursion_tilt_deg)
+        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s,
+                              self._tilt_direction(self._x_start_px, image_size))
+        self.phase = "explore"
+        why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
+               f"cone ({'all of it' if full_excursion else 'back as soon as K is accepted'}), the user's K until then")
         self._event(0.0, "start", None, 0, False, why)
+
+    @staticmethod
+    def _tilt_direction(x_px: np.ndarray, image_size) -> float:
+        """φ0 (rad) of the turn's first tilt: the one that moves the points' centroid towards
+        the image centre (at the image centre a rotation ω moves the points by f (-ω_y, ω_x)),
+        so that fewer leave the image. Image centre, not the user's principal point: that is
+        what is not known."""
+        c = np.nanmean(x_px, axis=0) - 0.5 * np.asarray(image_size, dtype=float)
+        if not np.all(np.isfinite(c)) or np.hypot(*c) < 1.0:
+            return 0.0
+        return float(np.arctan2(c[0], -c[1]))  # ω ∝ (-c_y, c_x): the image moves by -c
+
+    def _optimal_plan(self, x_px, x_goal_px, K):
+        from relaynav.planning import plan_two_view
+
+        return plan_two_view(x_px, x_goal_px, K, d_goal=self.d_goal, criterion=self.criterion, on_behind="drop")
 
     # ------------------------------------------------------------------ bookkeeping
     @property
@@ -302,7 +319,7 @@ class SelfCalibratingController:
     def report(self) -> OnlineCalibrationReport:
         s = self.settings
         if self.accepted_t_s is None:
-            note = ("the path's views did not determine K: the user's K was kept"
+            note = ("the calibrating turn and the path's views did not determine K: the user's K was kept"
                     + (f" ({self.last_refusal.split(';')[0]})" if self.last_refusal else ""))
         else:
             note = (f"K accepted at t = {self.accepted_t_s:.2f} s from {self._accepted_views} images "
@@ -352,10 +369,10 @@ class SelfCalibratingController:
         if self.n_replans >= self.settings.max_replans or self._blend is not None:
             return
         new = len(self.G_views) - self._views_at_estimate
-        # before acceptance at every new view; then when the views grew by half (a few
-        # estimates per run: each costs ~0.5 s of CPU)
-        due = kept and (self.accepted_t_s is None or new >= max(self.settings.refine_every,
-                                                                  0.5 * self._views_at_estimate))
+        # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
+        # CPU); then when the views grew by half (a few estimates per run)
+        due = kept and (new >= 2 if self.accepted_t_s is None else
+                        new >= max(self.settings.refine_every, 0.5 * self._views_at_estimate))
         if not (due or (force and new > 0)):
             return
         res = self._estimate(t_s)
@@ -375,9 +392,13 @@ class SelfCalibratingController:
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
         if self.phase == "explore":
-            # the excursion runs to its end (more views; it ends at rest, where the plan starts)
+            # the plan starts at the excursion's end, at rest (auto turns back now)
+            cut = not self.full_excursion and self.seg._return is None
+            if cut:
+                self.seg.return_now(t_s)
             self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
-                        reason + "; the plan starts at the excursion's end")
+                        reason + ("; the turn goes back now, the plan starts at its end" if cut else
+                                  "; the plan starts at the excursion's end"))
             return
         if self._replan(t_s, s_px, v, "accepted" if first else "refined", std, res.n_views, reason):
             self.n_replans += 1
@@ -385,12 +406,9 @@ class SelfCalibratingController:
 
     # ---------------------------------------------------------------------- replans
     def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
-        from relaynav.planning import plan_two_view
-
         rows = np.flatnonzero(v)
         try:
-            plan = plan_two_view(s_px[rows], self.s_goal_px[rows], self.K_used, d_goal=self.d_goal,
-                                 criterion=self.criterion, on_behind="drop")
+            plan = self._make_plan(s_px[rows], self.s_goal_px[rows], self.K_used)
         except RelaynavError as exc:
             self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
             return False
@@ -408,8 +426,7 @@ class SelfCalibratingController:
         v = np.asarray(valid, dtype=bool) & np.all(np.isfinite(s_px), axis=1)
         if self._n_start is None:
             self._n_start = int(v.sum())
-        stage_over = self._blend is None and self.phase in ("slow", "explore") and (
-            self.seg.progress(t_s) >= (self.settings.slow_fraction if self.phase == "slow" else 1.0))
+        stage_over = self.phase == "explore" and self.seg.progress(t_s) >= 1.0
         # An excursion that loses a share of the points turns back to its start at once: an
         # image tracker does not find a point again once it left the image (measured: 7 of 32
         # points left after a 16 deg cone cut at half of them, too few to plan on).
@@ -419,7 +436,7 @@ class SelfCalibratingController:
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
-        if stage_over and self.phase == "explore":
+        if stage_over:
             # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
             # blend (blending in a plan from rest would only make the features lag its reference).
             if self.accepted_t_s is not None:
@@ -428,14 +445,13 @@ class SelfCalibratingController:
             else:
                 why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
                 event = "kept_user_K"
-            if self._replan(t_s, s_px, v, event, self.std_used, len(self.G_views) + 1, why, blend=False):
-                self.n_replans += self.accepted_t_s is not None
-                self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
-        elif stage_over and self.phase == "slow":
-            # the slow phase ended without an accepted K: full speed, the user's K
-            why = f"K not determined by the slow phase ({len(self.G_views) + 1} images): the user's K is kept"
-            if self._replan(t_s, s_px, v, "kept_user_K", None, 0, why):
-                self.phase = "uncalibrated"
+            if not self._replan(t_s, s_px, v, event, self.std_used, len(self.G_views) + 1, why, blend=False):
+                # at rest with no plan to follow (the potential field's can fail where the
+                # arm cannot follow it): the run ends here, as a task whose plan fails
+                raise SafeStopRequest("no_plan", f"no plan from the end of the calibrating turn: "
+                                                 f"{self.events[-1].reason}")
+            self.n_replans += self.accepted_t_s is not None
+            self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
         twist, s_star = self.seg.command(t_s, s_px, v)
         if self._blend is not None:
             # Bumpless transfer: the new plan's twist plus the step it would make, decaying on
@@ -469,27 +485,35 @@ def format_calibration(report: dict) -> str:
     return "\n".join(lines)
 
 
+def plan_depends_on_K(plan) -> bool:
+    """Whether an optimal plan's path depends on K: not for a pure rotation or translation
+    (spec section 3)."""
+    return plan.diagnostics.motion not in K_INDEPENDENT_MOTIONS
+
+
 def wrap_with_online_calibration(mode: str, plan, controller, x_goal_px, K_user, d_goal, image_size, *,
                                  criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains,
                                  period_s: float, plan_end_s: float,
-                                 settings: OnlineCalibrationSettings = OnlineCalibrationSettings()):
+                                 settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
+                                 make_plan=None, name: str = "planned"):
     """``(controller, plan_end_s, calibration)`` for ``--calibrate-on-the-way MODE``.
 
-    "off" returns the planned controller unchanged and ``calibration`` None. A plan that
-    does not depend on K (pure rotation or translation, spec section 3) is kept too, with a
-    one-event report saying so. Otherwise a :class:`SelfCalibratingController`
-    (``calibration`` is it: its ``report()`` after the run).
+    plan : the optimal plan made with ``K_user`` (its motion says whether K matters).
+    "off" returns ``controller`` unchanged and ``calibration`` None. A plan that does not
+    depend on K (pure rotation or translation, spec section 3) keeps it too, with a
+    one-event report saying so. Otherwise a :class:`SelfCalibratingController` whose plans
+    ``make_plan`` makes (``calibration`` is it: its ``report()`` after the run).
     """
     if mode not in CALIBRATE_MODES:
         raise InputError(f"unknown calibrate-on-the-way mode {mode!r}; expected one of {', '.join(CALIBRATE_MODES)}")
     if mode == "off":
         return controller, plan_end_s, None
-    motion = plan.diagnostics.motion
-    if motion in K_INDEPENDENT_MOTIONS:
-        return controller, plan_end_s, _NotNeeded(mode, K_user, motion)
+    if not plan_depends_on_K(plan):
+        return controller, plan_end_s, _NotNeeded(mode, K_user, plan.diagnostics.motion)
     ctrl = SelfCalibratingController(plan, x_goal_px, K_user, d_goal, image_size, criterion=criterion,
                                      plan_v_max=plan_v_max, plan_w_max=plan_w_max, gains=gains, period_s=period_s,
-                                     explore=mode == "explore", settings=settings, mode=mode)
+                                     full_excursion=mode == "explore", settings=settings, mode=mode,
+                                     make_plan=make_plan, name=name)
     return ctrl, ctrl.plan_end_s, ctrl
 
 
@@ -508,4 +532,5 @@ class _NotNeeded:
 
 
 __all__ = ["CALIBRATE_MODES", "CalibrationEvent", "OnlineCalibrationReport", "OnlineCalibrationSettings",
-           "SelfCalibratingController", "format_calibration", "k_params", "smoothstep", "wrap_with_online_calibration"]
+           "SelfCalibratingController", "format_calibration", "k_params", "plan_depends_on_K", "smoothstep",
+           "wrap_with_online_calibration"]

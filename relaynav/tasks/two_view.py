@@ -162,8 +162,22 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
             return TaskResult(metrics, servo, message, K, K_hat, ep.d_true_m, d_hat, ep.T_world_goal,
                               ep.T_world_start, n, diag, duration, log, cost or {}, k_source)
 
+        calibrating = cfg.calibrate_on_the_way != "off" and cfg.controller in ("planned", "potential")
         try:
-            plan = _plan(cfg, ep, x_start, x_goal, K_hat, d_hat)
+            if calibrating:
+                # Self-calibration on the way: when the optimal plan depends on K, the
+                # controller turns the camera to calibrate first and makes its own plans
+                # (the potential field's too) with the K it finds; the plan made here with
+                # the user's K only says whether K matters, and is logged as the first one.
+                from relaynav.planning import plan_two_view
+                from relaynav.tasks.self_calibrating import plan_depends_on_K
+
+                plan = plan_two_view(x_start, x_goal, K_hat, d_goal=d_hat, criterion=cfg.criterion, on_behind="drop")
+                calibrating = plan_depends_on_K(plan)
+                if not calibrating and cfg.controller == "potential":
+                    plan = _plan(cfg, ep, x_start, x_goal, K_hat, d_hat)
+            else:
+                plan = _plan(cfg, ep, x_start, x_goal, K_hat, d_hat)
         except PlanningError as exc:
             return result(no_run_metrics(cfg, "no_plan"), None, f"no plan: {exc}", len(x_start), None, None)
         rows = plan.kept_rows
@@ -179,13 +193,17 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         else:
             ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         calib, plan_end = None, duration if cfg.controller in ("planned", "potential") else 0.0
-        if cfg.calibrate_on_the_way != "off" and cfg.controller == "planned":  # self-calibration on the way
+        if cfg.calibrate_on_the_way != "off" and cfg.controller in ("planned", "potential"):
             from relaynav.tasks.self_calibrating import wrap_with_online_calibration
+
+            def make_plan(x_px, x_goal_px, K_new):
+                # the controller's plans, from where it is (the arm's joints now, for the field)
+                return _plan(cfg, ep, x_px, x_goal_px, K_new, d_hat)
 
             ctrl, plan_end, calib = wrap_with_online_calibration(
                 cfg.calibrate_on_the_way, plan, ctrl, xg, K_hat, d_hat, (ep.width_px, ep.height_px),
                 criterion=cfg.criterion, plan_v_max=cfg.plan_v_max, plan_w_max=cfg.plan_w_max, gains=gains,
-                period_s=cfg.dt_s, plan_end_s=plan_end)
+                period_s=cfg.dt_s, plan_end_s=plan_end, make_plan=make_plan, name=cfg.controller)
         tt = np.linspace(0, 1, 101)
         extra = {} if goal is None else {"goal_pose_source": goal.pose_source}
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source, **extra}, s_goal_px=xg,

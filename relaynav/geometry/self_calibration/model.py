@@ -108,6 +108,17 @@ def plane_frame(p, q):
 
     Vectorized: ``p, q`` of any common shape S give arrays of shape S + (3,).
     """
+    if np.ndim(p) == 0 and np.ndim(q) == 0:
+        # the solvers' case (one normal per residual evaluation, thousands per estimate):
+        # the same formulas on floats, without the array machinery's overhead
+        p, q = float(p), float(q)
+        k = 1.0 / np.sqrt(p * p + q * q + 1.0)
+        nx, ny, nz = p * k, q * k, k
+        a1, a2, a3 = 1.0 - nx * nx, -nx * ny, -nx * nz
+        k1 = 1.0 / np.sqrt(a1 * a1 + a2 * a2 + a3 * a3)
+        a1, a2, a3 = a1 * k1, a2 * k1, a3 * k1
+        return (np.array([nx, ny, nz]), np.array([a1, a2, a3]),
+                np.array([ny * a3 - nz * a2, nz * a1 - nx * a3, nx * a2 - ny * a1]))
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
     n = np.stack([p, q, np.ones_like(p)], axis=-1)
@@ -140,6 +151,11 @@ def view_residuals(Hhat: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.ndarr
     ``Hhat`` (m, 3, 3) Euclidean-homography estimates; ``r1, r2`` (3,) or (N, 3) plane
     directions (then the result is (m, N, 2)).
     """
+    if np.ndim(r1) == 1:  # one plane: (m, 3) products, plain matmul
+        a, b = Hhat @ r1, Hhat @ r2
+        aa, bb, ab = np.sum(a * a, axis=1), np.sum(b * b, axis=1), np.sum(a * b, axis=1)
+        den = aa + bb
+        return np.stack([(aa - bb) / den, 2.0 * ab / den], axis=-1)
     a = np.einsum("mij,...j->m...i", Hhat, r1)
     b = np.einsum("mij,...j->m...i", Hhat, r2)
     return triggs_ratio(a, b)[0]
