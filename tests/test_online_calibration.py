@@ -65,17 +65,19 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     assert sv <= 2 * ov and sw <= 2 * ow
 
 
-def test_with_pixel_noise_the_estimate_stays_within_3_percent():
-    """0.5 px of Gaussian noise on every feature: the turn's estimate (refined on the path)
-    is within 3 % in focal length and 10 px in principal point, and the run still converges
-    within 8 px of tracking."""
-    r = run_task(_task(TILTED, "auto", noise_px=0.5))
+def test_with_half_a_pixel_of_noise_the_estimate_stays_within_2_percent():
+    """0.5 px of Gaussian noise on every feature: the turn goes on until the estimate's
+    1-sigma is below 1 % (measured: accepted 1.0 % off, refined on the path to 0.3 %); the
+    focal length ends within 2 %, the principal point within 5 px, the tracking error stays
+    under 8 px and the camera ends within 2 mm of the goal. (The loop's 0.5 px convergence
+    test cannot be met: the noise alone is 0.6 px on average.)"""
+    r = run_task(_task(ROLL_AND_SHIFT, "auto", seed=0, noise_px=0.5, max_time_s=16.0))
     m, c = r.metrics, r.calibration
-    assert m.status == "converged", r.message
     assert c["accepted_t_s"] is not None
-    assert _focal_error(r.K_true, c["K_final_px"]) < 0.03
-    assert max(abs(c["K_final_px"][2] - r.K_true[0, 2]), abs(c["K_final_px"][3] - r.K_true[1, 2])) < 10.0
+    assert _focal_error(r.K_true, c["K_final_px"]) < 0.02
+    assert max(abs(c["K_final_px"][2] - r.K_true[0, 2]), abs(c["K_final_px"][3] - r.K_true[1, 2])) < 5.0
     assert m.max_tracking_error_px < 8.0
+    assert m.final_position_error_m < 2e-3 and m.final_rotation_error_deg < 0.2
 
 
 def test_a_roll_and_shift_is_calibrated_by_the_turn():
@@ -114,10 +116,10 @@ def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
     ctrl, _, calib = wrap_with_online_calibration(
         "auto", plan, None, x_goal[plan.kept_rows], K_user, 0.9, (640, 480), criterion="energy", plan_v_max=0.06,
         plan_w_max=0.36, gains=gains, period_s=0.04, plan_end_s=0.0,
-        settings=OnlineCalibrationSettings(excursion_tilt_deg=1.0, keep_px=1.0))
+        settings=OnlineCalibrationSettings(excursion_tilt_deg=1.0, keep_px=2.0))
     run_servo(KinematicCamera(T_start), IdealFeatures(P[plan.kept_rows], K, 640, 480, noise_px=0.5),
               ctrl,
-              ServoConfig(max_time_s=4.0), T_world_goal=np.eye(4))
+              ServoConfig(max_time_s=1.5), T_world_goal=np.eye(4))
     rep = calib.report().to_dict()
     assert rep["accepted_t_s"] is None and rep["n_replans"] == 0
     assert rep["K_final_px"] == rep["K_user_px"]

@@ -63,10 +63,15 @@ class OnlineCalibrationSettings:
 
     keep_px : keep a view when the tracked points moved by this much (mean, px) since
         the last kept view. min_points : fewest tracked points for a view's collineation.
-    max_views : views kept at most. refine_every : after acceptance, estimate again every
+    max_views : views kept at most (then every second one goes and ``keep_px`` doubles).
+        refine_every : after acceptance, estimate again every
         this many new views.
     blend_s : duration of the bumpless switch between two plans (s).
     max_replans : replans for a new K, at most.
+    accept_rel_std : largest accepted 1-sigma of fx, fy relative to them (of cx, cy relative
+        to the focal length), stricter than the offline default (5 %): a plan is made with
+        it at once (with 0.5 px of noise on the features a turn's first estimate at 3 %
+        was 3 % off, measured).
     std_floor_rel : the standard deviation a change of K is compared with is at least this
         fraction of the focal length: exact views give a std of ~0 and a replan for a K
         that changed by 0.1 % moves the plan by less than a pixel.
@@ -86,12 +91,13 @@ class OnlineCalibrationSettings:
     blend_s: float = 1.0
     max_replans: int = 5
     std_floor_rel: float = 2e-3
+    accept_rel_std: float = 0.01
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
-    excursion_max_lost: float = 0.4
+    excursion_max_lost: float = 0.7
 
     def __post_init__(self):
-        for name in ("keep_px", "blend_s", "std_floor_rel", "excursion_tilt_deg"):
+        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("excursion_speed", "excursion_max_lost"):
@@ -265,7 +271,7 @@ class SelfCalibratingController:
         self.criterion, self.v_plan, self.w_plan = criterion, plan_v_max, plan_w_max
         self.gains, self.period_s, self.settings, self.mode = gains, period_s, settings, mode
         self.G_views: list[np.ndarray] = []
-        self._last_kept = None
+        self._last_kept, self._keep_px = None, float(settings.keep_px)
         self._views_at_estimate = 0
         self.n_estimates = self.n_refused = self.n_replans = self.n_switches = 0
         self.accepted_t_s = None
@@ -333,14 +339,21 @@ class SelfCalibratingController:
 
     # --------------------------------------------------------------------- views, K
     def _keep_view(self, s_px: np.ndarray, v: np.ndarray) -> bool:
-        if len(self.G_views) >= self.settings.max_views or v.sum() < self.settings.min_points:
+        if v.sum() < self.settings.min_points:
             return False
         if self._last_kept is not None:
             both = v & np.all(np.isfinite(self._last_kept), axis=1)
             if both.sum() >= self.settings.min_points:
                 moved = float(np.mean(np.linalg.norm(s_px[both] - self._last_kept[both], axis=1)))
-                if moved < self.settings.keep_px:
+                if moved < self._keep_px:
                     return False
+        if len(self.G_views) >= self.settings.max_views:
+            # Full: every second view goes and views are kept twice as far apart from now
+            # on, so the views still span the whole way (the turn's and the path's) at a
+            # bounded cost per estimate.
+            self.G_views = self.G_views[1::2]
+            self._keep_px *= 2.0
+            self._views_at_estimate = min(self._views_at_estimate, len(self.G_views))
         try:
             est = estimate_collineation(self.s_goal_px[v], s_px[v], threshold_px=1.0)
         except RelaynavError:
@@ -356,7 +369,8 @@ class SelfCalibratingController:
         self.n_estimates += 1
         self._views_at_estimate = len(self.G_views)
         try:
-            res = estimate_intrinsics_planar(self.G_views, self.image_size, K_init=self.K_used)
+            res = estimate_intrinsics_planar(self.G_views, self.image_size, K_init=self.K_used,
+                                             max_rel_std=self.settings.accept_rel_std)
         except RelaynavError as exc:
             self.n_refused += 1
             self.last_refusal = str(exc)
