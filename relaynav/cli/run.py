@@ -106,10 +106,11 @@ def register(sub) -> None:
                    help="with --db, the camera's path: 'optimal' (default) = straight from start to goal, the "
                         "relay images serving as feature sources; 'relays' = through every relay image's pose")
     p.add_argument("--calibrate-on-the-way", choices=["off", "auto", "explore"], default="off",
-                   help="planned controller without --db: self-calibrate K from the views along the path and "
-                        "replan (auto: from the path's own views, its first part run slowly; explore: a "
-                        "calibrating turn of the camera first); plans of pure rotations or translations do "
-                        "not depend on K and keep it (default off: the given K)")
+                   help="planned and potential controllers without --db: self-calibrate K from a turn of "
+                        "the camera about its centre first, then plan with it and refine it from the path's "
+                        "views (auto: the turn goes back as soon as K is determined; explore: a whole 16 deg "
+                        "cone); plans of pure rotations or translations do not depend on K and keep it "
+                        "(default off: the given K)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
     p.add_argument("--features", choices=["image", "ideal"], default="image",
