@@ -185,22 +185,22 @@ def main() -> None:
             continue
     print(f"{len(starts)} reachable random starts (seed {args.seed}), robot {args.robot}; the first "
           f"{min(args.image_count, len(starts))} also with image features", flush=True)
-    jobs = []
-    for i, d in enumerate(starts):
-        for feat in ("ideal", "image") if i < args.image_count else ("ideal",):
-            for ctrl in args.controllers.split(","):
-                for mode in args.modes.split(","):
-                    base = dict(displacement=d, robot=args.robot, features=feat, controller=ctrl, seed=i,
-                                max_time_s=args.max_time)
-                    if feat == "ideal":
-                        base.update(renderer="tiny", noise_px=args.noise_px)
-                    if mode == "true K":
-                        jobs.append(("true K", dict(base, gain=5.0)))
-                    elif mode == "d x2":  # the true K, only the plane distance off: what K leaves
-                        jobs.append(("d x2", dict(base, depth_error=2.0, gain=10.0)))
-                    else:
-                        jobs.append((mode, dict(base, k_error=0.5, depth_error=2.0, gain=10.0,
-                                                calibrate_on_the_way=mode)))
+    jobs = []  # the ideal suite first (a partial run still has it), then the image-mode starts
+    for feat, i, d in [("ideal", i, d) for i, d in enumerate(starts)] + \
+            [("image", i, d) for i, d in enumerate(starts[:args.image_count])]:
+        for ctrl in args.controllers.split(","):
+            for mode in args.modes.split(","):
+                base = dict(displacement=d, robot=args.robot, features=feat, controller=ctrl, seed=i,
+                            max_time_s=args.max_time)
+                if feat == "ideal":
+                    base.update(renderer="tiny", noise_px=args.noise_px)
+                if mode == "true K":
+                    jobs.append(("true K", dict(base, gain=5.0)))
+                elif mode == "d x2":  # the true K, only the plane distance off: what K leaves
+                    jobs.append(("d x2", dict(base, depth_error=2.0, gain=10.0)))
+                else:
+                    jobs.append((mode, dict(base, k_error=0.5, depth_error=2.0, gain=10.0,
+                                            calibrate_on_the_way=mode)))
     t0 = time.time()
     results = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=4) as pool:
