@@ -52,9 +52,9 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     assert abs(c["K_user_px"][0] / r.K_true[0, 0] - 1) == pytest.approx(0.5)  # the user's K was 50 % off
     events = [e["event"] for e in c["events"]]
     assert events[0] == "start" and "excursion_end" in events
-    # auto turns back at acceptance: the turn is short, the full cone would take 11.6 s
+    # auto turns back once K is confirmed: the turn is short, the full cone would take 11.6 s
     turn_end = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_end")
-    assert turn_end < 5.0
+    assert turn_end < 6.0
     # the tracking error is of the plans only: undefined during the turn, defined after it
     assert np.all(np.isnan(s.tracking_error_px[s.t_s < turn_end - 0.05]))
     assert np.all(np.isfinite(s.tracking_error_px[s.t_s > turn_end + 0.05]))

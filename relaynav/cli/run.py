@@ -108,7 +108,7 @@ def register(sub) -> None:
     p.add_argument("--calibrate-on-the-way", choices=["off", "auto", "explore"], default="off",
                    help="planned and potential controllers without --db: self-calibrate K from a turn of "
                         "the camera about its centre first, then plan with it and refine it from the path's "
-                        "views (auto: the turn goes back as soon as K is determined; explore: a whole 16 deg "
+                        "views (auto: the turn goes back once K is determined and confirmed; explore: a whole 16 deg "
                         "cone); plans of pure rotations or translations do not depend on K and keep it "
                         "(default off: the given K)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",

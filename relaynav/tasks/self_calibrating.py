@@ -9,8 +9,9 @@ image stays near the start image whatever K is, and calibrates from that turn:
 1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
    features) and then around that cone (the orientation to the plane must change in two
    directions: views whose tilts lie along one axis leave K undetermined,
-   ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as K is accepted
-   (a few seconds), ``explore`` completes the cone (more views, a better K when the
+   ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as an accepted K
+   is confirmed by a later estimate from more views (a few seconds), ``explore`` completes
+   the cone (more views, a better K when the
    features are noisy);
 2. keeps views on the way: a frame whose tracked points moved by ``keep_px`` (mean)
    since the last kept one gives the plane's collineation ``G_k_goal`` (``x_k ~ G x_goal``,
@@ -117,7 +118,8 @@ class CalibrationEvent:
     """One change of the K the servo uses, or a decision not to change it.
 
     t_s : time of the run. event : "start", "accepted" (first accepted estimate),
-    "refined", "excursion_cut", "excursion_end", "kept_user_K", "not_needed",
+    "refined", "confirmed" (a later estimate within 1 std), "excursion_cut", "excursion_end",
+    "kept_user_K", "not_needed",
     "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
     1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
     included); replanned : a new plan starts here; reason : why, in words.
@@ -251,7 +253,7 @@ class SelfCalibratingController:
     image_size : (W, H) px; criterion : the plans' timing law; plan_v_max, plan_w_max :
         the speeds plans are timed at (m/s, rad/s); gains : the control gains and limits;
     period_s : the loop's period; full_excursion : complete the calibrating cone
-        (``explore``) rather than turn back as soon as K is accepted (``auto``);
+        (``explore``) rather than turn back once K is accepted and confirmed (``auto``);
     settings : :class:`OnlineCalibrationSettings`; mode : reported only; make_plan :
         ``make_plan(x_px, x_goal_px, K) -> plan`` for (m, 2) current and goal positions of
         the tracked rows (the plan's ``kept_rows`` index them), default the optimal plan
@@ -288,7 +290,7 @@ class SelfCalibratingController:
                               self._tilt_direction(self._x_start_px, image_size))
         self.phase = "explore"
         why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
-               f"cone ({'all of it' if full_excursion else 'back as soon as K is accepted'}), the user's K until then")
+               f"cone ({'all of it' if full_excursion else 'back once K is accepted and confirmed'}), the user's K until then")
         self._event(0.0, "start", None, 0, False, why)
 
     @staticmethod
@@ -385,7 +387,10 @@ class SelfCalibratingController:
         new = len(self.G_views) - self._views_at_estimate
         # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
         # CPU); then when the views grew by half (a few estimates per run)
-        due = kept and (new >= 2 if self.accepted_t_s is None else
+        # (during the turn, after acceptance, every refine_every views: the estimate that
+        # confirms the accepted one ends the turn)
+        due = kept and (new >= 2 if self.accepted_t_s is None else new >= self.settings.refine_every
+                        if self.phase == "explore" else
                         new >= max(self.settings.refine_every, 0.5 * self._views_at_estimate))
         if not (due or (force and new > 0)):
             return
@@ -398,6 +403,13 @@ class SelfCalibratingController:
         first = self.accepted_t_s is None
         if not first and change.max() <= 1.0:
             self.std_used = std
+            if self.phase == "explore" and not self.full_excursion and self.seg._return is None:
+                # confirmed by more views: auto turns back now (a first estimate alone was
+                # 0.5 % off with image features, 0.05 % once confirmed, measured)
+                self.seg.return_now(t_s)
+                self._event(t_s, "confirmed", std, res.n_views, False,
+                            f"confirmed from {res.n_views} images (within {change.max():.1f} std): the turn goes "
+                            "back now, the plan starts at its end")
             return
         old = self.K_used
         self.K_used, self.std_used = res.K, std
@@ -406,13 +418,10 @@ class SelfCalibratingController:
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
         if self.phase == "explore":
-            # the plan starts at the excursion's end, at rest (auto turns back now)
-            cut = not self.full_excursion and self.seg._return is None
-            if cut:
-                self.seg.return_now(t_s)
+            # the plan starts at the excursion's end, at rest (auto turns back once a later
+            # estimate confirms this one)
             self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
-                        reason + ("; the turn goes back now, the plan starts at its end" if cut else
-                                  "; the plan starts at the excursion's end"))
+                        reason + "; the plan starts at the turn's end")
             return
         if self._replan(t_s, s_px, v, "accepted" if first else "refined", std, res.n_views, reason):
             self.n_replans += 1
