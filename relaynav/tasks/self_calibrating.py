@@ -42,8 +42,8 @@ import numpy as np
 
 from relaynav.errors import InputError, RelaynavError
 from relaynav.geometry.homography import estimate_collineation
-from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.geometry.interpolation import smoothstep
+from relaynav.geometry.rotations import matrix_from_rotvec, rotvec_from_matrix
 from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
 from relaynav.servo.controllers import ControlOutput, PlannedController, ServoGains, mean_distance_px
 from relaynav.servo.interaction import limit_twist
