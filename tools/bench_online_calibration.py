@@ -160,6 +160,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--count", type=int, default=50, help="starts with ideal features")
     ap.add_argument("--image-count", type=int, default=0, help="of those, the first N also with image features")
+    ap.add_argument("--image-start", type=int, default=0, help="the image-mode runs start at this start's index "
+                    "(to continue an earlier benchmark)")
+    ap.add_argument("--image-only", action="store_true", help="no ideal-feature runs")
     ap.add_argument("--controllers", default="planned", help="planned, potential or both (comma-separated)")
     ap.add_argument("--modes", default="true K,off,auto,explore")
     ap.add_argument("--robot", default="xarm6", choices=["xarm6", "free"])
@@ -186,8 +189,8 @@ def main() -> None:
     print(f"{len(starts)} reachable random starts (seed {args.seed}), robot {args.robot}; the first "
           f"{min(args.image_count, len(starts))} also with image features", flush=True)
     jobs = []  # the ideal suite first (a partial run still has it), then the image-mode starts
-    for feat, i, d in [("ideal", i, d) for i, d in enumerate(starts)] + \
-            [("image", i, d) for i, d in enumerate(starts[:args.image_count])]:
+    for feat, i, d in [("ideal", i, d) for i, d in enumerate(starts) if not args.image_only] + \
+            [("image", i, d) for i, d in enumerate(starts[:args.image_count]) if i >= args.image_start]:
         for ctrl in args.controllers.split(","):
             for mode in args.modes.split(","):
                 base = dict(displacement=d, robot=args.robot, features=feat, controller=ctrl, seed=i,
