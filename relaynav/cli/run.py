@@ -106,10 +106,12 @@ def register(sub) -> None:
                    help="with --db, the camera's path: 'optimal' (default) = straight from start to goal, the "
                         "relay images serving as feature sources; 'relays' = through every relay image's pose")
     p.add_argument("--calibrate-on-the-way", choices=["off", "auto", "explore"], default="off",
-                   help="planned and potential controllers without --db: self-calibrate K from a turn of "
+                   help="planned and potential controllers: self-calibrate K from a turn of "
                         "the camera about its centre first, then plan with it and refine it from the path's "
                         "views (auto: the turn goes back once K is determined and confirmed; explore: a whole 16 deg "
-                        "cone); plans of pure rotations or translations do not depend on K and keep it "
+                        "cone); plans of pure rotations or translations do not depend on K and keep it; "
+                        "with --db: K from the database's views before the run (its stored calibration, "
+                        "else a self-calibration of its pairs, the database not written) "
                         "(default off: the given K)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
