@@ -16,7 +16,7 @@ import pytest
 
 from relaynav.database import ImageDatabase
 from relaynav.database.build import BuildConfig, SweepSource, build_database
-from relaynav.sim.scene import load_scene
+from relaynav.sim.scene import first_scene_points, hidden_by_blocks, load_scene
 from relaynav.tasks import TaskConfig
 from relaynav.tasks.relay import run_relay_task
 
@@ -32,38 +32,6 @@ def db(tmp_path_factory):
     finally:
         src.close()
     return out
-
-
-def _slab(o, d, centre_T, half):
-    """(n,) entry parameter of rays ``o + s d`` (o (3,), d (n, 3)) into a box (inf: missed)."""
-    R, c = centre_T[:3, :3], centre_T[:3, 3]
-    ob, db_ = (o - c) @ R, d @ R
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (-half - ob) / db_, (half - ob) / db_
-    near = np.nanmax(np.minimum(t1, t2), axis=1)
-    far = np.nanmin(np.maximum(t1, t2), axis=1)
-    return np.where((near <= far) & (far > 0), np.maximum(near, 0.0), np.inf)
-
-
-def physical_points(scene, K, T_world_cam, x_px):
-    """(n, 3) first scene point on the ray of each pixel (the plane or a box face)."""
-    d = (np.column_stack([x_px, np.ones(len(x_px))]) @ np.linalg.inv(K).T) @ T_world_cam[:3, :3].T
-    o = T_world_cam[:3, 3]
-    n, p0 = scene.plane_normal_world, scene.plane_point_world
-    t = (p0 - o) @ n / (d @ n)
-    for b in scene.blocks:
-        t = np.minimum(t, _slab(o, d, b.T_world_block, b.size_m / 2))
-    return o + t[:, None] * d
-
-
-def hidden_by_blocks(scene, c_world, P_world, inset_m=0.0):
-    """(n,) the segment from the camera centre to each point passes through a box (each box
-    shrunk by ``inset_m`` on every side: hidden by more than that)."""
-    d = P_world - c_world
-    s = np.full(len(P_world), np.inf)
-    for b in scene.blocks:
-        s = np.minimum(s, _slab(c_world, d, b.T_world_block, b.size_m / 2 - inset_m))
-    return s < 1.0 - 1e-6
 
 
 #: a start and a goal on opposite sides of the blocks, low over the poster (their poster
@@ -103,7 +71,7 @@ def test_relief_relay_run_reaches_the_goal_and_does_not_rely_on_hidden_features(
     P = np.full((plan.n_points, 3), np.nan)
     for k, T in enumerate(poses):
         rows = plan.source_of == k
-        P[rows] = physical_points(scene, K, T, plan.x_source_px[rows])
+        P[rows] = first_scene_points(scene, K, T, plan.x_source_px[rows])
     assert np.all(np.isfinite(P))
     on_plane = np.abs((P - scene.plane_point_world) @ scene.plane_normal_world) < 1e-6
     used = np.all(np.isfinite(r.servo.s_star_px), axis=2)  # the law's weight > 0 (else NaN)

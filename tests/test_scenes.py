@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relaynav.errors import SimulationError
-from relaynav.sim.scene import (SCENES_DIR, TEXTURES_DIR, list_scenes, load_scene,
+from relaynav.sim.scene import (SCENES_DIR, TEXTURES_DIR, first_scene_points, hidden_by_blocks, list_scenes, load_scene,
                                 sample_visible_points, sweep_pose)
 
 SCENES = ("poster-wall", "relief-blocks")
@@ -53,6 +53,31 @@ def test_relief_blocks_have_tall_blocks_standing_on_the_plane():
         assert bottom == pytest.approx(s.plane_point_world[2])
         assert b.texture_path.is_file()
     assert max(b.size_m[2] for b in s.blocks) >= 0.15
+
+
+def test_ray_casting_finds_the_block_tops_and_what_they_hide():
+    """A camera 1 m above each block looking straight down: its principal point sees the
+    centre of the block's top face; the plane point under the block is hidden by it (not by a
+    block shrunk past its half-size); points the camera sees are not hidden, and the pixels
+    they project to see them again."""
+    s = load_scene("relief-blocks")
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    for b in s.blocks:
+        top = b.T_world_block[:3, 3] + np.array([0, 0, b.size_m[2] / 2])
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])              # optical axis down the world z
+        T[:3, 3] = top + [0, 0, 1.0]
+        np.testing.assert_allclose(first_scene_points(s, K, T, [[160.0, 120.0]])[0], top, atol=1e-9)
+        under = b.T_world_block[:3, 3] - np.array([0, 0, b.size_m[2] / 2])
+        assert hidden_by_blocks(s, T[:3, 3], under[None])[0]
+        assert not hidden_by_blocks(s, T[:3, 3], under[None], inset_m=float(b.size_m.max()))[0]
+        assert not hidden_by_blocks(s, T[:3, 3], top[None])[0]        # the face itself is seen
+    T_world_cam = sweep_pose(s, 0.0, 0.0, 0.5, 30.0, 45.0, 0.0)
+    P, _ = sample_visible_points(s, T_world_cam, K, 320, 240, 200, seed=1)
+    assert not hidden_by_blocks(s, T_world_cam[:3, 3], P).any()
+    p_cam = (P - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+    x_px = (p_cam @ K.T)[:, :2] / p_cam[:, 2:]
+    np.testing.assert_allclose(first_scene_points(s, K, T_world_cam, x_px), P, atol=1e-9)
 
 
 def test_unknown_scene_lists_available_names():

@@ -99,17 +99,6 @@ def hole_image_ids(db_dir, scene_name: str, u_m: float, v_m: float, radius_m: fl
     return sorted(out)
 
 
-def _slab(o, d, T_world_box, half):
-    """(n,) entry parameter of the rays ``o + s d`` (o (3,), d (n, 3)) into a box (inf: missed)."""
-    R, c = T_world_box[:3, :3], T_world_box[:3, 3]
-    ob, db = (o - c) @ R, d @ R
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (-half - ob) / db, (half - ob) / db
-    near = np.nanmax(np.minimum(t1, t2), axis=1)
-    far = np.nanmin(np.maximum(t1, t2), axis=1)
-    return np.where((near <= far) & (far > 0), np.maximum(near, 0.0), np.inf)
-
-
 def hidden_features_used(scene, r, db_dir, T_world_start, T_world_goal, inset_m: float = 0.0):
     """``(used while hidden, hidden on the way)``: feature x steps of an optimal-path run whose
     feature a block hides (the segment from the camera to its physical point crosses one of
@@ -121,24 +110,17 @@ def hidden_features_used(scene, r, db_dir, T_world_start, T_world_goal, inset_m:
     plan = r.plan
     with ImageDatabase.open(db_dir) as db:
         poses = [T_world_start] + [db.images[i].T_world_cam for i in r.relay_ids] + [T_world_goal]
-    K_inv = np.linalg.inv(np.asarray(r.K_hat, float))
+    from relaynav.sim.scene import first_scene_points, hidden_by_blocks
+
+    K = np.asarray(r.K_hat, float)
     P = np.full((plan.n_points, 3), np.nan)
-    n, p0 = scene.plane_normal_world, scene.plane_point_world
     for k, T in enumerate(poses):
         rows = np.flatnonzero(plan.source_of == k)
-        d = (np.column_stack([plan.x_source_px[rows], np.ones(len(rows))]) @ K_inv.T) @ T[:3, :3].T
-        t = (p0 - T[:3, 3]) @ n / (d @ n)
-        for b in scene.blocks:
-            t = np.minimum(t, _slab(T[:3, 3], d, b.T_world_block, b.size_m / 2))
-        P[rows] = T[:3, 3] + t[:, None] * d
+        P[rows] = first_scene_points(scene, K, T, plan.x_source_px[rows])
     used = np.all(np.isfinite(r.servo.s_star_px), axis=2)
     n_used = n_all = 0
     for k, T in enumerate(r.servo.T_world_cam):
-        d = P - T[:3, 3]
-        s = np.full(len(P), np.inf)
-        for b in scene.blocks:
-            s = np.minimum(s, _slab(T[:3, 3], d, b.T_world_block, b.size_m / 2 - inset_m))
-        hidden = s < 1.0 - 1e-6
+        hidden = hidden_by_blocks(scene, T[:3, 3], P, inset_m)
         n_all += int(hidden.sum())
         n_used += int(np.sum(hidden & used[k]))
     return n_used, n_all

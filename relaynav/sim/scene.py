@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from relaynav.errors import SimulationError
-from relaynav.geometry.camera import intrinsics_from_fov, invert_pose, make_pose
+from relaynav.geometry.camera import intrinsics_from_fov, make_pose
 from relaynav.geometry.se3 import skew
 
 
@@ -435,17 +435,55 @@ def _ray_plane_rect(scene: Scene, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(inside & (t > 0), t, np.inf)
 
 
-def _ray_box(block: Block, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """(n,) ray parameter of the entry into the box (slab method; inf where it misses)."""
-    T_block_world = invert_pose(block.T_world_block)
-    o_b = o @ T_block_world[:3, :3].T + T_block_world[:3, 3]
-    d_b = d @ T_block_world[:3, :3].T
-    half = block.size_m / 2
+def ray_box_entry(o: np.ndarray, d: np.ndarray, T_world_box: np.ndarray, half_m,
+                  *, from_inside: bool = True) -> np.ndarray:
+    """(n,) ray parameter ``s`` where the rays ``o + s d`` (``o`` (3,) or (n, 3), ``d`` (n, 3),
+    world frame) enter the box of pose ``T_world_box`` and half-sizes ``half_m`` (3,) (slab
+    method); inf where a ray misses it. A ray that starts inside the box enters it at 0 with
+    ``from_inside``, misses it without."""
+    R, c = T_world_box[:3, :3], T_world_box[:3, 3]
+    o_b, d_b = (o - c) @ R, d @ R
     with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (-half - o_b) / d_b, (half - o_b) / d_b
+        t1, t2 = (-half_m - o_b) / d_b, (half_m - o_b) / d_b
     t_near = np.nanmax(np.minimum(t1, t2), axis=1)
     t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    if from_inside:
+        return np.where((t_near <= t_far) & (t_far > 0), np.maximum(t_near, 0.0), np.inf)
     return np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf)
+
+
+def _ray_box(block: Block, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(n,) ray parameter of the entry into the box (inf where it misses or starts inside)."""
+    return ray_box_entry(o, d, block.T_world_block, block.size_m / 2, from_inside=False)
+
+
+def first_scene_points(scene: Scene, K: np.ndarray, T_world_cam: np.ndarray, x_px: np.ndarray) -> np.ndarray:
+    """(n, 3) world point of the scene (the plane, unbounded, or a block's face, whichever
+    comes first) seen at each of the pixels ``x_px`` (n, 2) by the camera ``K``, ``T_world_cam``:
+    the truth of what a pixel shows. Pure geometry (analytic ray casting)."""
+    x_px = np.asarray(x_px, float).reshape(-1, 2)
+    d = (np.column_stack([x_px, np.ones(len(x_px))]) @ np.linalg.inv(K).T) @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    n = scene.plane_normal_world
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (scene.plane_point_world - o) @ n / (d @ n)
+    for b in scene.blocks:
+        t = np.minimum(t, ray_box_entry(o, d, b.T_world_block, b.size_m / 2))
+    return o + t[:, None] * d
+
+
+def hidden_by_blocks(scene: Scene, c_world: np.ndarray, P_world: np.ndarray, inset_m: float = 0.0) -> np.ndarray:
+    """(n,) bool: the segment from the camera centre ``c_world`` (3,) to each point ``P_world``
+    (n, 3) passes through one of the scene's blocks, each shrunk by ``inset_m`` on every side
+    (hidden by more than that)."""
+    d = np.asarray(P_world, float) - c_world
+    s = np.full(len(d), np.inf)
+    for b in scene.blocks:
+        half_m = b.size_m / 2 - inset_m
+        if np.any(half_m <= 0):           # shrunk to nothing: hides nothing
+            continue
+        s = np.minimum(s, ray_box_entry(c_world, d, b.T_world_block, half_m))
+    return s < 1.0 - 1e-6
 
 
 def sample_visible_points(scene: Scene, T_world_cam: np.ndarray, K: np.ndarray,
