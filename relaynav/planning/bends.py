@@ -306,20 +306,7 @@ def sampled_coverage(plan: OptimalRelayPlan, R, c):
     consecutive samples is usable between them (its weight's ramps change by well under
     0.5 over one sample step), so this count holds over each interval, not only at the
     samples."""
-    import cv2
-
-    w = plan.weights_at(R, c)
-    x = plan._pixels(plan._cam_points_at(R, c))
-    use = w >= 0.5
-    both = use.copy()
-    both[1:] &= use[:-1]
-    both[:-1] &= use[1:]
-    n = both.sum(axis=1)
-    area = np.zeros(len(w))
-    for k in np.flatnonzero(n >= 3):
-        hull = cv2.convexHull(x[k][both[k]].astype(np.float32))
-        area[k] = float(cv2.contourArea(hull)) / (plan.image_size[0] * plan.image_size[1])
-    return n, area, (n >= COVERAGE_MIN_FEATURES) & (area >= COVERAGE_AREA)
+    return plan.coverage_at(R, c, between_samples=True)
 
 
 def coverage_gaps(plan: OptimalRelayPlan, R, c, t, what: str) -> tuple[tuple, float]:

@@ -228,15 +228,25 @@ class OptimalRelayPlan:
             w = w * occlusion_weights(self.prisms, self.X_goal, c)
         return w
 
-    def coverage_at(self, R, c):
+    def coverage_at(self, R, c, *, between_samples: bool = False):
         """``(n_usable (m,), area_fraction (m,), covered (m,))`` of cameras ``(R, c)`` (as
         :meth:`weights_at`): features of weight >= 0.5, their convex hull over the image
-        area, and both above the section 8 bounds."""
+        area, and both above the section 8 bounds.
+
+        ``between_samples``: ``(R, c)`` are consecutive poses along a path, and a feature
+        counts at a sample only where it is usable there and at its neighbours, so that the
+        count holds over each interval between samples (see
+        :func:`relaynav.planning.bends.sampled_coverage`)."""
         import cv2
 
         w = self.weights_at(R, c)
         x = self._pixels(self._cam_points_at(R, c))
         use = w >= 0.5
+        if between_samples:
+            both = use.copy()
+            both[1:] &= use[:-1]
+            both[:-1] &= use[1:]
+            use = both
         n = use.sum(axis=1)
         area = np.zeros(len(w))
         for k in np.flatnonzero(n >= 3):
