@@ -5,8 +5,9 @@ The seeded random starts of ``tools/bench_servo.py`` (rotation 90-160 deg mostly
 optical axis plus 0.15-0.2 m, xArm6), the first ``--count`` with ideal features and the
 first ``--image-count`` with image features (rendered, tracked), each run per controller
 with the true K ("true K"), with the true K and d x2 ("d x2": what no calibration of K
-fixes), and with K off by 50 % and d x2 in every ``--modes`` of ``calibrate_on_the_way``
-("off", "auto", "explore"). Per group (features, controller,
+fixes), with the self-calibrated K of the ``--db`` database and d x2 ("database K": what a
+sweep of the same camera gives, ``relaynav db calibrate``), and with K off by 50 % and d x2 in
+every ``--modes`` of ``calibrate_on_the_way`` ("off", "auto", "explore"). Per group (features, controller,
 mode): success, final error, the tracking error over the whole run (max over the run,
 median and max over the converged runs; the calibrating turn follows no image reference,
 so it is the plans' tracking error) and after K was accepted, the K error after
@@ -49,7 +50,9 @@ def run_one(kw):
     K = r.K_true
     out = dict(kw=kw, ok=True, metrics=m, calibration=c, wall_s=time.perf_counter() - t0,
                K_true_px=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-               K_user_px=[r.K_hat[0, 0], r.K_hat[1, 1], r.K_hat[0, 2], r.K_hat[1, 2]])
+               K_user_px=[r.K_hat[0, 0], r.K_hat[1, 1], r.K_hat[0, 2], r.K_hat[1, 2]],
+               # the K the run started with against the truth (the database's for "database K")
+               k_start_error_pct=100 * max(abs(r.K_hat[0, 0] / K[0, 0] - 1), abs(r.K_hat[1, 1] / K[1, 1] - 1)))
     if s is None or not len(s.t_s):
         return out
     events = (c or {}).get("events", [])
@@ -99,10 +102,10 @@ def summarize(results) -> list:
     true_dev = {(r["kw"]["features"], r["kw"]["controller"], tuple(r["kw"]["displacement"])):
                 r.get("line_dev_from_last_replan") for r in results
                 if r["ok"] and r["label"] == "true K" and r["metrics"]["status"] == "converged"}
-    print(f"\n{'features':>8} {'ctrl':>9} {'mode':>7} {'runs':>4} {'succ':>5} {'final px':>13} {'track px':>13} "
+    print(f"\n{'features':>8} {'ctrl':>9} {'mode':>10} {'runs':>4} {'succ':>5} {'final px':>13} {'track px':>13} "
           f"{'track after K':>13} {'K err %':>13} {'accepted s':>10} {'repl':>4} {'step':>5} {'line dev':>15}  "
           "statuses")
-    print(f"{'':>8} {'':>9} {'':>7} {'':>4} {'':>5} {'med / max':>13} {'med / max':>13} {'med / max':>13} "
+    print(f"{'':>8} {'':>9} {'':>10} {'':>4} {'':>5} {'med / max':>13} {'med / max':>13} {'med / max':>13} "
           f"{'med / max':>13} {'median':>10} {'max':>4} {'max':>5} {'med (true K)':>15}")
     groups = sorted({(r["kw"]["features"], r["kw"]["controller"], r["label"]) for r in results if r["ok"]},
                     key=lambda g: (g[0] != "ideal", g[1], g[2] != "true K", g[2]))
@@ -133,6 +136,10 @@ def summarize(results) -> list:
                    switch_step_ratio_max=stat([r.get("switch_step_ratio") for r in rs], np.max),
                    line_dev_median=stat([r.get("line_dev_from_last_replan") for r in ok], np.median),
                    line_dev_max=stat([r.get("line_dev_from_last_replan") for r in ok], np.max),
+                   line_dev_over_true_K_max=stat([r["line_dev_from_last_replan"] / true_dev[key(r)] for r in ok
+                                                  if true_dev.get(key(r)) and
+                                                  r.get("line_dev_from_last_replan") is not None], np.max),
+                   k_start_error_pct_median=stat([r.get("k_start_error_pct") for r in rs], np.median),
                    line_dev_true_K_same_starts_median=stat([true_dev.get(key(r)) for r in ok], np.median),
                    line_dev_over_true_K_median=stat([r["line_dev_from_last_replan"] / true_dev[key(r)] for r in ok
                                                      if true_dev.get(key(r)) and
@@ -141,7 +148,7 @@ def summarize(results) -> list:
                    wall_s_median=stat([r.get("wall_s") for r in rs], np.median),
                    statuses=st)
         rows.append(row)
-        print(f"{feat:>8} {ctrl:>9} {mode:>7} {len(rs):4d} {100 * row['success']:4.0f}% "
+        print(f"{feat:>8} {ctrl:>9} {mode:>10} {len(rs):4d} {100 * row['success']:4.0f}% "
               f"{row['final_px_median']:6.3f}/{row['final_px_max']:6.3f} "
               f"{row['tracking_px_median']:6.2f}/{row['tracking_px_max']:6.2f} "
               f"{row['tracking_after_accept_px_median']:6.2f}/{row['tracking_after_accept_px_max']:6.2f} "
@@ -164,7 +171,9 @@ def main() -> None:
                     "(to continue an earlier benchmark)")
     ap.add_argument("--image-only", action="store_true", help="no ideal-feature runs")
     ap.add_argument("--controllers", default="planned", help="planned, potential or both (comma-separated)")
-    ap.add_argument("--modes", default="true K,off,auto,explore")
+    ap.add_argument("--modes", default="true K,off,auto,explore",
+                    help='comma-separated: "true K", "d x2" (true K, plane distance x2), "database K" (the --db '
+                         'database\'s calibrated K, d x2), and K off 50 %% with d x2 calibrated "off", "auto" or "explore"')
     ap.add_argument("--robot", default="xarm6", choices=["xarm6", "free"])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -174,6 +183,8 @@ def main() -> None:
                     "beside the others")
     ap.add_argument("--out")
     args = ap.parse_args()
+    if "database K" in args.modes.split(",") and not args.db:
+        ap.error('--modes "database K" needs --db DB_DIR (a database calibrated by relaynav db calibrate)')
     from relaynav.errors import SimulationError
     from relaynav.tasks import TaskConfig, run_task
 
@@ -201,6 +212,9 @@ def main() -> None:
                     jobs.append(("true K", dict(base, gain=5.0)))
                 elif mode == "d x2":  # the true K, only the plane distance off: what K leaves
                     jobs.append(("d x2", dict(base, depth_error=2.0, gain=10.0)))
+                elif mode == "database K":  # the --db database's self-calibrated K, d x2, no calibration
+                    jobs.append(("database K", dict(base, k_error=0.5, depth_error=2.0, gain=10.0,
+                                                    k_source="db", k_db=args.db)))
                 else:
                     jobs.append((mode, dict(base, k_error=0.5, depth_error=2.0, gain=10.0,
                                             calibrate_on_the_way=mode)))
