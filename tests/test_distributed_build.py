@@ -19,7 +19,6 @@ from relaynav.database import BuildConfig, FolderSource, SweepSource, build_data
 from relaynav.database.distributed import (  # noqa: E402
     MissingDependencyError, build_database_distributed, import_distributed, start_local_cluster,
 )
-from relaynav.sim.scene import load_scene  # noqa: E402
 
 from dbtools import dump_database  # noqa: E402
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relaynav.logs import read_run_log, review_log
+from relaynav.logs import review_log
 from relaynav.logs.synthetic import make_synthetic_run
 
 DATA = Path(__file__).parent / "data"

@@ -6,7 +6,6 @@ it) and the true projections of scene points.
 
 import json
 
-import numpy as np
 import pytest
 
 from relaynav.cli.main import main

@@ -16,7 +16,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from relaynav.geometry.camera import invert_pose, project_points
+from relaynav.geometry.camera import project_points
 from relaynav.geometry.synthetic import make_scene
 from relaynav.planning import plan_two_view
 

@@ -288,9 +288,8 @@ def _failed(exc: RelaynavError, out) -> RelaynavError:
 
 
 def run(args) -> int:
-    from relaynav.database.build import (
-        FolderSource, build_database, existing_build, format_skipped, refuse_existing, remove_database,
-    )
+    from relaynav.database.build import build_database, existing_build, refuse_existing, remove_database
+    from relaynav.database.sources import FolderSource, format_skipped
     from relaynav.database.store import db_file
 
     _check_options(args)

@@ -15,15 +15,14 @@ Storage: ``DB_DIR/database.sqlite`` (schema in :mod:`relaynav.database.schema`,
 documented in ``docs/database-schema.md``) and ``DB_DIR/images/*.png``.
 """
 
-from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, SweepSource, build_database, candidate_pairs,
-)
+from relaynav.database.build import BuildConfig, BuildReport, build_database, candidate_pairs
 from relaynav.database.chain import RelayChain, compose_relay_chain
 from relaynav.database.check import DatabaseInfo, check_database, database_info
 from relaynav.database.index import (
     IndexConfig, InvertedIndex, RetrievalIndex, Vocabulary, default_vocabulary, merge_top,
 )
 from relaynav.database.query import ImageDatabase, read_image
+from relaynav.database.sources import FolderSource, SweepSource
 from relaynav.database.schema import (
     SCHEMA_VERSION, array_to_blob, blob_to_array, image_ids_from_pair_id, pair_id_from_image_ids,
 )

@@ -75,9 +75,10 @@ import cv2
 import numpy as np
 
 from relaynav.database.build import (
-    BuildConfig, BuildReport, FolderSource, ImageUnit, PairResult, SweepSource, encode_png, image_name,
-    image_words, png_pixels, run_build, verify_pair,
+    BuildConfig, BuildReport, ImageUnit, PairResult, encode_png, image_name, image_words, png_pixels, run_build,
+    verify_pair,
 )
+from relaynav.database.sources import FolderSource, SweepSource
 from relaynav.database.index import InvertedIndex, RetrievalIndex, Vocabulary, merge_top
 from relaynav.database.schema import CONFIG_PLANAR
 from relaynav.database.store import TwoViewGeometry

@@ -71,4 +71,4 @@ def native_output_quiet():
 
 
 with native_output_quiet():
-    import pybullet  # noqa: E402  (its banner is printed at import)
+    import pybullet  # noqa: E402, F401  (its banner is printed at import)

@@ -49,7 +49,8 @@ def demo_task_config(k_error: float = 0.0, seed: int = 0):
 
 def demo_database(cache: Path | None = None, count: int = 150, seed: int = 0, progress: bool = True):
     """``(db_dir, reused)``: the demo's sweep database in the cache, built (or resumed) if needed."""
-    from relaynav.database.build import BuildConfig, SweepSource, build_database
+    from relaynav.database.build import BuildConfig, build_database
+    from relaynav.database.sources import SweepSource
     from relaynav.database.store import DatabaseStore
     from relaynav.errors import DatabaseError
 
