@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, InputError
-from relaynav.features.tracking import to_gray
+from relaynav.features.tracking import first_measurement, frame_gray, to_gray
 
 
 @dataclass(frozen=True)
@@ -388,11 +388,8 @@ class WarpAlignTracker:
     def measure(self, T_world_cam=None, frame=None, t_s=None):
         if self.first:
             self.first = False
-            return np.where(self.valid[:, None], self.pts, np.nan), self.valid.copy()
-        if frame is None:
-            raise InputError("image features need a rendered frame at each step")
-        gray = to_gray(frame.rgb if hasattr(frame, "rgb") else frame)
-        return self.align(gray)
+            return first_measurement(self.pts, self.valid)
+        return self.align(frame_gray(frame))
 
     def _klt_pass(self, gray: np.ndarray, Gp: np.ndarray):
         pred = apply_collineation(Gp, self.x_ref_px)

@@ -63,6 +63,21 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return img.astype(np.uint8) if img.dtype != np.uint8 else img
 
 
+def frame_gray(frame) -> np.ndarray:
+    """(H, W) uint8 grayscale of a rendered frame (its ``rgb``) or an image; a tracker's
+    measurement needs one at every step after the first."""
+    if frame is None:
+        raise InputError("image features need a rendered frame at each step")
+    return to_gray(frame.rgb if hasattr(frame, "rgb") else frame)
+
+
+def first_measurement(pts_px: np.ndarray, valid: np.ndarray):
+    """The first frame's measurement ``(points (n, 2), valid (n,))``: the start positions
+    themselves (the frame they were found in), NaN where a point was not found (absent,
+    never a position)."""
+    return np.where(valid[:, None], pts_px, np.nan), valid.copy()
+
+
 def detect_corners(gray: np.ndarray, cfg: TrackerConfig, max_corners: int | None = None) -> np.ndarray:
     """(k, 2) sub-pixel Harris corners, away from the border by ``cfg.border_px``."""
     pts = cv2.goodFeaturesToTrack(gray, max_corners or cfg.max_corners, cfg.quality_level, cfg.min_distance_px,
@@ -196,11 +211,8 @@ class ImageFeatureTracker:
         if self.first:
             # The start image is the first frame: the matched corners are the measurement.
             self.first = False
-            # not found: absent (NaN), never a position
-            return np.where(self.valid[:, None], self.pts, np.nan), self.valid.copy()
-        if frame is None:
-            raise InputError("image features need a rendered frame at each step")
-        gray = to_gray(frame.rgb if hasattr(frame, "rgb") else frame)
+            return first_measurement(self.pts, self.valid)
+        gray = frame_gray(frame)
         cfg = self.cfg
         idx = np.flatnonzero(self.valid)
         if len(idx):
