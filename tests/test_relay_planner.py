@@ -572,3 +572,23 @@ def test_random_chains_equal_projection(seed, N, crit, spacing):
         for t in np.linspace(*seg.valid_interval, 5):
             xt = project_points(ch.K, ideal_pose(ch, crit, t), ch.P_links[i - 1])[0]
             assert np.abs(seg.points(t) - xt).max() < 1e-6
+
+
+def test_per_link_inputs_are_checked_and_named(chain4):
+    """G and plane_mask: one entry a link (None: estimated), each checked, the link named."""
+    N = len(chain4.x_prev)
+    ok = chain4.data(G=(None,) * N, plane_mask=(None,) * N)
+    assert ok.G == (None,) * N and ok.plane_mask == (None,) * N
+    with pytest.raises(InputError, match=f"G has {N - 1} entries for {N} links"):
+        chain4.data(G=(None,) * (N - 1))
+    with pytest.raises(InputError, match="G of link 2 must be a finite invertible 3x3"):
+        chain4.data(G=(None, np.zeros((3, 3))) + (None,) * (N - 2))
+    few = np.zeros(len(chain4.x_prev[0]), bool)
+    few[:3] = True
+    with pytest.raises(InputError, match="plane_mask of link 1 selects 3 points; at least 4"):
+        chain4.data(plane_mask=(few,) + (None,) * (N - 1))
+    with pytest.raises(InputError, match="plane_mask of link 1 must have shape"):
+        chain4.data(plane_mask=(few[:-1],) + (None,) * (N - 1))
+    G1 = np.eye(3)
+    frozen = chain4.data(G=(G1,) + (None,) * (N - 1)).G[0]
+    assert not frozen.flags.writeable and np.array_equal(frozen, G1)

@@ -111,40 +111,35 @@ class RelayChainData:
         object.__setattr__(self, "x_prev", tuple(pts_p))
         object.__setattr__(self, "x_next", tuple(pts_n))
         N = len(pts_p)
-        G = self.G
-        if G is not None:
-            G = tuple(G)
-            if len(G) != N:
-                raise InputError(f"G has {len(G)} entries for {N} links")
+
+        def check_G(i: int, g) -> np.ndarray:
+            g = np.array(g, dtype=float)
+            if g.shape != (3, 3) or not np.all(np.isfinite(g)) or abs(np.linalg.det(g)) < 1e-300:
+                raise InputError(f"G of link {i} must be a finite invertible 3x3 matrix")
+            return g
+
+        def check_mask(i: int, m) -> np.ndarray:
+            m = np.array(m, dtype=bool)
+            if m.shape != (len(pts_p[i - 1]),):
+                raise InputError(f"plane_mask of link {i} must have shape ({len(pts_p[i - 1])},), got {m.shape}")
+            if m.sum() < 4:
+                raise InputError(f"plane_mask of link {i} selects {int(m.sum())} points; at least 4 are needed")
+            return m
+
+        for name, check in (("G", check_G), ("plane_mask", check_mask)):
+            per_link = getattr(self, name)
+            if per_link is None:
+                continue
+            per_link = tuple(per_link)
+            if len(per_link) != N:
+                raise InputError(f"{name} has {len(per_link)} entries for {N} links")
             out = []
-            for i, g in enumerate(G, start=1):
-                if g is None:
-                    out.append(None)
-                    continue
-                g = np.array(g, dtype=float)
-                if g.shape != (3, 3) or not np.all(np.isfinite(g)) or abs(np.linalg.det(g)) < 1e-300:
-                    raise InputError(f"G of link {i} must be a finite invertible 3x3 matrix")
-                g.setflags(write=False)
-                out.append(g)
-            object.__setattr__(self, "G", tuple(out))
-        M = self.plane_mask
-        if M is not None:
-            M = tuple(M)
-            if len(M) != N:
-                raise InputError(f"plane_mask has {len(M)} entries for {N} links")
-            out = []
-            for i, m in enumerate(M, start=1):
-                if m is None:
-                    out.append(None)
-                    continue
-                m = np.array(m, dtype=bool)
-                if m.shape != (len(pts_p[i - 1]),):
-                    raise InputError(f"plane_mask of link {i} must have shape ({len(pts_p[i - 1])},), got {m.shape}")
-                if m.sum() < 4:
-                    raise InputError(f"plane_mask of link {i} selects {int(m.sum())} points; at least 4 are needed")
-                m.setflags(write=False)
-                out.append(m)
-            object.__setattr__(self, "plane_mask", tuple(out))
+            for i, value in enumerate(per_link, start=1):
+                if value is not None:  # None: estimated from the link's points
+                    value = check(i, value)
+                    value.setflags(write=False)
+                out.append(value)
+            object.__setattr__(self, name, tuple(out))
 
     @property
     def n_links(self) -> int:
