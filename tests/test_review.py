@@ -193,3 +193,40 @@ def test_export_frames_of_a_new_an_old_and_a_cut_log(tmp_path, capsys):
     # the exported JPEG is the logged one: its pixels are the synthetic image's, up to JPEG loss
     first = read_image_bgr(tmp_path / "frames-new" / "frame-000000.jpg")[..., ::-1].astype(int)
     assert np.abs(first - run.image(0).astype(int)).mean() < 3.0
+
+
+def test_review_lists_each_stage_of_K_and_marks_the_replans(tmp_path, capsys, run):
+    """The calibration report written into the log comes back whole: the review names each
+    stage of K (time, event, K with its standard deviation, the reason, REPLANNED at a
+    replan) and the figures' replan marks are at the replans' times."""
+    from relaynav.logs import read_run_log
+    from relaynav.logs.plots import replan_times_s
+
+    K_user, K_new, std = [600.0, 610.0, 400.0, 100.0], [415.7, 415.6, 319.5, 239.5], [0.83, 0.84, 0.5, 0.6]
+    events = [
+        {"t_s": 0.0, "event": "start", "K_px": K_user, "std_px": None, "n_views": 0, "replanned": False,
+         "reason": "calibrating turn first"},
+        {"t_s": 0.4, "event": "accepted", "K_px": K_new, "std_px": std, "n_views": 9, "replanned": False,
+         "reason": "accepted from 9 images"},
+        {"t_s": 0.8, "event": "refined", "K_px": K_new, "std_px": std, "n_views": 14, "replanned": True,
+         "reason": "refined from 14 images"},
+    ]
+    report = {"mode": "auto", "K_user_px": K_user, "K_final_px": K_new, "K_final_std_px": std,
+              "accepted_t_s": 0.4, "n_replans": 1, "events": events, "note": "K accepted at t = 0.40 s"}
+    path = tmp_path / "cal.mcap"
+    writer = write_synthetic_log(path, run, images=False, finish=False)
+    writer.log_calibration(report)
+    writer.finish(run.status[-1])
+    assert read_run_log(path).calibration["events"] == events
+    assert replan_times_s(read_run_log(path)) == [0.8]
+    code, out, err = _cli(capsys, "review", str(path))
+    assert code == 0, err
+    lines = out.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("  calibration auto on the way: 1 replan(s)"))
+    assert "415.7 ± 0.83, 415.6 ± 0.84, 319.5 ± 0.50, 239.5 ± 0.60" in lines[head]
+    assert "(given (600.0, 610.0, 400.0, 100.0))" in lines[head]
+    stages = lines[head + 1: head + 4]
+    for line, e in zip(stages, events):
+        assert f"{e['t_s']:6.2f} s" in line and e["event"] in line and e["reason"] in line
+        assert ("REPLANNED" in line) == e["replanned"]
+    assert "(600.0, 610.0, 400.0, 100.0)" in stages[0] and "±" not in stages[0]

@@ -89,6 +89,15 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _k_text(k_px, std_px=None) -> str:
+    """``(fx, fy, cx, cy) px`` to 0.1 px, with each one's standard deviation when known."""
+    if k_px is None:
+        return "-"
+    if std_px is None:
+        return "(" + ", ".join(f"{v:.1f}" for v in k_px) + ")"
+    return "(" + ", ".join(f"{v:.1f} ± {s:.2f}" for v, s in zip(k_px, std_px)) + ")"
+
+
 def _time_base(log: RunLog) -> str:
     """What the messages' times mean in this log, in words."""
     start = log.run_info.get("start_unix_ns")
@@ -128,8 +137,14 @@ def format_review(review: RunReview) -> str:
     if log.calibration:
         cal = log.calibration
         lines.append(f"  calibration {cal.get('mode')} on the way: {cal.get('n_replans')} replan(s), "
-                     f"K used last {_fmt(cal.get('K_final_px'))} (given {_fmt(cal.get('K_user_px'))}); "
-                     f"{cal.get('note', '')}")
+                     f"K used last {_k_text(cal.get('K_final_px'), cal.get('K_final_std_px'))} "
+                     f"(given {_k_text(cal.get('K_user_px'))}); {cal.get('note', '')}")
+        # each stage of K: when it changed (or was kept) and why
+        for e in cal.get("events") or ():
+            t = e.get("t_s")
+            lines.append(f"    t {'-' if t is None else f'{t:6.2f}'} s  {e.get('event', '?'):<14} "
+                         f"K {_k_text(e.get('K_px'), e.get('std_px'))}"
+                         f"{'  REPLANNED' if e.get('replanned') else ''}: {e.get('reason', '')}")
     lines.append("  versions    " + ", ".join(f"{k} {v}" for k, v in log.versions.items()))
     if review.metrics is None:
         lines.append(f"  metrics     unavailable: {review.metrics_error}")
@@ -141,7 +156,7 @@ def format_review(review: RunReview) -> str:
         for key, value in review.metrics.to_dict().items():
             if key == "max_tracking_error_px" and not planned:
                 # without a plan the reference is the goal: that is the error to the goal
-                lines.append(f"    {key:<26}- (no planned trajectory)")
+                lines.append(f"    {key:<32}- (no planned trajectory)")
                 continue
-            lines.append(f"    {key:<26}{_fmt(value)}")
+            lines.append(f"    {key:<32}{_fmt(value)}")
     return "\n".join(lines)
