@@ -265,13 +265,17 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         calibration, db_cal = None, None
         if cfg.calibrate_on_the_way != "off":
             # The user does not trust their K: the database's views determine it before the
-            # run (relaynav.tasks.relay_calibration).
-            from relaynav.tasks.relay_calibration import relay_intrinsics
+            # run, or, where they do not, a calibrating turn's views and the database's
+            # together; the run then starts where the turn ended
+            # (relaynav.tasks.relay_calibration).
+            from relaynav.tasks.relay_calibration import RelayTurnSetup, relay_intrinsics
 
-            chosen = relay_intrinsics(cfg.calibrate_on_the_way, K_hat, db_dir)
-            K_hat, used, calibration = chosen.K, chosen.source, chosen.report.to_dict()
+            chosen = relay_intrinsics(cfg.calibrate_on_the_way, K_hat, db_dir, turn=RelayTurnSetup(
+                ep, db, ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max), cfg.dt_s))
+            K_hat, used, calibration = chosen.K, chosen.source, chosen.report
             db_cal = chosen.database_calibration
-        if used == "db":
+            ep = chosen.episode or ep
+        if used in ("db", "db+turn"):
             from relaynav.database.calibrate import read_calibrated_K
 
             _check_db_camera(db_cal or read_calibrated_K(cfg.k_db), ep.K_true, ep.scene, cfg.k_db, ep.sim, ep.width_px,

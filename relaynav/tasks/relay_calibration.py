@@ -1,86 +1,416 @@
 """The K of a relay run whose user does not trust their own (``--calibrate-on-the-way``).
 
 A relay run goes through a database; the database's verified pairs are views of the
-same plane from many orientations, far more of them, and better spread, than the run's
-own path will show (a sweep of 100-150 views determines f to 0.05 %, spec section 9,
-``relaynav db calibrate``). So the run's K is found before it starts, from the
-database's views:
+same plane from many orientations, usually far more of them, and better spread, than the
+run's own path will show (a sweep of 100-150 views determines f to 0.05 %, spec section 9,
+``relaynav db calibrate``). So the run's K is found before the relay plan is made:
 
 - the database holds a calibration (``relaynav db calibrate``): that one is used;
 - it holds none: it is self-calibrated now from its pairs, starting from the user's K
   (not the K stored with the database's camera, which for a rendered sweep is the
-  truth), and the result is used for this run only (the database is not written);
-- its views do not determine K (the solver refuses): the user's K is kept, and said so.
+  truth), for this run only (the database is not written). With ``auto``, when that
+  estimate is accepted and its 1-sigma is within the online acceptance bound
+  (:class:`~relaynav.tasks.self_calibrating.OnlineCalibrationSettings` ``accept_rel_std``,
+  1 % of f) it is used and the camera does not move before the run;
+- the database's views do not determine K (the solver refuses: e.g. a sweep whose views all
+  face the plane, fronto-parallel with rolls, which leaves the focal length free; or a few
+  views only), or determine it badly (1-sigma above the bound), or the mode is
+  ``explore``: the camera first turns about its centre, the two-view task's calibrating
+  turn (:class:`~relaynav.tasks.self_calibrating.SelfCalibratingController`: out to its
+  tilt and around the cone; ``auto`` turns back once an accepted K is confirmed by a later
+  estimate, ``explore`` completes the cone), and every estimate is one joint planar
+  self-calibration (:func:`~relaynav.geometry.self_calibration.estimate_intrinsics_planar`,
+  the turn's refusal rules) of the turn's views and the database's together, all as
+  collineations to the start image: the turn's from the points tracked from the start
+  image, the database's chained to it through the start image's own links to the database
+  images it matches (the localization's verified neighbours) and then along the database's
+  verified pairs, every link of the chains aligned again by warp-and-align (at most
+  ``MAX_HOPS`` links from the start image, as ``relaynav db calibrate`` keeps its chains
+  short: errors multiply along them; :func:`database_views_to_image`).
+  The relay run then starts where the turn ended (its start image taken again there),
+  with the K of the last accepted estimate; if none was accepted, the database's own
+  estimate if it had one (with its larger uncertainty), else the user's K, and the report
+  says so.
 
 The choice is reported as an :class:`~relaynav.tasks.self_calibrating.OnlineCalibrationReport`
-(``relaynav run --json``'s ``calibration``, the log's ``relaynav.calibration``), its
-events at t = 0: the plan is made with the calibrated K from the start, so nothing is
-replanned. The path's own views are not added: next to the database's they do not move
-the estimate (its 1-sigma is already a tenth of a pixel), and a relay plan made with a
-wrong K is refused by the chain check before the servo starts, so there is no first
-phase in which to collect them.
+(``relaynav run --json``'s ``calibration``, the log's ``relaynav.calibration``) with a
+``views`` entry (the database images and pairs, the start links and the turn's views the
+estimate used, their inliers) and ``turn_s``. Times of events before the run are negative
+(the turn ends at t = 0, where the relay run's clock starts); the relay plan is made once,
+with the final K, so nothing is replanned. The turn's steps are not in the run's log (it
+records the relay servo from t = 0) and not in its metrics (path length, tracking).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import DegenerateGeometryError, InputError
-from relaynav.tasks.self_calibrating import CalibrationEvent, OnlineCalibrationReport, k_params
+from relaynav.errors import DegenerateGeometryError, InputError, RelaynavError
+from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+from relaynav.tasks.self_calibrating import (CalibrationEvent, OnlineCalibrationReport, OnlineCalibrationSettings,
+                                             SelfCalibratingController, k_params)
 
-__all__ = ["RelayIntrinsics", "relay_intrinsics"]
+__all__ = ["DatabaseViews", "RelayIntrinsics", "RelayTurnSetup", "database_views_to_image", "relay_intrinsics"]
+
+#: the database's views are chained to the start image through at most this many links (its
+#: link to a database image, then the database's pairs): ``relaynav db calibrate`` keeps its
+#: chains within 2 pairs of each reference
+MAX_HOPS = 3
+
+#: start-image links refined by warp-and-align (the best verified neighbours, most inliers first)
+MAX_START_LINKS = 6
+
+#: database views in the estimate at most (each costs a warp-and-align link, ~0.1 s, and
+#: the estimates during the turn grow with the views; the turn keeps at most 24 of its own)
+MAX_DB_VIEWS = 24
 
 
 @dataclass(frozen=True)
 class RelayIntrinsics:
-    """``K`` (3, 3) the relay run plans and servoes with, ``source`` ("db" when it came from
-    the database's views, else "user"), the ``report`` of how it was chosen and the
-    database's calibration it came from (None when the user's K was kept)."""
+    """``K`` (3, 3) the relay run plans and servoes with; ``source``: "db" (the database's
+    views), "db+turn" (a calibrating turn's views and the database's together) or "user";
+    the ``report`` (:meth:`OnlineCalibrationReport.to_dict` plus ``views`` and ``turn_s``);
+    ``database_calibration``: the :class:`~relaynav.database.calibrate.DatabaseCalibration`
+    the K came from or was checked with (its ``K_nominal`` is the database's camera; None
+    when the user's K was kept); ``episode``: the episode to run the relay servo in, its start
+    at the turn's end (None: no turn, the original start)."""
 
     K: np.ndarray
     source: str
-    report: OnlineCalibrationReport
+    report: dict
     database_calibration: object = None
+    episode: object = None
 
 
-def _report(mode, K_user, K, std, n_views, event, reason, note, estimates, refused) -> OnlineCalibrationReport:
-    start = CalibrationEvent(0.0, "start", k_params(K_user), None, 0, False, "the K given by the user")
-    final = CalibrationEvent(0.0, event, k_params(K), None if std is None else tuple(float(s) for s in std),
-                             int(n_views), False, reason)
-    return OnlineCalibrationReport(
+@dataclass(frozen=True, eq=False)
+class RelayTurnSetup:
+    """What a calibrating turn before a relay run needs: the open ``episode``
+    (:class:`~relaynav.tasks.episode.Episode`, camera at its start), the open ``db``
+    (:class:`~relaynav.database.ImageDatabase`), the servo's ``gains`` (its angular speed
+    limit times ``settings.excursion_speed`` is the turn's speed), the loop's ``period_s``,
+    the ``settings`` of the turn and its estimates."""
+
+    episode: object
+    db: object
+    gains: object
+    period_s: float
+    settings: OnlineCalibrationSettings = OnlineCalibrationSettings()
+
+
+@dataclass(frozen=True)
+class DatabaseViews:
+    """Database images as collineations to a query image (view 0).
+
+    G_view_query : (m, 3, 3) ``x_view ~ G x_query`` (det 1); image_ids : (m,) their database
+    ids; hops : (m,) links from the query along the chain used; start_links : ``[(image_id,
+    n_inliers)]`` the query's own links (the localization's inliers); n_pairs : the
+    database's verified pairs; K_nominal : (3, 3) the database's camera; message : what was left out and why.
+    """
+
+    G_view_query: np.ndarray
+    image_ids: tuple
+    hops: tuple
+    start_links: tuple
+    n_pairs: int
+    K_nominal: np.ndarray | None
+    message: str
+
+
+def database_views_to_image(db, db_dir, image_rgb: np.ndarray, *, max_hops: int = MAX_HOPS,
+                            max_links: int = MAX_START_LINKS, max_views: int = MAX_DB_VIEWS) -> DatabaseViews:
+    """The database's views as collineations to ``image_rgb`` (H, W, 3) RGB, a view of the
+    database's plane by the database's camera (module doc). No K is needed.
+
+    The query's links are the localization's verified neighbours (``ImageDatabase.localize``,
+    at most ``max_links``); the other images are reached along the database's verified pairs
+    (breadth-first, the pair of most inliers first, at most ``max_hops`` links from the
+    query, at most ``max_views`` images). Every link of that tree is measured again by
+    warp-and-align (:func:`relaynav.servo.feature_sources.match_link`): a stored pair's
+    SIFT homography, chained once, moved the start image's grid by 1-20 px against the
+    truth on a 10-view sweep (the warp-and-align links: 0.01-0.03 px), and such views are
+    then rejected as outliers next to a turn's tracked views, or pull the fit. A link that
+    does not align is left out with the images beyond it. Raises
+    :class:`DegenerateGeometryError` when the image matches no database image.
+    """
+    from relaynav.database.store import DatabaseStore
+    from relaynav.servo.feature_sources import match_link
+
+    neighbours = db.localize(db.extract(np.ascontiguousarray(image_rgb[..., ::-1])))
+    if not neighbours:
+        raise DegenerateGeometryError("the start image matches no database image: the database's views cannot "
+                                      "be chained to it")
+    with DatabaseStore(db_dir) as st:
+        cams = st.read_cameras()
+        pairs = st.verified_pairs()
+    adj: dict = {}
+    for a, b, n in pairs:
+        adj.setdefault(a, []).append((n, b))
+        adj.setdefault(b, []).append((n, a))
+    images: dict = {}
+
+    def rgb(iid):
+        if iid not in images:
+            images[iid] = _read_bgr(db, iid)[..., ::-1]
+        return images[iid]
+
+    G, hops, links, left_out = {}, {}, [], 0
+    frontier = []
+    for iid, m in neighbours[:max_links]:
+        try:
+            lk = match_link(image_rgb, rgb(iid))           # x_query ~ L x_db
+        except RelaynavError:
+            left_out += 1
+            continue
+        G[iid] = _unit(np.linalg.inv(lk.G_prev_next))       # x_db ~ G x_query
+        hops[iid] = 1
+        links.append((int(iid), int(m.n_inliers)))
+        frontier.append(iid)
+        if len(G) >= max_views:
+            break
+    if not G:
+        raise DegenerateGeometryError(f"the start image aligns with none of the database images it matches "
+                                      f"({[i for i, _ in neighbours[:max_links]]})")
+    for hop in range(2, max_hops + 1):
+        nxt = []
+        for parent in frontier:
+            for _, child in sorted(adj.get(parent, []), reverse=True):
+                if child in G or len(G) >= max_views:
+                    continue
+                try:
+                    lk = match_link(rgb(parent), rgb(child))  # x_parent ~ L x_child
+                except RelaynavError:
+                    left_out += 1
+                    continue
+                G[child] = _unit(np.linalg.inv(lk.G_prev_next) @ G[parent])
+                hops[child] = hop
+                nxt.append(child)
+        frontier = nxt
+    K_nom = np.array(next(iter(cams.values()))) if len(cams) == 1 else None
+    ids = list(G)
+    msg = (f"{len(ids)} database images within {max_hops} links of the start image (its links to "
+           f"{[i for i, _ in links]}; at most {max_views}), every link aligned again by warp-and-align"
+           + (f"; {left_out} links did not align" if left_out else ""))
+    return DatabaseViews(np.stack([G[i] for i in ids]), tuple(int(i) for i in ids), tuple(hops[i] for i in ids),
+                         tuple(links), len(pairs), K_nom, msg)
+
+
+def _unit(G: np.ndarray) -> np.ndarray:
+    return G / np.cbrt(np.linalg.det(G))
+
+
+def _read_bgr(db, image_id: int) -> np.ndarray:
+    import cv2
+
+    from relaynav.errors import SimulationError
+
+    p = db.image_path(image_id)
+    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SimulationError(f"database image {p} cannot be read: check the database with `relaynav db info --check`")
+    return bgr
+
+
+class _StartView:
+    """The turn's "plan": the start image's points, where the turn starts and ends."""
+
+    def __init__(self, x_px: np.ndarray):
+        self._x = np.asarray(x_px, dtype=float)
+
+    def points(self, t):
+        return self._x
+
+
+class _JointTurn(SelfCalibratingController):
+    """The two-view task's calibrating turn (its excursion, view keeping, acceptance and
+    confirmation: :class:`SelfCalibratingController`) whose reference image is the start
+    image, whose every estimate adds the database's views (collineations to the start image)
+    to the turn's, and which makes no plan at its end (the relay plan follows): ``turn_over``
+    is set there."""
+
+    def __init__(self, x_start_px, K_start, image_size, db_views, *, gains, period_s, full_excursion, settings,
+                 mode):
+        self.db_views = [np.asarray(G, float) for G in db_views]
+        self.turn_over, self.last_accepted = False, None
+        super().__init__(_StartView(x_start_px), x_start_px, K_start, 1.0, image_size, criterion="energy",
+                         plan_v_max=gains.v_max, plan_w_max=gains.w_max, gains=gains, period_s=period_s,
+                         full_excursion=full_excursion, settings=settings, mode=mode, name="calibrating-turn")
+
+    def _estimate(self, t_s: float):
+        views = list(self.G_views) + self.db_views
+        if not self.G_views or len(views) < 4:
+            return None
+        self.n_estimates += 1
+        self._views_at_estimate = len(self.G_views)
+        try:
+            res = estimate_intrinsics_planar(views, self.image_size, K_init=self.K_used,
+                                             max_rel_std=self.settings.accept_rel_std)
+        except RelaynavError as exc:
+            self.n_refused += 1
+            self.last_refusal = str(exc)
+            return None
+        self.last_accepted = (res, len(self.G_views))
+        return res
+
+    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
+        # the turn is over (at rest, back at the start orientation): the relay plan follows
+        self.turn_over = True
+        self._event(t_s, event, std, n_views, False, reason.replace("plan with", "the relay plan with"))
+        return True
+
+
+def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode: str, max_turn_s: float = 60.0):
+    """Turn the camera (``_JointTurn``) from the episode's start; ``(controller, turn_s,
+    episode at the turn's end)``. The points are a grid of the start image tracked by
+    warp-and-align against it (:class:`relaynav.features.alignment.WarpAlignTracker`)."""
+    from relaynav.features.alignment import WarpAlignTracker, grid_points, to_gray
+
+    ep = setup.episode
+    start = ep.start_frame.rgb
+    gray = to_gray(start)
+    x = grid_points(gray, np.ones(gray.shape, bool))
+    if len(x) < setup.settings.min_points:
+        raise DegenerateGeometryError(f"only {len(x)} textured points in the start image to track during the turn")
+    tracker = WarpAlignTracker(start, x, x, np.eye(3))
+    ctrl = _JointTurn(x, K_start, (ep.width_px, ep.height_px), list(G_db), gains=setup.gains,
+                      period_s=setup.period_s, full_excursion=mode == "explore", settings=setup.settings, mode=mode)
+    robot, t = ep.robot, 0.0
+    ep.sim.set_camera_pose(ep.T_world_start)
+    while t <= max_turn_s:
+        s, valid = tracker.measure(robot.T_world_cam(), ep.sim.render(), t_s=t)
+        out = ctrl.command(t, s, valid)
+        if ctrl.turn_over:
+            break
+        robot.apply_camera_twist(out.twist_cam, setup.period_s)
+        t += setup.period_s
+    T_end = np.array(robot.T_world_cam())
+    ep_end = dataclasses.replace(ep, T_world_start=T_end, start_frame=ep.sim.render())
+    return ctrl, t, ep_end
+
+
+def _event(t_s, event, K, std, n_views, reason) -> dict:
+    return CalibrationEvent(float(t_s), event, k_params(K), None if std is None else tuple(float(s) for s in std),
+                            int(n_views), False, reason).to_dict()
+
+
+def _report(mode, K_user, K, std, events, note, *, accepted_t_s, n_estimates, n_refused, n_views_kept=0,
+            views=None, turn_s=0.0) -> dict:
+    rep = OnlineCalibrationReport(
         mode=mode, K_user_px=k_params(K_user), K_final_px=k_params(K),
-        K_final_std_px=None if std is None else tuple(float(s) for s in std),
-        accepted_t_s=0.0 if event == "accepted" else None, n_replans=0, n_plan_switches=1,
-        n_views_kept=0, n_estimates=estimates, n_refused=refused, events=(start, final), note=note)
+        K_final_std_px=None if std is None else tuple(float(s) for s in std), accepted_t_s=accepted_t_s,
+        n_replans=0, n_plan_switches=1, n_views_kept=int(n_views_kept), n_estimates=int(n_estimates),
+        n_refused=int(n_refused), events=(), note=note).to_dict()
+    rep["events"] = list(events)
+    rep["views"] = views or {}
+    rep["turn_s"] = float(turn_s)
+    return rep
 
 
-def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir) -> RelayIntrinsics:
-    """The K of a relay run through ``db_dir`` for ``--calibrate-on-the-way mode`` ("auto"
-    or "explore": the same here, the database's views being the calibrating motion).
+def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSetup | None = None) -> RelayIntrinsics:
+    """The K of a relay run through ``db_dir`` for ``--calibrate-on-the-way mode`` ("auto" or
+    "explore", see the module doc). ``turn``: what a calibrating turn needs; without it the
+    camera never turns (the database's views alone, else the user's K).
 
     Raises :class:`InputError` for another mode ("off" calibrates nothing).
     """
-    from relaynav.database.calibrate import calibrate_database, read_calibrated_K
+    from relaynav.database.calibrate import DatabaseCalibration, calibrate_database, read_calibrated_K
 
     if mode not in ("auto", "explore"):
         raise InputError(f"relay_intrinsics needs --calibrate-on-the-way auto or explore, got {mode!r}")
     K_user = np.asarray(K_user, dtype=float)
+    start = _event(0.0, "start", K_user, None, 0, "the K given by the user")
     stored = read_calibrated_K(db_dir)
     if stored is not None:
+        why = f"the database's stored self-calibration ({stored.n_views} views): no turn"
         return RelayIntrinsics(stored.K, "db", _report(
-            mode, K_user, stored.K, stored.std_px, stored.n_views, "accepted",
-            f"the database's stored self-calibration ({stored.n_views} views)",
-            "K from the database's stored self-calibration", 0, 0), stored)
+            mode, K_user, stored.K, stored.std_px,
+            [start, _event(0.0, "accepted", stored.K, stored.std_px, stored.n_views, why)],
+            "K from the database's stored self-calibration", accepted_t_s=0.0, n_estimates=0, n_refused=0,
+            views={"database_images": stored.n_views, "path_views": 0}), stored)
+    settings = turn.settings if turn is not None else OnlineCalibrationSettings()
     try:
         cal = calibrate_database(db_dir, K_init=K_user, store=False)
+        rel = float(np.max(np.asarray(cal.std_px) / np.array([cal.K[0, 0], cal.K[1, 1], cal.K[0, 0], cal.K[1, 1]])))
+        db_why = (f"self-calibrated from the database's {cal.n_views} views (the database holds no calibration; "
+                  f"it is not written): 1-sigma {100 * rel:.3g} % of f")
     except DegenerateGeometryError as exc:
-        return RelayIntrinsics(K_user, "user", _report(
-            mode, K_user, K_user, None, 0, "kept_user_K", f"the database's views do not determine K: {exc}",
-            "the user's K kept: the database's views do not determine K", 1, 1))
-    return RelayIntrinsics(cal.K, "db", _report(
-        mode, K_user, cal.K, cal.std_px, cal.n_views, "accepted",
-        f"self-calibrated from the database's {cal.n_views} views before the run (the database "
-        "holds no calibration; it is not written)",
-        "K self-calibrated from the database's views before the run", 1, 0), cal)
+        cal, rel, db_why = None, np.inf, f"the database's views alone do not determine K: {exc}"
+    db_event = _event(0.0, "accepted" if cal is not None else "kept_user_K", K_user if cal is None else cal.K,
+                      None if cal is None else cal.std_px, 0 if cal is None else cal.n_views, db_why)
+    good = cal is not None and rel <= settings.accept_rel_std
+    if turn is None or (good and mode == "auto"):
+        if cal is None:
+            return RelayIntrinsics(K_user, "user", _report(
+                mode, K_user, K_user, None, [start, db_event],
+                "the user's K kept: the database's views do not determine K", accepted_t_s=None, n_estimates=1,
+                n_refused=1, views={"database_images": 0, "path_views": 0}))
+        note = ("K self-calibrated from the database's views before the run" + ("" if good else
+                f" (1-sigma {100 * rel:.2g} % of f: no calibrating turn possible here)"))
+        return RelayIntrinsics(cal.K, "db", _report(
+            mode, K_user, cal.K, cal.std_px, [start, _with_reason(db_event, db_why + (
+                f" <= {100 * settings.accept_rel_std:g} %: the database's views determine K, no turn" if good else ""))],
+            note, accepted_t_s=0.0, n_estimates=1, n_refused=0,
+            views={"database_images": cal.n_views, "path_views": 0}), cal)
+
+    # A calibrating turn, the database's views in every estimate.
+    ep = turn.episode
+    try:
+        dbv = database_views_to_image(turn.db, db_dir, ep.start_frame.rgb)
+        G_db, db_msg = dbv.G_view_query, dbv.message
+    except DegenerateGeometryError as exc:
+        dbv, G_db, db_msg = None, np.zeros((0, 3, 3)), f"no database view in the estimate: {exc}"
+    K_start = cal.K if cal is not None else K_user
+    ctrl, turn_s, ep_end = _run_turn(turn, K_start, G_db, mode)
+    why_turn = (("explore: " if mode == "explore" else "") + (db_why if not good else db_why + " (within the bound)")
+                + "; the camera turns about its centre and K is estimated from the turn's views and the "
+                  "database's together")
+    events = [start, _with_reason(db_event, why_turn)]
+    for e in ctrl.events:
+        events.append({**e.to_dict(), "t_s": e.t_s - turn_s})
+    acc = ctrl.last_accepted if ctrl.accepted_t_s is not None else None
+    views = {"reference": "the start image", "database_images_given": len(G_db), "path_views_kept": len(ctrl.G_views),
+             "database": db_msg}
+    if dbv is not None:
+        views.update(database_image_ids=list(dbv.image_ids), database_pairs=dbv.n_pairs,
+                     start_links=[{"image_id": i, "n_inliers": n} for i, n in dbv.start_links])
+    if acc is not None:
+        res, n_turn = acc
+        inl = np.asarray(res.inlier_views, bool)
+        views.update(path_views=int(inl[:n_turn].sum()), database_images=int(inl[n_turn:].sum()),
+                     path_views_given=n_turn, inlier_views=int(inl.sum()))
+        K, std = res.K, res.std
+        joint = DatabaseCalibration(K=K, std_px=np.asarray(std, float), n_views=res.n_views,
+                                    reference_image_id=-1 if dbv is None or not dbv.image_ids else dbv.image_ids[0],
+                                    K_nominal=dbv.K_nominal if dbv is not None and dbv.K_nominal is not None
+                                    else (cal.K_nominal if cal is not None else K_user),
+                                    message=res.message)
+        note = (f"K from a calibrating turn ({turn_s:.1f} s, {views['path_views']} of its views) and "
+                f"{views['database_images']} database views together, before the run")
+        final = _event(0.0, "accepted", K, std, res.n_views,
+                       f"the relay plan is made with the joint estimate of {views['path_views']} turn views and "
+                       f"{views['database_images']} database views (of {len(G_db)}), reference the start image")
+        return RelayIntrinsics(K, "db+turn", _report(
+            mode, K_user, K, std, events + [final], note, accepted_t_s=ctrl.accepted_t_s - turn_s,
+            n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused + (cal is None),
+            n_views_kept=len(ctrl.G_views), views=views, turn_s=turn_s), joint, ep_end)
+    refusal = ctrl.last_refusal.split(";")[0] if ctrl.last_refusal else "too few views"
+    if cal is not None:
+        note = (f"the turn's and the database's views together did not determine K better ({refusal}): the "
+                f"database's own estimate is used (1-sigma {100 * rel:.2g} % of f)")
+        final = _event(0.0, "accepted", cal.K, cal.std_px, cal.n_views, note)
+        return RelayIntrinsics(cal.K, "db", _report(
+            mode, K_user, cal.K, cal.std_px, events + [final], note, accepted_t_s=0.0,
+            n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused, n_views_kept=len(ctrl.G_views),
+            views={**views, "database_images": cal.n_views, "path_views": 0}, turn_s=turn_s), cal, ep_end)
+    note = f"the user's K kept: the turn's and the database's views together do not determine K ({refusal})"
+    final = _event(0.0, "kept_user_K", K_user, None, 0, note)
+    return RelayIntrinsics(K_user, "user", _report(
+        mode, K_user, K_user, None, events + [final], note, accepted_t_s=None, n_estimates=ctrl.n_estimates + 1,
+        n_refused=ctrl.n_refused + 1, n_views_kept=len(ctrl.G_views),
+        views={**views, "database_images": 0, "path_views": 0}, turn_s=turn_s), None, ep_end)
+
+
+def _with_reason(event: dict, reason: str) -> dict:
+    return {**event, "reason": reason}
