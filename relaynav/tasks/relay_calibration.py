@@ -136,35 +136,45 @@ def database_views_to_image(db, db_dir, image_rgb: np.ndarray, *, max_hops: int 
     :class:`DegenerateGeometryError` when the image matches no database image.
     """
     from relaynav.database.store import DatabaseStore
-    from relaynav.servo.feature_sources import match_link
 
     neighbours = db.localize(db.extract(np.ascontiguousarray(image_rgb[..., ::-1])))
     if not neighbours:
         raise DegenerateGeometryError("the start image matches no database image: the database's views cannot "
                                       "be chained to it")
-    with DatabaseStore(db_dir) as st:
+    st = DatabaseStore(db_dir)
+    try:
         cams = st.read_cameras()
         pairs = st.verified_pairs()
+        read_H = lambda a, b: st.read_two_view_geometry(a, b).H_2_1  # noqa: E731
+        return _chained_views(neighbours, cams, pairs, read_H, db, image_rgb, max_hops, max_links, max_views)
+    finally:
+        st.close()
+
+
+def _chained_views(neighbours, cams, pairs, read_H, db, image_rgb, max_hops, max_links, max_views) -> DatabaseViews:
+    from relaynav.features.alignment import to_gray
+
     adj: dict = {}
     for a, b, n in pairs:
         adj.setdefault(a, []).append((n, b))
         adj.setdefault(b, []).append((n, a))
     images: dict = {}
 
-    def rgb(iid):
+    def gray(iid):
         if iid not in images:
-            images[iid] = _read_bgr(db, iid)[..., ::-1]
+            images[iid] = to_gray(_read_bgr(db, iid)[..., ::-1])
         return images[iid]
+
+    g_query = to_gray(image_rgb)
 
     G, hops, links, left_out = {}, {}, [], 0
     frontier = []
     for iid, m in neighbours[:max_links]:
         try:
-            lk = match_link(image_rgb, rgb(iid))           # x_query ~ L x_db
-        except RelaynavError:
+            G[iid] = aligned_collineation(g_query, gray(iid), m.H_b_a)   # x_db ~ G x_query
+        except DegenerateGeometryError:
             left_out += 1
             continue
-        G[iid] = _unit(np.linalg.inv(lk.G_prev_next))       # x_db ~ G x_query
         hops[iid] = 1
         links.append((int(iid), int(m.n_inliers)))
         frontier.append(iid)
@@ -180,11 +190,11 @@ def database_views_to_image(db, db_dir, image_rgb: np.ndarray, *, max_hops: int 
                 if child in G or len(G) >= max_views:
                     continue
                 try:
-                    lk = match_link(rgb(parent), rgb(child))  # x_parent ~ L x_child
-                except RelaynavError:
+                    H = read_H(parent, child)                      # x_child ~ H x_parent (SIFT)
+                    G[child] = _unit(aligned_collineation(gray(parent), gray(child), H) @ G[parent])
+                except DegenerateGeometryError:
                     left_out += 1
                     continue
-                G[child] = _unit(np.linalg.inv(lk.G_prev_next) @ G[parent])
                 hops[child] = hop
                 nxt.append(child)
         frontier = nxt
@@ -195,6 +205,36 @@ def database_views_to_image(db, db_dir, image_rgb: np.ndarray, *, max_hops: int 
            + (f"; {left_out} links did not align" if left_out else ""))
     return DatabaseViews(np.stack([G[i] for i in ids]), tuple(int(i) for i in ids), tuple(hops[i] for i in ids),
                          tuple(links), len(pairs), K_nom, msg)
+
+
+def aligned_collineation(gray_a: np.ndarray, gray_b: np.ndarray, G_b_a: np.ndarray, passes: int = 3) -> np.ndarray:
+    """(3, 3) ``x_b ~ G x_a`` (det 1): the plane's collineation between two gray images
+    measured by warp-and-align from the estimate ``G_b_a`` (a SIFT homography): a grid of
+    A's textured pixels seen in B, each aligned by KLT in A warped by G, the collineation
+    refitted on the alignments within :data:`~relaynav.servo.feature_sources.LINK_PLANE_TOL_PX`
+    of it, ``passes`` times (the plane part of
+    :func:`relaynav.servo.feature_sources.match_link`, started from a given homography
+    instead of a SIFT match of its own: SIFT is most of that function's cost). Raises
+    :class:`DegenerateGeometryError` when too few points align."""
+    from relaynav.features.alignment import (AlignConfig, align_points, apply_collineation, fit_plane_collineation,
+                                             grid_points, visible_region)
+    from relaynav.servo.feature_sources import LINK_PLANE_TOL_PX
+
+    cfg = AlignConfig()
+    G = np.asarray(G_b_a, dtype=float)
+    xa = grid_points(gray_a, visible_region(G, gray_a.shape, gray_b.shape, cfg.border_px), cfg)
+    if len(xa) < cfg.min_matches:
+        raise DegenerateGeometryError(f"only {len(xa)} textured points of one image are seen in the other")
+    for k in range(passes):
+        x, ok = align_points(gray_a, gray_b, G, xa, cfg=cfg)
+        with np.errstate(invalid="ignore"):
+            res = np.linalg.norm(x - apply_collineation(G, xa), axis=1)
+        near = ok & (res < (4.0 if k == 0 else 2.0) * LINK_PLANE_TOL_PX)
+        G_new, inl = fit_plane_collineation(xa[near], x[near], LINK_PLANE_TOL_PX)
+        if G_new is None or inl.sum() < cfg.min_matches:
+            raise DegenerateGeometryError(f"only {int(near.sum())} points align with the plane's collineation")
+        G = G_new
+    return _unit(G)
 
 
 def _unit(G: np.ndarray) -> np.ndarray:

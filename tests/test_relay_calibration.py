@@ -1,0 +1,129 @@
+"""Relay runs with ``--calibrate-on-the-way`` through a database whose views do not determine K.
+
+A small database of the default scene, all its views facing the plane (tilt 0, rolls of
+up to 40 deg, two distances): fronto-parallel views leave the focal length free, so the
+database's own self-calibration refuses. The relay run then turns the camera about its
+centre first and estimates K from the turn's views and the database's together. Ground
+truth: the simulator's K and poses (never given to the online part).
+"""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+from relaynav.database.build import BuildConfig, SweepSource, build_database
+from relaynav.database.calibrate import calibrate_database, read_calibrated_K
+from relaynav.errors import DegenerateGeometryError
+from relaynav.sim.scene import load_scene, sweep_pose
+from relaynav.tasks import TaskConfig
+from relaynav.tasks.demo import DEMO_START, demo_poses
+from relaynav.tasks.relay import run_relay_task
+
+N_VIEWS = 10
+
+
+def _facing_views() -> np.ndarray:
+    """(N_VIEWS, 6) sweep parameters: along the demo's start-goal line, all facing the plane."""
+    v = np.linspace(-0.24, 0.24, N_VIEWS)
+    roll = 40.0 * np.where(np.arange(N_VIEWS) % 2 == 0, 1, -1) * np.linspace(0.3, 1, N_VIEWS)
+    return np.array([[0.0 if i % 3 else 0.03, v[i], 0.3 + 0.04 * (i % 2), 0.0, 0.0, roll[i]]
+                     for i in range(N_VIEWS)])
+
+
+@pytest.fixture(scope="module")
+def facing_db(tmp_path_factory):
+    from relaynav.sim.simulator import Simulator
+
+    scene = load_scene("poster-wall")
+
+    class FacingSource(SweepSource):
+        def __init__(self):
+            super().__init__(scene, count=N_VIEWS)
+            self._params = _facing_views()
+
+        def settings(self):
+            return {**super().settings(), "kind": "poses", "poses": self._params.tolist()}
+
+    out = tmp_path_factory.mktemp("facingdb") / "db"
+    src = FacingSource()
+    try:
+        build_database(src, out, BuildConfig(), progress=False)
+    finally:
+        src.close()
+    with Simulator("poster-wall", robot="free", width=320, height=240) as sim:  # the renderer's exact K
+        K_true = np.array(sim.K)
+    return out, K_true
+
+
+def test_the_facing_database_alone_does_not_determine_K(facing_db):
+    db_dir, K_true = facing_db
+    with pytest.raises(DegenerateGeometryError, match="do not determine K"):
+        calibrate_database(db_dir, K_init=K_true, store=False)
+
+
+def test_database_views_chained_to_the_start_image_match_the_truth(facing_db):
+    """The database's views as collineations to a new image, against the collineations of
+    the simulator's poses and plane (``K (R + t n^T / d) K^-1``): the start image's grid
+    moved within a few hundredths of a pixel of the truth (mean) in the images the start
+    image links to, about a pixel at most two links away, where the grid is mostly outside
+    the view (measured: 0.006-0.02 px and 0.05-0.65 px)."""
+    from relaynav.database import ImageDatabase
+    from relaynav.database.groundtruth import plane_collineation
+    from relaynav.sim.simulator import Simulator
+    from relaynav.tasks.relay_calibration import database_views_to_image
+
+    db_dir, K = facing_db
+    scene = load_scene("poster-wall")
+    T0 = sweep_pose(scene, *DEMO_START)
+    with Simulator(scene, robot="free", width=320, height=240) as sim, ImageDatabase.open(db_dir) as db:
+        sim.set_camera_pose(T0)
+        views = database_views_to_image(db, db_dir, sim.render().rgb)
+        T_views = [np.array(db.images[i].T_world_cam) for i in views.image_ids]
+    assert len(views.image_ids) >= 8 and views.start_links and 1 in views.hops and 2 in views.hops
+    grid = np.array([[x, y] for x in range(20, 320, 40) for y in range(20, 240, 40)], float)
+    for G, T, hop in zip(views.G_view_query, T_views, views.hops):
+        a = _apply(plane_collineation(scene, K, T, K, T0), grid)
+        b = _apply(G, grid)
+        err = np.linalg.norm(a - b, axis=1).mean()   # over the start image's grid, seen or not
+        assert err < (0.05 if hop == 1 else 1.5), (hop, err)
+
+
+def _apply(G, x):
+    y = np.column_stack([x, np.ones(len(x))]) @ G.T
+    return y[:, :2] / y[:, 2:]
+
+
+def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_db, tmp_path):
+    """K 50 % off (fy a third of fx), the database's views alone refused: with ``auto`` the
+    camera turns about its centre, the turn's views and the database's give K within 2 % of
+    the simulator's, the run converges on the true goal pose, and the report says which
+    views were used. Without calibration the chain is refused."""
+    db_dir, K_true = facing_db
+    copy = tmp_path / "db"
+    shutil.copytree(db_dir, copy)
+    goal6, disp = demo_poses()
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
+                     max_time_s=40)
+    off = run_relay_task(cfg, copy, k_source="user")
+    assert off.metrics.status != "converged"
+    r = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), copy, k_source="user")
+    m = r.metrics
+    assert m.status == "converged", r.message
+    assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
+    cal = r.calibration
+    fx, fy, cx, cy = cal["K_final_px"]
+    assert abs(fx / K_true[0, 0] - 1) < 0.02 and abs(fy / K_true[1, 1] - 1) < 0.02
+    assert abs(cx - K_true[0, 2]) < 3 and abs(cy - K_true[1, 2]) < 3
+    assert abs(cal["K_user_px"][1] / K_true[1, 1] - 1) > 0.3                 # it started from a wrong K
+    assert r.k_source == "db+turn" and np.allclose(r.K_hat[0, 0], fx)
+    # what the report says: the database refused alone, a turn before the run, both kinds of views
+    assert "do not determine K" in cal["events"][1]["reason"]
+    assert cal["turn_s"] > 0 and -cal["turn_s"] <= cal["accepted_t_s"] < 0 and cal["n_replans"] == 0
+    views = cal["views"]
+    assert views["path_views"] >= 4 and views["database_images"] >= 4
+    assert views["path_views"] <= views["path_views_kept"] and views["database_images"] <= len(
+        views["database_image_ids"])
+    assert cal["K_final_std_px"][0] < 0.01 * fx and "turn" in cal["note"] and "database" in cal["note"]
+    assert read_calibrated_K(copy) is None                                   # the database is not written
