@@ -111,7 +111,8 @@ def register(sub) -> None:
                         "views (auto: the turn goes back once K is determined and confirmed; explore: a whole 16 deg "
                         "cone); plans of pure rotations or translations do not depend on K and keep it; "
                         "with --db: K from the database's views before the run (its stored calibration, "
-                        "else a self-calibration of its pairs, the database not written) "
+                        "else a self-calibration of its pairs, the database not written), or where they do not "
+                        "determine it (or with explore) from the same turn's views and the database's together "
                         "(default off: the given K)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")

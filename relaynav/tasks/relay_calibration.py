@@ -5,7 +5,8 @@ same plane from many orientations, usually far more of them, and better spread, 
 run's own path will show (a sweep of 100-150 views determines f to 0.05 %, spec section 9,
 ``relaynav db calibrate``). So the run's K is found before the relay plan is made:
 
-- the database holds a calibration (``relaynav db calibrate``): that one is used;
+- the database holds a calibration (``relaynav db calibrate``): that one is used, in both
+  modes (it is what that command is run for), and the camera does not move;
 - it holds none: it is self-calibrated now from its pairs, starting from the user's K
   (not the K stored with the database's camera, which for a rendered sweep is the
   truth), for this run only (the database is not written). With ``auto``, when that
@@ -28,7 +29,7 @@ run's own path will show (a sweep of 100-150 views determines f to 0.05 %, spec 
   ``MAX_HOPS`` links from the start image, as ``relaynav db calibrate`` keeps its chains
   short: errors multiply along them; :func:`database_views_to_image`).
   The relay run then starts where the turn ended (its start image taken again there),
-  with the K of the last accepted estimate; if none was accepted, the database's own
+  with the K of the last accepted estimate (the one of most views); if none was accepted, the database's own
   estimate if it had one (with its larger uncertainty), else the user's K, and the report
   says so.
 
