@@ -98,7 +98,7 @@ class RelayTurnSetup:
     db: object
     gains: object
     period_s: float
-    settings: OnlineCalibrationSettings = OnlineCalibrationSettings()
+    settings: OnlineCalibrationSettings = dataclasses.field(default_factory=OnlineCalibrationSettings)
 
 
 @dataclass(frozen=True)
@@ -146,7 +146,10 @@ def database_views_to_image(db, db_dir, image_rgb: np.ndarray, *, max_hops: int 
     try:
         cams = st.read_cameras()
         pairs = st.verified_pairs()
-        read_H = lambda a, b: st.read_two_view_geometry(a, b).H_2_1  # noqa: E731
+
+        def read_H(a, b):
+            return st.read_two_view_geometry(a, b).H_2_1
+
         return _chained_views(neighbours, cams, pairs, read_H, db, image_rgb, max_hops, max_links, max_views)
     finally:
         st.close()
@@ -407,7 +410,8 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
     why_turn = (("explore: " if mode == "explore" else "") + (db_why if not good else db_why + " (within the bound)")
                 + "; the camera turns about its centre and K is estimated from the turn's views and the "
                   "database's together")
-    events = [start, _with_reason(db_event, why_turn)]
+    # the database's self-calibration was tried before the turn, which ends at t = 0
+    events = [{**start, "t_s": -turn_s}, {**_with_reason(db_event, why_turn), "t_s": -turn_s}]
     for e in ctrl.events:
         events.append({**e.to_dict(), "t_s": e.t_s - turn_s})
     acc = ctrl.last_accepted if ctrl.accepted_t_s is not None else None
