@@ -58,7 +58,7 @@ class RelayTaskResult:
     k_source: str = "user"
     plan: object = None
     relay_ids: tuple = ()
-    calibration: dict | None = None   # OnlineCalibrationReport.to_dict() of --calibrate-on-the-way
+    calibration: dict | None = None   # --calibrate-on-the-way: relaynav.tasks.relay_calibration.RelayIntrinsics.report
 
     def to_dict(self) -> dict:
         d = self.metrics.to_dict()

@@ -29,9 +29,16 @@ run's own path will show (a sweep of 100-150 views determines f to 0.05 %, spec 
   ``MAX_HOPS`` links from the start image, as ``relaynav db calibrate`` keeps its chains
   short: errors multiply along them; :func:`database_views_to_image`).
   The relay run then starts where the turn ended (its start image taken again there),
-  with the K of the last accepted estimate (the one of most views); if none was accepted, the database's own
-  estimate if it had one (with its larger uncertainty), else the user's K, and the report
-  says so.
+  with the K of the last accepted estimate (the one of most views); if none was accepted,
+  the database's own estimate if it had one (with its larger uncertainty), else the user's
+  K, and the report says so. The database's views shorten the turn and sharpen its K: on
+  two 10-view databases that refuse alone, ``auto`` accepted K after 0.92 s and 0.32 s of
+  turn (2.48 s with the turn's views alone) and turned back at 3.6 s and 2.3 s (5.2 s),
+  f within 0.17 % and 0.15 % (0.32 %) (``tools/eval_relay_calibration.py``).
+
+The relay path's own views are not added during the servo: the relay plan (the chain
+check, the feature sources) is made once, and the turn with the database's views already
+gives f to a few tenths of a percent.
 
 The choice is reported as an :class:`~relaynav.tasks.self_calibrating.OnlineCalibrationReport`
 (``relaynav run --json``'s ``calibration``, the log's ``relaynav.calibration``) with a
