@@ -399,9 +399,9 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
                 n_refused=1, views={"database_images": 0, "path_views": 0}))
         note = ("K self-calibrated from the database's views before the run" + ("" if good else
                 f" (1-sigma {100 * rel:.2g} % of f: no calibrating turn possible here)"))
+        enough = f" <= {100 * settings.accept_rel_std:g} %: the database's views determine K, no turn"
         return RelayIntrinsics(cal.K, "db", _report(
-            mode, K_user, cal.K, cal.std_px, [start, _with_reason(db_event, db_why + (
-                f" <= {100 * settings.accept_rel_std:g} %: the database's views determine K, no turn" if good else ""))],
+            mode, K_user, cal.K, cal.std_px, [start, _with_reason(db_event, db_why + (enough if good else ""))],
             note, accepted_t_s=0.0, n_estimates=1, n_refused=0,
             views={"database_images": cal.n_views, "path_views": 0}), cal)
 
