@@ -19,6 +19,11 @@ centre and ``θu`` the rotation vector of its orientation ``R_gc`` (``R_gc = R^T
   on each joint's normalized margin ``1 - |q_norm|`` (influence ``ρ_q``), mapped to
   ``Υ`` through the camera Jacobian: ``∇_Υ V_q = (J^-1 M)^T ∇_q V_q`` with ``M`` the
   derivative of the world twist with respect to ``Υ``.
+- ``F_q`` also holds the repulsion from the arm's singular configurations, the boundary
+  of its workspace: the same barrier on the smallest singular value ``σ_min`` of the
+  camera Jacobian (influence ``ρ_σ``), ``∇_Υ V_σ = (J^-1 M)^T ∇_q σ_min dV/dσ``. Without
+  it a visibility repulsion that asks for a backward motion (paper §8.1) walks the arm
+  to full stretch, where no joint is near a limit and every further step is unreachable.
 - ``ε_k``: fixed step, halved (up to 12 times) while the tentative pose violates an
   active constraint (a point out of the image or behind the camera, a joint past its
   limit or the pose unreachable): the barrier is then never crossed between samples.
@@ -54,13 +59,18 @@ from relaynav.planning.two_view import TwoViewPlan, plan_two_view
 DEFAULT_BORDER_INFLUENCE_PX = 50.0
 #: Default influence of the joint barrier, in normalized margin ``1 - |q_norm|``.
 DEFAULT_JOINT_INFLUENCE = 0.2
+#: Default influence of the barrier on the camera Jacobian's smallest singular value
+#: (``[Jv; Jw]``, m/rad and rad/rad; the xArm6 has about 0.18 at its home view, under 0.01
+#: within a few mm of full stretch).
+DEFAULT_SINGULARITY_INFLUENCE = 0.05
 
 
 class LocalMinimumError(PlanningError):
     """The potential field stalled before the goal (paper §8.1: local minima exist).
 
     ``constraint``: "visibility", "joint limits", "visibility and joint limits" or
-    "reachability" (the one whose repulsion was active when the planner stalled);
+    "reachability", "singularity" or a combination (the ones whose repulsion was active
+    when the planner stalled);
     ``iteration``, ``distance`` (``|Υ - Υ*|``) and ``best_distance`` where it stalled;
     ``upsilon`` (k, 6) the poses planned so far; ``diagnostics`` as for a plan.
     """
@@ -82,7 +92,8 @@ class PotentialFieldDiagnostics:
 
     iterations : accepted steps; converged : reached ``|Υ| < tol``.
     start_distance, final_distance : ``|Υ_0|`` and ``|Υ_end|``; path_length : in ``Υ``.
-    n_visibility_active / n_joint_active : steps where that repulsion was non-zero.
+    n_visibility_active / n_joint_active / n_singularity_active : steps where that
+        repulsion was non-zero.
     n_step_halvings : tentative steps rejected for violating a constraint.
     min_border_margin_px : min over the planned poses and points of the predicted
         distance to the image border (negative: a point leaves the image; -inf: behind).
@@ -90,6 +101,9 @@ class PotentialFieldDiagnostics:
         continuation (negative: a joint past its limit); None without kinematics.
     worst_joint : 1-based joint reaching ``min_joint_margin``; n_unreachable : poses
         the IK continuation did not reach.
+    min_singular_value : min over the planned poses of the camera Jacobian's smallest
+        singular value on the IK continuation (0: a singular configuration, the boundary
+        of the arm's workspace); None without kinematics. singularity_influence : ``ρ_σ``.
     local_minimum : None for a plan; the failure's message otherwise.
     """
 
@@ -110,6 +124,9 @@ class PotentialFieldDiagnostics:
     min_joint_margin: float | None
     worst_joint: int | None
     n_unreachable: int
+    n_singularity_active: int
+    min_singular_value: float | None
+    singularity_influence: float | None
     local_minimum: str | None
     decomposition_rule: str
     n_points: int
@@ -233,7 +250,8 @@ def _spline(x, y):
 def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goal=None, kinematics=None,
                          q_start=None, visibility_weight: float = 1.0, joint_weight: float = 1.0,
                          image_size=(640, 480), border_influence_px: float | None = None,
-                         joint_influence: float | None = None, step: float = 0.01,
+                         joint_influence: float | None = None, singularity_influence: float | None = None,
+                         step: float = 0.01,
                          tol: float = 1e-3, max_iterations: int = 20000, patience: int = 300,
                          criterion: str = "energy", normal_prior=None, plane_mask=None,
                          threshold_px: float = 1.0, on_behind: str = "drop",
@@ -260,6 +278,10 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     joint_influence : normalized joint margin (``1 - |q_norm|``) where the joint barrier
         starts; default min(0.2, 0.8 x the margin of the goal configuration reached by IK
         from the start one) for the same reason.
+    singularity_influence : smallest singular value of the camera Jacobian (6x6
+        ``[Jv; Jw]``) where the barrier of the arm's singular configurations starts;
+        default min(0.05, 0.8 x its value at the goal configuration). Weighted by
+        ``joint_weight`` (a joint-space potential, as the joint limits').
     step : ``ε`` in units of ``Υ`` (scaled metres and radians); tol : ``|Υ|`` at the goal.
     max_iterations, patience : give up after that many steps, or when the best
         ``|Υ|`` has not improved for ``patience`` steps (a local minimum).
@@ -271,7 +293,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     """
     criterion = check_criterion(criterion)
     W, H, joint_influence, joint_auto = _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size,
-                                                            joint_influence)
+                                                            joint_influence, singularity_influence)
     K = check_intrinsics(K)
     if kinematics is not None:
         if T_world_goal is None:
@@ -298,7 +320,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
         rho_px = float(border_influence_px)
         if not rho_px > 0:
             raise InputError(f"border_influence_px must be positive, got {rho_px!r}")
-    q, rho_q = None, joint_influence
+    q, rho_q, rho_sigma = None, joint_influence, None
     T_goal_start = make_pose(matrix_from_rotvec(Y0[3:]), d_goal * Y0[:3])
     if kinematics is not None:
         if q_start is not None:
@@ -311,15 +333,22 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
             T_world_goal = kinematics.fk(q) @ np.linalg.inv(T_goal_start)
         else:
             q = kinematics.solve(T_world_goal @ T_goal_start)
-        if joint_auto:
-            # As for the border: a goal configuration inside the joint barrier would be a
-            # spurious local minimum next to the goal. The goal joints are estimated by IK
-            # from the start configuration (the branch the arm is on).
-            rg = kinematics.ik(T_world_goal, q, iterations=100)
-            if rg.reached and rg.within_limits:
-                rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
+        # As for the border: a goal configuration inside the joint barrier would be a
+        # spurious local minimum next to the goal. The goal joints are estimated by IK
+        # from the start configuration (the branch the arm is on).
+        rg = kinematics.ik(T_world_goal, q, iterations=100)
+        if joint_auto and rg.reached and rg.within_limits:
+            rho_q = max(min(joint_influence, 0.8 * kinematics.margin(rg.q)), 1e-3)
+        rho_sigma = singularity_influence
+        if rho_sigma is None:
+            # the goal configuration outside the barrier, as for the joints (no spurious
+            # local minimum next to the goal)
+            rho_sigma = DEFAULT_SINGULARITY_INFLUENCE
+            if rg.reached:
+                s_goal = float(np.linalg.svd(kinematics.jacobian(rg.q), compute_uv=False)[-1])
+                rho_sigma = max(min(rho_sigma, 0.8 * s_goal), 1e-4)
     field = PotentialField(K, xg, g.zeta_goal, g.R0, resid_h, W, H, rho_px, d_goal, kinematics, T_world_goal,
-                   rho_q, y0n)
+                           rho_q, y0n, rho_sigma)
     descent = _Descent(field, base, Y0, q, kinematics=kinematics, visibility_weight=visibility_weight,
                        joint_weight=joint_weight, step=step, tol=tol, max_iterations=max_iterations,
                        patience=patience)
@@ -327,7 +356,8 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     return _plan_from_path(descent, base, K, criterion)
 
 
-def _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size, joint_influence):
+def _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size, joint_influence,
+                        singularity_influence):
     """``(W, H, joint_influence, joint_auto)`` after checking the field's settings."""
     for name, v in (("visibility_weight", visibility_weight), ("joint_weight", joint_weight)):
         if not np.isfinite(v) or v < 0:
@@ -340,15 +370,17 @@ def _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size, 
     joint_influence = DEFAULT_JOINT_INFLUENCE if joint_auto else float(joint_influence)
     if not 0 < joint_influence <= 1:
         raise InputError(f"joint_influence must be in (0, 1], got {joint_influence!r}")
+    if singularity_influence is not None and not (np.isfinite(singularity_influence) and singularity_influence > 0):
+        raise InputError(f"singularity_influence must be a positive singular value, got {singularity_influence!r}")
     return int(image_size[0]), int(image_size[1]), joint_influence, joint_auto
 
 
 def _name_active(window) -> str:
-    """Which repulsions were active over a window of (visibility, joint) flags."""
-    v = any(a for a, _ in window)
-    j = any(b for _, b in window)
-    return ("visibility and joint limits" if v and j else "visibility" if v else "joint limits" if j
-            else "none (attraction only)")
+    """Which repulsions were active over a window of (visibility, joint limits, singularity) flags."""
+    names = [n for k, n in enumerate(("visibility", "joint limits", "singularity")) if any(w[k] for w in window)]
+    if not names:
+        return "none (attraction only)"
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
 class _Descent:
@@ -364,9 +396,9 @@ class _Descent:
         self.Y, self.q = Y0.copy(), q
         self.y0n = float(np.linalg.norm(Y0))
         self.path, self.qs, self.reached = [self.Y.copy()], [None if q is None else q.copy()], [True]
-        self.n_vis = self.n_joint = self.n_halve = 0
+        self.n_vis = self.n_joint = self.n_sing = self.n_halve = 0
         self.best, self.since_best, self.it = self.y0n, 0, 0
-        self.recent = []  # (visibility active, joint active) of the last steps
+        self.recent = []  # (visibility, joint limits, singularity active) of the last steps
         self.converged = self.y0n < tol
 
     def diagnostics(self, local_min=None, final=None):
@@ -378,10 +410,11 @@ class _Descent:
         zk = np.stack([z for _, z in pred])
         bm = field.border_distances(xk.reshape(-1, 2), zk.ravel())
         Qk = None if self.q is None else np.array(self.qs)
-        jm = wj = None
+        jm = wj = sm = None
         if Qk is not None:
             m = 1 - np.abs(self.kinematics.normalized(Qk))
             jm, wj = float(m.min()), int(np.unravel_index(np.argmin(m), m.shape)[1]) + 1
+            sm = float(min(np.linalg.svd(self.kinematics.jacobian(qk), compute_uv=False)[-1] for qk in Qk))
         d = PotentialFieldDiagnostics(
             iterations=self.it, converged=bool(self.converged), start_distance=self.y0n,
             final_distance=float(np.linalg.norm(U[-1])) if final is None else final,
@@ -390,7 +423,8 @@ class _Descent:
             border_influence_px=field.rho_px, joint_influence=float(field.rho_q), step=float(self.step),
             n_visibility_active=self.n_vis, n_joint_active=self.n_joint, n_step_halvings=self.n_halve,
             min_border_margin_px=float(np.min(bm)), min_joint_margin=jm, worst_joint=wj,
-            n_unreachable=int(np.sum(~np.array(self.reached))), local_minimum=local_min,
+            n_unreachable=int(np.sum(~np.array(self.reached))), n_singularity_active=self.n_sing,
+            min_singular_value=sm, singularity_influence=field.rho_sigma, local_minimum=local_min,
             decomposition_rule=base.diagnostics.decomposition_rule, n_points=len(base.x_goal_px),
             n_dropped_behind=base.diagnostics.n_dropped_behind, theta0_deg=base.diagnostics.theta0_deg,
             translation_scaled=base.diagnostics.translation_scaled)
@@ -403,9 +437,9 @@ class _Descent:
                                 diagnostics=d)
 
     def _force(self, dist):
-        """``(F, vis_active, joint_active, vis_info, joint_info)`` at the current ``Υ`` (eq. 41)."""
+        """``(F, vis_active, joint_active, sing_active, vis_info, joint_info)`` at the current ``Υ`` (eq. 41)."""
         F = -self.Y
-        vis_active = joint_active = False
+        vis_active = joint_active = sing_active = False
         vis_info = joint_info = ""
         if self.use_vis:
             _, gs, margin, n_near = self.field.visibility(self.Y)
@@ -419,7 +453,13 @@ class _Descent:
                 joint_active = True
                 F = F - self.joint_weight * gq
                 joint_info = f"joint {wj + 1} at margin {jmargin:.3f}"
-        return F, vis_active, joint_active, vis_info, joint_info
+            # the workspace boundary: a joint-space potential weighted as the joint limits'
+            _, gr, sigma = self.field.reach(self.Y, self.q)
+            if np.any(gr != 0):
+                sing_active = True
+                F = F - self.joint_weight * gr
+                joint_info = "; ".join(s for s in (joint_info, f"Jacobian's smallest singular value {sigma:.4f}") if s)
+        return F, vis_active, joint_active, sing_active, vis_info, joint_info
 
     def _try_step(self, F, nF, eps):
         """``(accepted, Y_new, ik result or None, why)``: the step halved until it keeps the constraints."""
@@ -459,16 +499,17 @@ class _Descent:
                 c = _name_active(self.recent[-patience:])
                 self.fail(f"no convergence after {self.it} steps (|Υ - Υ*| = {dist:.4g}, start {self.y0n:.4g}); "
                           f"active constraint: {c}", c)
-            F, vis_active, joint_active, vis_info, joint_info = self._force(dist)
+            F, vis_active, joint_active, sing_active, vis_info, joint_info = self._force(dist)
             self.n_vis += vis_active
             self.n_joint += joint_active
-            self.recent = (self.recent + [(vis_active, joint_active)])[-max(patience, 1):]
+            self.n_sing += sing_active
+            self.recent = (self.recent + [(vis_active, joint_active, sing_active)])[-max(patience, 1):]
             nF = float(np.linalg.norm(F))
             if nF < 1e-12:
-                c = _name_active([(vis_active, joint_active)])
+                c = _name_active([(vis_active, joint_active, sing_active)])
                 self.fail(f"local minimum at step {self.it}: the forces cancel (|Υ - Υ*| = {dist:.4g}); active "
                           f"constraint: {c} ({vis_info or joint_info})", c)
-            eps = min(self.step, dist) if not (vis_active or joint_active) else self.step
+            eps = min(self.step, dist) if not (vis_active or joint_active or sing_active) else self.step
             accepted, Yn, r, why = self._try_step(F, nF, eps)
             if not accepted:
                 self.fail(f"blocked at step {self.it} (|Υ - Υ*| = {dist:.4g}, start {self.y0n:.4g}): every step "

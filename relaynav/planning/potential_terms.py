@@ -55,7 +55,7 @@ class PotentialField:
     """The potentials of spec §6 for one task: prediction, barrier forces, kinematics."""
 
     def __init__(self, K, x_goal, zeta_goal, R0, resid_h, width, height, rho_px, d_goal,
-                 kinematics, T_world_goal, rho_q, y0_norm):
+                 kinematics, T_world_goal, rho_q, y0_norm, rho_sigma=None):
         self.K = K
         self.Kinv = np.linalg.inv(K)
         self.P = zeta_goal[:, None] * (to_homogeneous(x_goal) @ self.Kinv.T)  # ζ^f K̂^-1 x^f
@@ -66,6 +66,7 @@ class PotentialField:
         self.kin = kinematics
         self.T_world_goal = T_world_goal
         self.rho_q = rho_q
+        self.rho_sigma = rho_sigma
         self.y0_norm = y0_norm
         if kinematics is not None:
             lim = kinematics.joint_limits
@@ -154,14 +155,55 @@ class PotentialField:
             return 0.0, np.zeros(6), margin, worst
         # dδ/dq_j = -sign(qn_j) 2 / (hi - lo); the chain rule through δ/ρ_q
         grad_q = dV / self.rho_q * (-np.sign(qn)) * 2.0 / (self.hi - self.lo)
-        J = self.kin.jacobian(q)
+        return float(V.sum()), self.dq_dY(Y, q).T @ grad_q, margin, worst
+
+    def dq_dY(self, Y, q, J=None):
+        """(6, 6) ``dq/dΥ = J^-1 M`` of the configuration reaching ``Υ`` (``M``: the world
+        twist of the camera per unit of ``Υ``; ``J`` the camera Jacobian at ``q``)."""
+        J = self.kin.jacobian(q) if J is None else J
         _, Jl = so3_jacobians(Y[3:])
         R_wg = self.T_world_goal[:3, :3]
         M = np.zeros((6, 6))
         M[:3, :3] = self.d_goal * R_wg
         M[3:, 3:] = R_wg @ Jl
-        dq_dY = np.linalg.lstsq(J, M, rcond=1e-8)[0]
-        return float(V.sum()), dq_dY.T @ grad_q, margin, worst
+        return np.linalg.lstsq(J, M, rcond=1e-8)[0]
+
+    def singular_value(self, q):
+        """``(σ_min, dσ_min/dq (6,), J)``: the smallest singular value of the camera Jacobian
+        ``J`` (6, 6) at ``q`` and its gradient ``u^T (∂J/∂q_j) v`` (``u``, ``v`` its singular
+        vectors; ``∂J/∂q_j`` by central differences of ``J``)."""
+        J = self.kin.jacobian(q)
+        U, S, Vt = np.linalg.svd(J)
+        u, v = U[:, -1], Vt[-1]
+        grad = np.zeros(len(q))
+        h = 1e-6
+        for j in range(len(q)):
+            e = np.zeros(len(q))
+            e[j] = h
+            dJ = (self.kin.jacobian(q + e) - self.kin.jacobian(q - e)) / (2 * h)
+            grad[j] = u @ dJ @ v
+        return float(S[-1]), grad, J
+
+    def reach(self, Y, q):
+        """(V_σ, ∇_Υ V_σ (6,), σ_min) at the joints ``q`` reaching ``Υ``.
+
+        The arm's workspace ends where its camera Jacobian is singular (the arm stretched
+        out, or a wrist singularity): there no joint is at a limit, yet the poses just
+        beyond are unreachable, so the joint barrier alone lets the descent walk onto that
+        boundary (a visibility repulsion asks for a backward motion that the arm's reach
+        cannot give, paper §8.1). ``V_σ = ½ (ρ_σ/σ_min - 1)^2`` for ``σ_min < ρ_σ``, a
+        joint-space potential like the joint-limit barrier (spec §6, ``F_q``), unbounded
+        at the singular configurations; mapped to ``Υ`` as that one.
+        """
+        if self.rho_sigma is None:
+            return 0.0, np.zeros(6), np.inf
+        sigma, grad_sigma, J = self.singular_value(q)
+        V, dV = barrier(np.array([sigma]), self.rho_sigma)
+        if sigma <= 0:
+            return np.inf, np.zeros(6), sigma
+        if dV[0] == 0:
+            return 0.0, np.zeros(6), sigma
+        return float(V[0]), self.dq_dY(Y, q, J).T @ (dV[0] * grad_sigma), sigma
 
 
 # ---------------------------------------------------------------------- the plan
