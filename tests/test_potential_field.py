@@ -304,3 +304,60 @@ def test_the_robot_start_anchors_the_plan_when_K_is_wrong():
         assert np.abs(bad.joint_path[0] - q0).max() < 1e-6
         assert bad.diagnostics.converged
         assert np.abs(bad.points(1.0) - task["x_goal"]).max() < 1e-6  # the image end points stay exact
+
+
+# ---------------------------------------------------------------------- the arm's reach
+
+#: A start of tools/bench_servo.py's seeded suite (its 13th reachable start, seed 0): 151 deg
+#: mostly about the optical axis and 0.2 m, from the home view of the xArm6. The border
+#: barrier asks for a backward motion that takes the arm to full stretch, where no joint
+#: is near a limit (the optimal plan of the same start converges).
+STRETCH_START = (-0.0997, -0.1694, 0.0288, -6.4938, 35.5753, 150.6398)
+
+
+def test_the_field_keeps_the_arm_off_its_singular_configurations():
+    """Without the barrier on the camera Jacobian's smallest singular value the descent walks
+    the arm onto the boundary of its workspace and every further step is unreachable; with it
+    the plan converges, and every planned pose is reached by an independent IK continuation
+    within the limits, away from the singular configurations, the points in view (true
+    projections) and the last pose at the true goal."""
+    import contextlib
+
+    from relaynav.geometry.camera import project_points
+    from relaynav.sim.kinematics import ArmKinematics
+    from relaynav.tasks import TaskConfig
+    from relaynav.tasks.episode import open_episode
+    from relaynav.tasks.two_view import ideal_points
+
+    cfg = TaskConfig(displacement=STRETCH_START, robot="xarm6", features="ideal", controller="potential", seed=12,
+                     renderer="tiny")
+    with contextlib.ExitStack() as stack:
+        ep = open_episode(cfg, stack)
+        K, W_, H_ = ep.K_true, ep.width_px, ep.height_px
+        p_world = ideal_points(ep, K, cfg.n_ideal_points, cfg.seed)
+        x_goal = project_points(K, ep.T_world_goal, p_world)[0]
+        x_start = project_points(K, ep.T_world_start, p_world)[0]
+        q0 = ep.sim.joint_positions()
+        kin = stack.enter_context(contextlib.closing(ArmKinematics(joint_limits=ep.sim.joint_limits)))
+        common = dict(T_world_goal=ep.T_world_goal, kinematics=kin, q_start=q0, image_size=(W_, H_))
+        with pytest.raises(LocalMinimumError) as exc:
+            plan_potential_field(x_start, x_goal, K, ep.d_true_m, singularity_influence=1e-12, **common)
+        assert exc.value.constraint == "reachability"
+        assert exc.value.diagnostics.min_singular_value < 0.01  # it stopped at full stretch
+        plan = plan_potential_field(x_start, x_goal, K, ep.d_true_m, **common)
+        d = plan.diagnostics
+        assert d.converged and d.n_singularity_active > 0 and d.n_unreachable == 0
+        q, sv = q0, []
+        T_plan = plan.camera_pose(np.linspace(0.0, 1.0, 201))
+        for T in T_plan:
+            r = kin.ik(ep.T_world_goal @ T, q, iterations=100)
+            assert r.reached and r.within_limits
+            q = r.q
+            sv.append(np.linalg.svd(kin.jacobian(q), compute_uv=False)[-1])
+        assert min(sv) > 0.02
+        # the planner's own last joints (anchored at the robot's start) at the true goal
+        assert np.abs(kin.fk(plan.joint_path[-1])[:3, 3] - ep.T_world_goal[:3, 3]).max() < 2e-3  # m
+        assert np.abs(kin.fk(q) - ep.T_world_goal).max() < 1e-6
+        x_true = np.stack([project_points(K, ep.T_world_goal @ T, p_world[plan.kept_rows])[0] for T in T_plan])
+        assert float(np.min(np.minimum.reduce([x_true[..., 0] + 0.5, x_true[..., 1] + 0.5, W_ - 0.5 - x_true[..., 0],
+                                               H_ - 0.5 - x_true[..., 1]]))) > 0

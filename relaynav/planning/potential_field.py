@@ -35,7 +35,8 @@ the goal), so that with both constraints off the plan IS the optimal plan of spe
 straight descent of ``V_Υ`` is the geodesic with ``q`` = normalized arc length).
 
 The discrete poses are projected into image points and depths, and interpolated with
-cubic B-splines in the normalized arc length ``σ`` of the path in ``Υ``; ``σ = q(t)``
+cubic B-splines in the normalized arc length ``σ`` of the path in ``Υ`` (the distance it
+covers, without the barriers' zig-zag); ``σ = q(t)``
 with the timing law of the plan (spec §3). The plan has the interface of
 :class:`relaynav.planning.two_view.TwoViewPlan`, so
 :class:`relaynav.servo.controllers.PlannedController` tracks it unchanged.
@@ -142,8 +143,8 @@ class PotentialFieldDiagnostics:
 class PotentialFieldPlan:
     """Planned image trajectories of the potential-field path (same interface as TwoViewPlan).
 
-    Normalized time ``t in [0, 1]``; ``σ = q(t)`` is the normalized arc length of the
-    discrete path ``upsilon`` (N, 6) at the knots ``sigma`` (N,). ``predicted_px``
+    Normalized time ``t in [0, 1]``; ``σ = q(t)`` is the normalized arc length (without
+    the barriers' zig-zag) of the discrete path ``upsilon`` (N, 6) at the knots ``sigma`` (N,). ``predicted_px``
     (N, n, 2) are the image points at the knots, ``joint_path`` (N, 6) the IK
     continuation along them (None without kinematics).
     """
@@ -239,6 +240,43 @@ class PotentialFieldPlan:
 
 #: most spline knots of a potential-field path (see plan_potential_field).
 MAX_KNOTS = 41
+#: steps per chord of the path's arc length without its chatter (see _arc_length).
+CHORD_STEPS = 8
+
+
+def _segment_lengths(dU: np.ndarray, d_goal: float, speed_limits) -> np.ndarray:
+    """(m,) lengths of the steps ``dU`` (m, 6) of a path in ``Υ``: Euclidean, or with
+    ``speed_limits = (v_max m/s, w_max rad/s)`` the time each takes at those limits,
+    ``max(d̂ |Δc̄| / v_max, |Δθu| / w_max)`` (s)."""
+    if speed_limits is None:
+        return np.linalg.norm(dU, axis=1)
+    v_max, w_max = speed_limits
+    return np.maximum(d_goal * np.linalg.norm(dU[:, :3], axis=1) / v_max, np.linalg.norm(dU[:, 3:], axis=1) / w_max)
+
+
+def _arc_length(U: np.ndarray, d_goal: float = 1.0, speed_limits=None) -> np.ndarray:
+    """(N,) cumulative arc length of the discrete path ``U`` (N, 6), its chatter left out
+    (the length of a step as :func:`_segment_lengths`).
+
+    Where a barrier is active the normalized steps zig-zag (period ~2 steps): the sum of
+    the steps then counts the zig-zag, up to 3x the distance the path covers (measured on
+    the xArm6 starts, where the border barrier is active on most steps). Parametrized by
+    that sum, the spline through the knots moves slowly through the zig-zag and fast
+    elsewhere, and the plan's duration, set by its fastest part, grew to 9x the optimal
+    plan's. Here each chord of ``CHORD_STEPS`` steps counts its own length (the distance
+    covered), shared among its steps in proportion to their lengths; on a path without
+    chatter (a straight descent) this is the arc length itself.
+    """
+    raw = np.concatenate([[0.0], np.cumsum(_segment_lengths(np.diff(U, axis=0), d_goal, speed_limits))])
+    idx = np.unique(np.concatenate([np.arange(0, len(U), CHORD_STEPS), [len(U) - 1]]))
+    chords = _segment_lengths(np.diff(U[idx], axis=0), d_goal, speed_limits)
+    s = np.zeros(len(U))
+    for a, b, chord in zip(idx[:-1], idx[1:], chords):
+        span = raw[b] - raw[a]
+        # a chord that returns onto itself still advances the parameter (knots increasing)
+        chord = max(float(chord), 0.05 * span)
+        s[a + 1:b + 1] = s[a] + chord * (raw[a + 1:b + 1] - raw[a]) / span
+    return s
 
 
 def _spline(x, y):
@@ -251,7 +289,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
                          q_start=None, visibility_weight: float = 1.0, joint_weight: float = 1.0,
                          image_size=(640, 480), border_influence_px: float | None = None,
                          joint_influence: float | None = None, singularity_influence: float | None = None,
-                         step: float = 0.01,
+                         step: float = 0.01, speed_limits=None,
                          tol: float = 1e-3, max_iterations: int = 20000, patience: int = 300,
                          criterion: str = "energy", normal_prior=None, plane_mask=None,
                          threshold_px: float = 1.0, on_behind: str = "drop",
@@ -283,6 +321,12 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
         default min(0.05, 0.8 x its value at the goal configuration). Weighted by
         ``joint_weight`` (a joint-space potential, as the joint limits').
     step : ``ε`` in units of ``Υ`` (scaled metres and radians); tol : ``|Υ|`` at the goal.
+    speed_limits : optional ``(v_max m/s, w_max rad/s)`` the plan will be timed at
+        (:meth:`PotentialFieldPlan.duration`). The path is then parametrized by the time
+        each part takes at those limits instead of its length in ``Υ``: where the field
+        bends the path into a mostly translational part (a backward motion), the plan
+        does not go through the rest at that part's slow pace. On a straight descent the
+        two are the same.
     max_iterations, patience : give up after that many steps, or when the best
         ``|Υ|`` has not improved for ``patience`` steps (a local minimum).
 
@@ -295,6 +339,10 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
     W, H, joint_influence, joint_auto = _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size,
                                                             joint_influence, singularity_influence)
     K = check_intrinsics(K)
+    if speed_limits is not None:
+        speed_limits = tuple(float(v) for v in speed_limits)
+        if len(speed_limits) != 2 or not all(np.isfinite(v) and v > 0 for v in speed_limits):
+            raise InputError(f"speed_limits must be (v_max m/s, w_max rad/s), both positive, got {speed_limits!r}")
     if kinematics is not None:
         if T_world_goal is None:
             raise InputError("T_world_goal is needed with kinematics (the planned poses are placed in the "
@@ -353,7 +401,7 @@ def plan_potential_field(x_start, x_goal, K, d_goal: float = 1.0, *, T_world_goa
                        joint_weight=joint_weight, step=step, tol=tol, max_iterations=max_iterations,
                        patience=patience)
     descent.run()
-    return _plan_from_path(descent, base, K, criterion)
+    return _plan_from_path(descent, base, K, criterion, speed_limits)
 
 
 def _check_field_inputs(visibility_weight, joint_weight, step, tol, image_size, joint_influence,
@@ -554,11 +602,11 @@ class _Descent:
         self.Y = path[-1]
 
 
-def _plan_from_path(descent: _Descent, base, K, criterion) -> PotentialFieldPlan:
+def _plan_from_path(descent: _Descent, base, K, criterion, speed_limits=None) -> PotentialFieldPlan:
     """The discrete path's images, interpolated by cubic splines on its arc length (spec section 6)."""
     g, xs, xg, d_goal = base.geometry, base.x_start_px, base.x_goal_px, base.d_goal
     d, U, xk, zk, Qk = descent.diagnostics(final=0.0)
-    # knots: normalized arc length in Υ
+    # knots: normalized arc length in Υ, without the chatter
     seg = np.linalg.norm(np.diff(U, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-12])
     U, xk, zk = U[keep], xk[keep], zk[keep]
@@ -568,7 +616,7 @@ def _plan_from_path(descent: _Descent, base, K, criterion) -> PotentialFieldPlan
         Qk = None if Qk is None else np.stack([Qk[0], Qk[0]])
         sigma = np.array([0.0, 1.0])
     else:
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(U, axis=0), axis=1))])
+        s = _arc_length(U, d_goal, speed_limits)
         sigma = s / s[-1]
     xk = xk.copy()
     xk[0], xk[-1] = xs, xg  # the measured end points, exactly

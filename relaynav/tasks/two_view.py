@@ -102,7 +102,8 @@ def _plan(cfg: TaskConfig, ep: Episode, x_start, x_goal, K_hat, d_hat):
         return plan_potential_field(x_start, x_goal, K_hat, d_hat, T_world_goal=ep.T_world_goal, kinematics=kin,
                                     q_start=ep.sim.joint_positions() if ep.has_arm else None,
                                     visibility_weight=cfg.visibility_weight, joint_weight=cfg.joint_weight,
-                                    image_size=(ep.width_px, ep.height_px), criterion=cfg.criterion, base_plan=plan)
+                                    image_size=(ep.width_px, ep.height_px), criterion=cfg.criterion, base_plan=plan,
+                                    speed_limits=(cfg.plan_v_max, cfg.plan_w_max))
 
 
 def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: bool = False,
