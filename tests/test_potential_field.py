@@ -102,6 +102,27 @@ def test_without_constraints_the_path_is_the_straight_descent(wide_scene):
     assert d.min_border_margin_px < -50  # the optimal path leaves the image here
 
 
+def test_timed_at_the_speed_limits_the_same_path_takes_less_time(wide_scene):
+    """``speed_limits`` changes only the parametrization: the same discrete path, the same
+    images at its knots, a shorter duration at those limits (the zig-zag of the barrier
+    and the path's translational parts no longer set the pace of the rest); on the
+    straight descent the parameter is the arc length either way."""
+    v, w = 0.06, 0.36
+    a = plan(wide_scene, visibility_weight=1.0)
+    b = plan(wide_scene, visibility_weight=1.0, speed_limits=(v, w))
+    assert a.diagnostics.n_visibility_active > 0
+    assert np.array_equal(a.upsilon, b.upsilon) and np.array_equal(a.predicted_px, b.predicted_px)
+    assert b.duration(v, w) < 0.9 * a.duration(v, w)
+    # its image trajectories are the true projections from its poses, as the plain plan's
+    x_true = np.stack([wide_scene.project(T)[0] for T in b.camera_pose(TT)])
+    assert np.abs(x_true - b.points(TT)).max() < 0.5
+    assert np.abs(b.points(1.0) - wide_scene.x_goal_px[b.kept_rows]).max() < 1e-9
+    straight_a, straight_b = plan(wide_scene), plan(wide_scene, speed_limits=(v, w))
+    assert np.allclose(straight_a.sigma, straight_b.sigma, atol=1e-12)
+    with pytest.raises(InputError, match="speed_limits"):
+        plan(wide_scene, speed_limits=(0.0, 1.0))
+
+
 # ---------------------------------------------------------------------- splines
 
 
