@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from mcap.writer import Writer
 
@@ -230,3 +231,28 @@ def test_review_lists_each_stage_of_K_and_marks_the_replans(tmp_path, capsys, ru
         assert f"{e['t_s']:6.2f} s" in line and e["event"] in line and e["reason"] in line
         assert ("REPLANNED" in line) == e["replanned"]
     assert "(600.0, 610.0, 400.0, 100.0)" in stages[0] and "±" not in stages[0]
+
+
+def test_a_replan_is_logged_and_read_back_as_the_runs_plan(tmp_path, run):
+    """A run that replanned logs each plan: the reader's plan is the last one (its poses,
+    image trajectory and times as written), the plan summary stays the first plan's."""
+    from relaynav.logs import read_run_log
+
+    path = tmp_path / "replanned.mcap"
+    writer = write_synthetic_log(path, run, images=False, finish=False)
+    half = run.steps // 2
+    T2 = run.T_world_cam_planned[half:].copy()
+    T2[:, 2, 3] += 0.01  # another plan: 1 cm higher
+    s2 = run.s_star_px[half:] + 3.0
+    t2 = run.t_s[half:]
+    writer.log_plan(T2, s2, t_planned_s=t2, t_start_s=float(t2[0]))
+    writer.finish(run.status[-1])
+    log = read_run_log(path)
+    assert log.plan_start_s == (0.0, float(t2[0]))
+    np.testing.assert_allclose(log.planned_T_world_cam, T2, atol=1e-12)
+    np.testing.assert_allclose(log.planned_s_star_px, s2, atol=1e-9)
+    np.testing.assert_allclose(log.planned_t_s, t2, atol=1e-12)
+    assert log.plan_info["criterion"] == "straight line"
+    one = tmp_path / "one.mcap"
+    write_synthetic_log(one, run, images=False)
+    assert read_run_log(one).plan_start_s == (0.0,)

@@ -80,6 +80,9 @@ class RunLog:
     planned_T_world_cam : ndarray, shape (p, 4, 4) or None
     planned_s_star_px : ndarray, shape (p, n, 2) or None
     planned_t_s : ndarray, shape (p,) or None
+        The run's plan: the last one logged (a run that replanned logs each plan).
+    plan_start_s : tuple of float
+        When each logged plan took over, s of run time (0.0 for the first plan).
     """
 
     path: Path
@@ -117,6 +120,7 @@ class RunLog:
     planned_T_world_cam: np.ndarray | None = None
     planned_s_star_px: np.ndarray | None = None
     planned_t_s: np.ndarray | None = None
+    plan_start_s: tuple = ()  # when each logged plan took over (0.0 for the first; a replan's time)
     s_true_px: np.ndarray | None = None  # (m, n, 2) true positions (simulation), None if not logged
     message_count: int = 0
     extra: dict = field(default_factory=dict)
@@ -429,9 +433,12 @@ def read_run_log(path) -> RunLog:
         detail = last_detail
 
     planned_T = planned_s = planned_t = None
-    for att in scan.attachments:
+    plan_start = []
+    for att in scan.attachments:  # in the order written: the last plan is the run's plan
         if att.name == S.ATTACHMENT_PLAN:
             doc = json.loads(att.data)
+            plan_start.append(float(doc.get("t_start_s") or 0.0))
+            planned_T = planned_s = planned_t = None
             planned_T = _array(doc["T_world_cam"], (4, 4))
             if doc.get("s_star_px") is not None:
                 planned_s = _array(doc["s_star_px"], (n, 2))
@@ -475,6 +482,7 @@ def read_run_log(path) -> RunLog:
         features=str(run.get("features", "")), robot=_loads(run.get("robot", "null")),
         joint_names=_loads(run.get("joint_names", "null")),
         planned_T_world_cam=planned_T, planned_s_star_px=planned_s, planned_t_s=planned_t,
+        plan_start_s=tuple(plan_start),
         message_count=len(scan.messages),
         fault_spec=({k: _loads(v) for k, v in meta[S.META_FAULTS].items()} if S.META_FAULTS in meta else None),
         calibration=({k: _loads(v) for k, v in meta[S.META_CALIBRATION].items()}

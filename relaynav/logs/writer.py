@@ -349,8 +349,11 @@ class RunLogWriter:
 
     # -- plan -----------------------------------------------------------------------------
     def log_plan(self, T_world_cam_planned, s_star_px_planned=None, *,
-                 t_planned_s=None, summary: dict | None = None) -> None:
-        """Record the planned trajectory (call before the first step).
+                 t_planned_s=None, summary: dict | None = None, t_start_s: float | None = None) -> None:
+        """Record the planned trajectory (call before the first step), and again for each plan
+        that replaces it during the run (a replan: ``t_start_s``, the run time it took over;
+        the log keeps every plan, a reader's plan is the last one, the ``relaynav.plan``
+        summary stays the first plan's).
 
         Parameters
         ----------
@@ -362,6 +365,8 @@ class RunLogWriter:
             Time (or path parameter) of each planned sample.
         summary : dict, optional
             Extra plan summary (criterion, cost...) for the ``relaynav.plan`` metadata.
+        t_start_s : float, optional
+            A replan's start (s of run time); None for the run's first plan.
         """
         self._check_open()
         T_plan = check_array("T_world_cam_planned", T_world_cam_planned, (-1, 4, 4))
@@ -377,12 +382,16 @@ class RunLogWriter:
         self._planned_c_world = c_plan
         doc = {"T_world_cam": nan_to_null(T_plan),
                "s_star_px": None if s_plan is None else nan_to_null(s_plan),
-               "t_s": None if t_plan is None else nan_to_null(t_plan)}
-        t_ns = self._wall_ns(self._t_ns)
+               "t_s": None if t_plan is None else nan_to_null(t_plan),
+               "t_start_s": None if t_start_s is None else float(t_start_s)}
+        t_ns = self._wall_ns(self._t_ns if t_start_s is None else int(round(float(t_start_s) * 1e9)))
         if self._mcap is not None:
             self._mcap.attach(create_time=time.time_ns(), log_time=t_ns,
                               name=S.ATTACHMENT_PLAN, media_type="application/json",
                               data=M.dumps(doc))
+        if t_start_s is not None:  # a replan: the summary stays the first plan's
+            self._flush()
+            return
         info = {"poses": str(p),
                 "has_image_trajectory": json.dumps(s_plan is not None),
                 "path_length_m": repr(float(np.linalg.norm(np.diff(c_plan, axis=0),
