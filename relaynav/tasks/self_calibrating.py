@@ -83,6 +83,13 @@ class OnlineCalibrationSettings:
     excursion_speed : its angular speed, a fraction of the camera's limit.
     excursion_max_lost : the excursion turns back when this share of the points has left
         the image.
+    return_px : the turn is a rotation about the camera centre, so it ends where it
+        started, image and pose; a robot that does not execute it so (an arm damped near a
+        singularity drifted 2.4 cm in a turn and ended nearly singular: the plan started
+        there could not translate for 0.2 s and the path bent by 1.7 % of its length,
+        measured) ends with the features this far (mean, px) from the start image or
+        farther: the camera then goes back to the start image (a plan to it with the
+        self-calibrated K) before the plan to the goal starts, at rest.
     """
 
     keep_px: float = 8.0
@@ -96,9 +103,10 @@ class OnlineCalibrationSettings:
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
     excursion_max_lost: float = 0.7
+    return_px: float = 1.0
 
     def __post_init__(self):
-        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg"):
+        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("excursion_speed", "excursion_max_lost"):
@@ -119,7 +127,8 @@ class CalibrationEvent:
 
     t_s : time of the run. event : "start", "accepted" (first accepted estimate),
     "refined", "confirmed" (a later estimate within 1 std), "excursion_cut", "excursion_end",
-    "kept_user_K", "not_needed",
+    "kept_user_K", "not_needed", "return_to_start" (a plan back to the start image after a turn
+    the robot did not make about the camera centre),
     "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
     1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
     included); replanned : a new plan starts here; reason : why, in words.
@@ -417,7 +426,7 @@ class SelfCalibratingController:
             self.accepted_t_s, self._accepted_views = float(t_s), res.n_views
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
-        if self.phase == "explore":
+        if self.phase in ("explore", "return"):
             # the plan starts at the excursion's end, at rest (auto turns back once a later
             # estimate confirms this one)
             self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
@@ -428,10 +437,13 @@ class SelfCalibratingController:
             self.phase = "calibrated"
 
     # ---------------------------------------------------------------------- replans
-    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
-        rows = np.flatnonzero(v)
+    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
+        """Switch to a plan from the current image ``s_px`` to ``target_px`` (n, 2) (default
+        the goal image) with the K in use."""
+        target = self.s_goal_px if target_px is None else target_px
+        rows = np.flatnonzero(v & np.all(np.isfinite(target), axis=1))
         try:
-            plan = self._make_plan(s_px[rows], self.s_goal_px[rows], self.K_used)
+            plan = self._make_plan(s_px[rows], target[rows], self.K_used)
         except RelaynavError as exc:
             self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
             return False
@@ -450,6 +462,10 @@ class SelfCalibratingController:
         if self._n_start is None:
             self._n_start = int(v.sum())
         stage_over = self.phase == "explore" and self.seg.progress(t_s) >= 1.0
+        if self.phase == "return" and self.seg.progress(t_s) >= 1.0:
+            # back at the start image (or a second past the return plan's end): at rest
+            back = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
+            stage_over = back < 0.5 * self.settings.return_px or t_s >= self.seg.t0_s + self.seg.duration_s + 1.0
         # An excursion that loses a share of the points turns back to its start at once: an
         # image tracker does not find a point again once it left the image (measured: 7 of 32
         # points left after a 16 deg cone cut at half of them, too few to plan on).
@@ -459,6 +475,13 @@ class SelfCalibratingController:
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
+        if stage_over and self.phase == "explore" and self.accepted_t_s is not None:
+            drift = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
+            if drift >= self.settings.return_px and self._replan(
+                    t_s, s_px, v, "return_to_start", self.std_used, len(self.G_views) + 1,
+                    f"the turn ended {drift:.1f} px from the start image (the robot did not turn about the "
+                    "camera centre): back to the start image first", blend=False, target_px=self._x_start_px):
+                self.phase, stage_over = "return", False
         if stage_over:
             # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
             # blend (blending in a plan from rest would only make the features lag its reference).
