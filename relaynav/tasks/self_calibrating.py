@@ -74,8 +74,13 @@ class OnlineCalibrationSettings:
         it at once (with 0.5 px of noise on the features a turn's first estimate at 3 %
         was 3 % off, measured).
     std_floor_rel : the standard deviation a change of K is compared with is at least this
-        fraction of the focal length: exact views give a std of ~0 and a replan for a K
-        that changed by 0.1 % moves the plan by less than a pixel.
+        fraction of the focal length (exact views give a std of ~0). Small: the image
+        moves by less than a pixel for a K 0.1 % off, but the path does not: fx and fy
+        0.1 % apart bent a 100-150 deg roll's path by 0.5 % of its length (image features,
+        measured), where a replan on the path's views (1-sigma ~0.03 %) straightened it.
+    late_s : no replan when the plan has less than this left (s): the switch's blend alone
+        takes ``blend_s`` and bends a short rest of the path more than the new K
+        straightens it (a replan with 1.4 s left: 0.47 % of the rest's length, measured).
     excursion_tilt_deg : tilt of the calibrating excursion (``explore``): 16 deg around a
         cone determine K to 2 % in 20 of 20 trials at 0.5 px of noise (worst 1.5 %), 20 deg
         at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
@@ -98,7 +103,8 @@ class OnlineCalibrationSettings:
     refine_every: int = 3
     blend_s: float = 1.0
     max_replans: int = 5
-    std_floor_rel: float = 2e-3
+    std_floor_rel: float = 2e-4
+    late_s: float = 2.0
     accept_rel_std: float = 0.01
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
@@ -106,7 +112,8 @@ class OnlineCalibrationSettings:
     return_px: float = 1.0
 
     def __post_init__(self):
-        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px"):
+        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px",
+                     "late_s"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("excursion_speed", "excursion_max_lost"):
@@ -278,6 +285,7 @@ class SelfCalibratingController:
         self.n = len(self.s_goal_px)
         self.K_user = np.array(K_user, dtype=float)
         self.K_used, self.std_used = self.K_user.copy(), None
+        self._std_raw_max = np.inf  # the largest 1-sigma (px) of the estimate in use, not floored
         self.d_goal, self.image_size = float(d_goal), tuple(int(v) for v in image_size)
         self.criterion, self.v_plan, self.w_plan = criterion, plan_v_max, plan_w_max
         self.gains, self.period_s, self.settings, self.mode = gains, period_s, settings, mode
@@ -393,6 +401,8 @@ class SelfCalibratingController:
         kept = self._keep_view(s_px, v)
         if self.n_replans >= self.settings.max_replans or self._blend is not None:
             return
+        if isinstance(self.seg, _PlanSegment) and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
+            return  # too late for a new K to straighten the path (late_s)
         new = len(self.G_views) - self._views_at_estimate
         # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
         # CPU); then when the views grew by half (a few estimates per run)
@@ -411,7 +421,17 @@ class SelfCalibratingController:
         change = np.abs(np.array(k_params(res.K)) - np.array(k_params(self.K_used))) / std
         first = self.accepted_t_s is None
         if not first and change.max() <= 1.0:
-            self.std_used = std
+            if self.phase in ("explore", "return") and np.max(res.std) <= self._std_raw_max:
+                # No plan depends on K yet: a more precise estimate is taken even within 1 std
+                # (keeping the first accepted one instead was the run's worst K: fx and fy
+                # 0.17 % apart, where the turn's later estimates were within 0.02 %, and a path
+                # bent by 0.65 % of its length, measured with image features). Not a less
+                # precise one: once the views were thinned (max_views) an estimate from 14
+                # views had twice the std of the one from 24 and was 0.17 % off, measured.
+                self.K_used, self._std_raw_max = res.K, float(np.max(res.std))
+                self.std_used = std
+            elif self.phase not in ("explore", "return"):
+                self.std_used = std
             if self.phase == "explore" and not self.full_excursion and self.seg._return is None:
                 # confirmed by more views: auto turns back now (a first estimate alone was
                 # 0.5 % off with image features, 0.05 % once confirmed, measured)
@@ -421,7 +441,7 @@ class SelfCalibratingController:
                             "back now, the plan starts at its end")
             return
         old = self.K_used
-        self.K_used, self.std_used = res.K, std
+        self.K_used, self.std_used, self._std_raw_max = res.K, std, float(np.max(res.std))
         if first:
             self.accepted_t_s, self._accepted_views = float(t_s), res.n_views
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
