@@ -119,7 +119,7 @@ def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
         settings=OnlineCalibrationSettings(excursion_tilt_deg=1.0, keep_px=2.0))
     run_servo(KinematicCamera(T_start), IdealFeatures(P[plan.kept_rows], K, 640, 480, noise_px=0.5),
               ctrl,
-              ServoConfig(max_time_s=1.5), T_world_goal=np.eye(4))
+              ServoConfig(max_time_s=2.0), T_world_goal=np.eye(4))
     rep = calib.report().to_dict()
     assert rep["accepted_t_s"] is None and rep["n_replans"] == 0
     assert rep["K_final_px"] == rep["K_user_px"]

@@ -7,7 +7,8 @@ image stays near the start image whatever K is, and calibrates from that turn:
 :class:`SelfCalibratingController`
 
 1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
-   features) and then around that cone (the orientation to the plane must change in two
+   features; the cone's axis tilted towards them when they gather at a border,
+   ``excursion_centre_deg``) and then around that cone (the orientation to the plane must change in two
    directions: views whose tilts lie along one axis leave K undetermined,
    ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as an accepted K
    is confirmed by a later estimate from more views (a few seconds), ``explore`` completes
@@ -19,10 +20,12 @@ image stays near the start image whatever K is, and calibrates from that turn:
 3. estimates K from the kept collineations with the planar self-calibration
    (:func:`relaynav.geometry.self_calibration.estimate_intrinsics_planar`, reference view
    the goal image), as soon as its refusal rules accept the views;
-4. plans from where the turn ends (at rest, back at the start orientation) with the new
-   K, then keeps views along the plan's path and replans when K changed by more than its
-   standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
-   ``max_replans`` times; such a switch is bumpless: the new plan's twist plus the
+4. plans from where the turn ends (at rest, back at the start orientation: if the robot
+   did not turn about the camera centre, a plan back to the start image first) with the
+   turn's most precise K, from the features' mean over a short hold at rest
+   (``settle_s``), then keeps views along the plan's path and replans when K changed by
+   more than its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at
+   most ``max_replans`` times and not in a plan's last ``late_s``; such a switch is bumpless: the new plan's twist plus the
    difference to the last command, decaying to zero on a smoothstep over ``blend_s``.
 
 If the turn does not determine K (the features leave the image, the refusal rules refuse)
@@ -57,6 +60,10 @@ K_INDEPENDENT_MOTIONS = ("rotation", "translation", "none")
 
 _log = logging.getLogger(__name__)
 
+#: Phases before the plan with the self-calibrated K: the turn, the return to its start, the
+#: hold at rest. No plan depends on K in them.
+_PRE_PLAN = ("explore", "return", "settle")
+
 
 @dataclass(frozen=True)
 class OnlineCalibrationSettings:
@@ -65,6 +72,8 @@ class OnlineCalibrationSettings:
     keep_px : keep a view when the tracked points moved by this much (mean, px) since
         the last kept view. min_points : fewest tracked points for a view's collineation.
     max_views : views kept at most (then every second one goes and ``keep_px`` doubles).
+        With 0.5 px of noise on 45 points in a 130 px strip, 24 views of a whole turn left
+        fx 1.2 % uncertain and 96 views 0.6 % (measured): the noise averages over views.
         refine_every : after acceptance, estimate again every
         this many new views.
     blend_s : duration of the bumpless switch between two plans (s).
@@ -85,6 +94,12 @@ class OnlineCalibrationSettings:
         cone determine K to 2 % in 20 of 20 trials at 0.5 px of noise (worst 1.5 %), 20 deg
         at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
         determine K even at 30 deg (``tools/eval_self_calibration.py`` (c)).
+    excursion_centre_deg : the cone's axis is tilted towards the points by the angle of
+        their centroid from the image centre (with the user's focal lengths) less the
+        cone's half-angle, at most this and at most the half-angle: points gathered at a
+        border are otherwise pushed out by the cone's far side (70 % of a 130 px strip at
+        the image's right border left at a fifth of the cone, measured); centred points
+        (the centroid within the half-angle) get the plain cone.
     excursion_speed : its angular speed, a fraction of the camera's limit.
     excursion_max_lost : the excursion turns back when this share of the points has left
         the image.
@@ -95,11 +110,16 @@ class OnlineCalibrationSettings:
         measured) ends with the features this far (mean, px) from the start image or
         farther: the camera then goes back to the start image (a plan to it with the
         self-calibrated K) before the plan to the goal starts, at rest.
+    settle_s : at rest at the turn's end (and the return's), the camera holds still this
+        long and the plan starts from the features' mean over it: a plan depends on its
+        start image alone, and a plan from a single frame with 0.5 px of noise on points
+        in a 130 px strip went wrong (tracking error 270 px, the plan from the noise-free
+        start image 5.8 px, measured).
     """
 
     keep_px: float = 8.0
     min_points: int = 8
-    max_views: int = 24
+    max_views: int = 96
     refine_every: int = 3
     blend_s: float = 1.0
     max_replans: int = 5
@@ -108,6 +128,8 @@ class OnlineCalibrationSettings:
     accept_rel_std: float = 0.01
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
+    excursion_centre_deg: float = 16.0
+    settle_s: float = 0.5
     excursion_max_lost: float = 0.7
     return_px: float = 1.0
 
@@ -119,6 +141,8 @@ class OnlineCalibrationSettings:
         for name in ("excursion_speed", "excursion_max_lost"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if not self.settle_s >= 0:
+            raise InputError(f"settle_s must be >= 0, got {self.settle_s!r}")
         if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
             raise InputError("min_points >= 4, max_views >= 5, refine_every >= 1 and max_replans >= 0 are needed")
 
@@ -203,19 +227,43 @@ class _PlanSegment:
         return out.twist_cam, s_star
 
 
+class _Hold:
+    """At rest from ``t0_s`` for ``duration_s``: the features' positions are averaged over it
+    (:meth:`mean_px`, NaN for a point not tracked in every frame)."""
+
+    def __init__(self, n: int, t0_s: float, duration_s: float):
+        self.n, self.t0_s, self.duration_s = n, float(t0_s), float(duration_s)
+        self.frames: list[np.ndarray] = []
+
+    def progress(self, t_s: float) -> float:
+        return 1.0 if self.duration_s <= 0 else min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        self.frames.append(np.where(valid[:, None], s_px, np.nan))
+        return np.zeros(6), np.full((self.n, 2), np.nan)
+
+    def mean_px(self) -> np.ndarray:
+        """(n, 2) mean position over the held frames."""
+        return np.mean(np.array(self.frames), axis=0)
+
+
 class _Excursion:
     """Open-loop turn about the camera centre: out to ``tilt``, once around the cone, back.
 
-    The rotation vector of the camera relative to its start is ``θ (cos φ, sin φ, 0)``:
-    θ rises 0 -> tilt (φ = φ0), φ turns φ0 -> φ0 + 2π, θ falls back to 0, each phase on a
-    smoothstep (zero velocity at every phase boundary, so the command is continuous).
+    The rotation vector of the camera relative to its start is ``a (c u(φ0) + tilt u(φ))``
+    with ``u(φ) = (cos φ, sin φ, 0)``: a cone of half-angle ``tilt`` about an axis tilted by
+    ``centre`` (c) towards φ0. ``a`` rises 0 -> 1 (φ = φ0), φ turns φ0 -> φ0 + 2π, ``a``
+    falls back to 0, each phase on a smoothstep (zero velocity at every phase boundary, so
+    the command is continuous).
     :meth:`return_now` cuts it short. There is no image reference: the image motion of a
     rotation depends on K, which is what is not known yet.
     """
 
-    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0):
+    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0,
+                 centre_rad: float = 0.0):
         self.tilt, self.n, self.dt, self.phi0 = tilt_rad, n, period_s, float(phi0_rad)
-        self.t_out = 1.5 * tilt_rad / w_rad_s  # peak of the smoothstep's slope: 1.5
+        self.centre = float(centre_rad)
+        self.t_out = 1.5 * (tilt_rad + self.centre) / w_rad_s  # peak of the smoothstep's slope: 1.5
         self.t_around = 1.5 * 2 * np.pi * tilt_rad / w_rad_s
         self.duration_s = 2 * self.t_out + self.t_around
 
@@ -242,13 +290,14 @@ class _Excursion:
             u = min((t_s - t0) / T, 1.0)
             return (2 * u ** 3 - 3 * u ** 2 + 1) * r0 + (u ** 3 - 2 * u ** 2 + u) * T * dr
         if t_s < self.t_out:
-            theta, phi = self.tilt * smoothstep(t_s / self.t_out), self.phi0
+            a, phi = smoothstep(t_s / self.t_out), self.phi0
         elif t_s < self.t_out + self.t_around:
-            theta, phi = self.tilt, self.phi0 + 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
+            a, phi = 1.0, self.phi0 + 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
         else:
-            theta = self.tilt * (1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out))
+            a = 1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out)
             phi = self.phi0
-        return theta * np.array([np.cos(phi), np.sin(phi), 0.0])
+        u = lambda p: np.array([np.cos(p), np.sin(p), 0.0])
+        return a * (self.centre * u(self.phi0) + self.tilt * u(phi))
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
         # body angular velocity over the period: log(R(t)^T R(t + dt)) / dt (held over the period)
@@ -303,23 +352,26 @@ class SelfCalibratingController:
         self._make_plan = make_plan or self._optimal_plan
         self._x_start_px = np.asarray(plan.points(0.0), dtype=float)  # (n, 2): where the plan starts
         tilt = np.deg2rad(settings.excursion_tilt_deg)
-        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s,
-                              self._tilt_direction(self._x_start_px, image_size))
+        phi0, off_rad = self._tilt_direction(self._x_start_px, image_size, self.K_user)
+        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s, phi0,
+                              float(np.clip(off_rad - tilt, 0.0, min(tilt, np.deg2rad(settings.excursion_centre_deg)))))
         self.phase = "explore"
         why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
                f"cone ({'all of it' if full_excursion else 'back once K is accepted and confirmed'}), the user's K until then")
         self._event(0.0, "start", None, 0, False, why)
 
     @staticmethod
-    def _tilt_direction(x_px: np.ndarray, image_size) -> float:
-        """φ0 (rad) of the turn's first tilt: the one that moves the points' centroid towards
-        the image centre (at the image centre a rotation ω moves the points by f (-ω_y, ω_x)),
-        so that fewer leave the image. Image centre, not the user's principal point: that is
-        what is not known."""
+    def _tilt_direction(x_px: np.ndarray, image_size, K_user) -> tuple:
+        """``(φ0, angle)`` (rad): φ0 the direction of the turn's first tilt, the one that
+        moves the points' centroid towards the image centre (at the image centre a rotation ω
+        moves the points by f (-ω_y, ω_x)), so that fewer leave the image; angle that of the
+        centroid's ray from the image centre's with the user's focal lengths. Image centre,
+        not the user's principal point: that is what is not known."""
         c = np.nanmean(x_px, axis=0) - 0.5 * np.asarray(image_size, dtype=float)
         if not np.all(np.isfinite(c)) or np.hypot(*c) < 1.0:
-            return 0.0
-        return float(np.arctan2(c[0], -c[1]))  # ω ∝ (-c_y, c_x): the image moves by -c
+            return 0.0, 0.0
+        angle = float(np.arctan(np.hypot(c[0] / K_user[0, 0], c[1] / K_user[1, 1])))
+        return float(np.arctan2(c[0], -c[1])), angle  # ω ∝ (-c_y, c_x): the image moves by -c
 
     def _optimal_plan(self, x_px, x_goal_px, K):
         from relaynav.planning import plan_two_view
@@ -401,7 +453,7 @@ class SelfCalibratingController:
         kept = self._keep_view(s_px, v)
         if self.n_replans >= self.settings.max_replans or self._blend is not None:
             return
-        if isinstance(self.seg, _PlanSegment) and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
+        if self.phase not in _PRE_PLAN and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
             return  # too late for a new K to straighten the path (late_s)
         new = len(self.G_views) - self._views_at_estimate
         # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
@@ -421,7 +473,7 @@ class SelfCalibratingController:
         change = np.abs(np.array(k_params(res.K)) - np.array(k_params(self.K_used))) / std
         first = self.accepted_t_s is None
         if not first and change.max() <= 1.0:
-            if self.phase in ("explore", "return") and np.max(res.std) <= self._std_raw_max:
+            if self.phase in _PRE_PLAN and np.max(res.std) <= self._std_raw_max:
                 # No plan depends on K yet: a more precise estimate is taken even within 1 std
                 # (keeping the first accepted one instead was the run's worst K: fx and fy
                 # 0.17 % apart, where the turn's later estimates were within 0.02 %, and a path
@@ -430,7 +482,7 @@ class SelfCalibratingController:
                 # views had twice the std of the one from 24 and was 0.17 % off, measured.
                 self.K_used, self._std_raw_max = res.K, float(np.max(res.std))
                 self.std_used = std
-            elif self.phase not in ("explore", "return"):
+            elif self.phase not in _PRE_PLAN:
                 self.std_used = std
             if self.phase == "explore" and not self.full_excursion and self.seg._return is None:
                 # confirmed by more views: auto turns back now (a first estimate alone was
@@ -446,7 +498,7 @@ class SelfCalibratingController:
             self.accepted_t_s, self._accepted_views = float(t_s), res.n_views
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
-        if self.phase in ("explore", "return"):
+        if self.phase in _PRE_PLAN:
             # the plan starts at the excursion's end, at rest (auto turns back once a later
             # estimate confirms this one)
             self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
@@ -481,9 +533,9 @@ class SelfCalibratingController:
         v = np.asarray(valid, dtype=bool) & np.all(np.isfinite(s_px), axis=1)
         if self._n_start is None:
             self._n_start = int(v.sum())
-        stage_over = self.phase == "explore" and self.seg.progress(t_s) >= 1.0
-        if self.phase == "return" and self.seg.progress(t_s) >= 1.0:
-            # back at the start image (or a second past the return plan's end): at rest
+        stage_over = self.phase in ("explore", "return") and self.seg.progress(t_s) >= 1.0
+        if self.phase == "return" and stage_over:
+            # back at the start image (or a second past the return plan's end)
             back = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
             stage_over = back < 0.5 * self.settings.return_px or t_s >= self.seg.t0_s + self.seg.duration_s + 1.0
         # An excursion that loses a share of the points turns back to its start at once: an
@@ -495,29 +547,40 @@ class SelfCalibratingController:
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
-        if stage_over and self.phase == "explore" and self.accepted_t_s is not None:
-            drift = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
-            if drift >= self.settings.return_px and self._replan(
-                    t_s, s_px, v, "return_to_start", self.std_used, len(self.G_views) + 1,
-                    f"the turn ended {drift:.1f} px from the start image (the robot did not turn about the "
-                    "camera centre): back to the start image first", blend=False, target_px=self._x_start_px):
-                self.phase, stage_over = "return", False
         if stage_over:
-            # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
-            # blend (blending in a plan from rest would only make the features lag its reference).
-            if self.accepted_t_s is not None:
-                why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
-                event = "excursion_end"
+            # At rest: hold still for settle_s and plan from the features' mean over it. A
+            # plan is made from its start image alone, and one made from a single frame with
+            # 0.5 px of noise on points in a 130 px strip was a wrong plan (its tracking
+            # error grew to 270 px where the plan from the noise-free start image's was
+            # 5.8 px, measured on the free camera).
+            self._after_hold, self.phase = self.phase, "settle"
+            self.seg = _Hold(self.n, t_s, self.settings.settle_s)
+        if self.phase == "settle" and self.seg.progress(t_s) >= 1.0 and self.seg.frames:
+            x_px = self.seg.mean_px()
+            xv = np.all(np.isfinite(x_px), axis=1)
+            drift = mean_distance_px(x_px, self._x_start_px, xv & np.all(np.isfinite(self._x_start_px), axis=1))
+            if (self._after_hold == "explore" and self.accepted_t_s is not None and drift >= self.settings.return_px
+                    and self._replan(t_s, x_px, xv, "return_to_start", self.std_used, len(self.G_views) + 1,
+                                     f"the turn ended {drift:.1f} px from the start image (the robot did not turn "
+                                     "about the camera centre): back to the start image first", blend=False,
+                                     target_px=self._x_start_px)):
+                self.phase = "return"
             else:
-                why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
-                event = "kept_user_K"
-            if not self._replan(t_s, s_px, v, event, self.std_used, len(self.G_views) + 1, why, blend=False):
-                # at rest with no plan to follow (the potential field's can fail where the
-                # arm cannot follow it): the run ends here, as a task whose plan fails
-                raise SafeStopRequest("no_plan", f"no plan from the end of the calibrating turn: "
-                                                 f"{self.events[-1].reason}")
-            self.n_replans += self.accepted_t_s is not None
-            self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
+                # The plan starts at rest as a plan starts at t = 0, no blend (blending in a
+                # plan from rest would only make the features lag its reference).
+                if self.accepted_t_s is not None:
+                    why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
+                    event = "excursion_end"
+                else:
+                    why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
+                    event = "kept_user_K"
+                if not self._replan(t_s, x_px, xv, event, self.std_used, len(self.G_views) + 1, why, blend=False):
+                    # at rest with no plan to follow (the potential field's can fail where the
+                    # arm cannot follow it): the run ends here, as a task whose plan fails
+                    raise SafeStopRequest("no_plan", f"no plan from the end of the calibrating turn: "
+                                                     f"{self.events[-1].reason}")
+                self.n_replans += self.accepted_t_s is not None
+                self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
         twist, s_star = self.seg.command(t_s, s_px, v)
         if self._blend is not None:
             # Bumpless transfer: the new plan's twist plus the step it would make, decaying on
