@@ -456,11 +456,12 @@ class SelfCalibratingController:
         if self.phase not in _PRE_PLAN and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
             return  # too late for a new K to straighten the path (late_s)
         new = len(self.G_views) - self._views_at_estimate
-        # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
-        # CPU); then when the views grew by half (a few estimates per run)
+        # before acceptance at every second new view, or when the views grew by an eighth
+        # (each estimate costs ~0.2-0.5 s of CPU at 20 views, more with more views); then
+        # when the views grew by half (a few estimates per run)
         # (during the turn, after acceptance, every refine_every views: the estimate that
         # confirms the accepted one ends the turn)
-        due = kept and (new >= 2 if self.accepted_t_s is None else new >= self.settings.refine_every
+        due = kept and (new >= max(2, self._views_at_estimate // 8) if self.accepted_t_s is None else new >= self.settings.refine_every
                         if self.phase == "explore" else
                         new >= max(self.settings.refine_every, 0.5 * self._views_at_estimate))
         if not (due or (force and new > 0)):
