@@ -512,11 +512,14 @@ class SelfCalibratingController:
     # ---------------------------------------------------------------------- replans
     def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
         """Switch to a plan from the current image ``s_px`` to ``target_px`` (n, 2) (default
-        the goal image) with the K in use."""
+        the goal image) with the K in use. A plan to another image than the goal's is the
+        optimal one whatever ``make_plan`` makes: ``make_plan`` plans to the goal pose (the
+        potential field's joint terms place the path relative to it)."""
         target = self.s_goal_px if target_px is None else target_px
+        maker = self._make_plan if target_px is None else self._optimal_plan
         rows = np.flatnonzero(v & np.all(np.isfinite(target), axis=1))
         try:
-            plan = self._make_plan(s_px[rows], target[rows], self.K_used)
+            plan = maker(s_px[rows], target[rows], self.K_used)
         except RelaynavError as exc:
             self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
             return False
