@@ -82,19 +82,21 @@ def test_with_half_a_pixel_of_noise_the_estimate_stays_within_2_percent():
 
 def test_noisy_features_at_the_image_border_keep_in_view_and_determine_K():
     """The tilted start with 0.5 px of noise: its 45 points lie in a 130 px strip at the
-    image's right border. A cone about the start orientation pushed 70 % of them out before
-    the noisy views determined K, and the user's K (50 % off) lost the features on the way.
-    The cone tilted towards them keeps them in view, its views determine the focal length to
-    2 % of the simulator's, and the plan from the mean of a hold at rest brings the camera
-    within 2 mm of the goal with the tracking error under 8 px. (The loop's 0.5 px
-    convergence test cannot be met: the noise alone is 0.6 px on average.)"""
-    r = run_task(_task(TILTED, "auto", noise_px=0.5, max_time_s=26.0))
+    image's right border. The cone about the start orientation pushes 70 % of them out before
+    the noisy views determine K (the user's K, 50 % off, then lost the features on the way);
+    the second cone, tilted towards them, keeps them in view, its views determine the focal
+    length to 2 % of the simulator's, and the plan from the mean of a hold at rest brings
+    the camera within 2 mm of the goal with the tracking error under 8 px. (The loop's
+    0.5 px convergence test cannot be met: the noise alone is 0.6 px on average.)"""
+    r = run_task(_task(TILTED, "auto", noise_px=0.5, max_time_s=30.0))
     m, c, s = r.metrics, r.calibration, r.servo
     events = [e["event"] for e in c["events"]]
-    assert "excursion_cut" not in events and "excursion_end" in events, events
+    assert events.count("excursion_cut") == 1 and "excursion_end" in events, events
+    second = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_recentred")
     turn_end = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_end")
     n_start = int(np.isfinite(s.s_px[0, :, 0]).sum())
-    assert np.isfinite(s.s_px[s.t_s <= turn_end, :, 0]).sum(axis=1).min() >= 0.7 * n_start
+    in_second = (s.t_s >= second) & (s.t_s <= turn_end)
+    assert np.isfinite(s.s_px[in_second, :, 0]).sum(axis=1).min() >= 0.7 * n_start
     assert c["accepted_t_s"] is not None and _focal_error(r.K_true, c["K_final_px"]) < 0.02
     assert max(abs(c["K_final_px"][2] - r.K_true[0, 2]), abs(c["K_final_px"][3] - r.K_true[1, 2])) < 5.0
     assert m.max_tracking_error_px < 8.0

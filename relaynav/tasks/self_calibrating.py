@@ -7,8 +7,8 @@ image stays near the start image whatever K is, and calibrates from that turn:
 :class:`SelfCalibratingController`
 
 1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
-   features; the cone's axis tilted towards them when they gather at a border,
-   ``excursion_centre_deg``) and then around that cone (the orientation to the plane must change in two
+   features) and then around that cone (once more, its axis tilted towards the
+   features, if they left the image before K was determined: ``excursion_centre_deg``) (the orientation to the plane must change in two
    directions: views whose tilts lie along one axis leave K undetermined,
    ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as an accepted K
    is confirmed by a later estimate from more views (a few seconds), ``explore`` completes
@@ -94,12 +94,14 @@ class OnlineCalibrationSettings:
         cone determine K to 2 % in 20 of 20 trials at 0.5 px of noise (worst 1.5 %), 20 deg
         at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
         determine K even at 30 deg (``tools/eval_self_calibration.py`` (c)).
-    excursion_centre_deg : the cone's axis is tilted towards the points by the angle of
-        their centroid from the image centre (with the user's focal lengths) less the
-        cone's half-angle, at most this and at most the half-angle: points gathered at a
-        border are otherwise pushed out by the cone's far side (70 % of a 130 px strip at
-        the image's right border left at a fifth of the cone, measured); centred points
-        (the centroid within the half-angle) get the plain cone.
+    excursion_centre_deg : points gathered at a border are pushed out by the cone's far
+        side (70 % of a 130 px strip at the image's right border left at a fifth of the
+        cone, before noisy views determined K, measured). A turn cut so with K still
+        undetermined is followed, once back at rest, by a second cone whose axis is tilted
+        towards the points by this (at most the half-angle; 0: none). Only then: a cone
+        tilted so from the start (planned for every start whose points' centroid is off the
+        image centre) ended on the xArm6 in another arm configuration, the path from there
+        at a joint limit (measured).
     excursion_speed : its angular speed, a fraction of the camera's limit.
     excursion_max_lost : the excursion turns back when this share of the points has left
         the image.
@@ -159,7 +161,8 @@ class CalibrationEvent:
     t_s : time of the run. event : "start", "accepted" (first accepted estimate),
     "refined", "confirmed" (a later estimate within 1 std), "excursion_cut", "excursion_end",
     "kept_user_K", "not_needed", "return_to_start" (a plan back to the start image after a turn
-    the robot did not make about the camera centre),
+    the robot did not make about the camera centre), "excursion_recentred" (a second cone
+    after a cut one),
     "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
     1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
     included); replanned : a new plan starts here; reason : why, in words.
@@ -260,9 +263,9 @@ class _Excursion:
     """
 
     def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0,
-                 centre_rad: float = 0.0):
+                 centre_rad: float = 0.0, t0_s: float = 0.0):
         self.tilt, self.n, self.dt, self.phi0 = tilt_rad, n, period_s, float(phi0_rad)
-        self.centre = float(centre_rad)
+        self.centre, self.t0 = float(centre_rad), float(t0_s)
         self.t_out = 1.5 * (tilt_rad + self.centre) / w_rad_s  # peak of the smoothstep's slope: 1.5
         self.t_around = 1.5 * 2 * np.pi * tilt_rad / w_rad_s
         self.duration_s = 2 * self.t_out + self.t_around
@@ -271,13 +274,14 @@ class _Excursion:
         self._return = None  # (t0, rotvec, its rate, duration) once cut short
 
     def progress(self, t_s: float) -> float:
-        return min(max(t_s / self.duration_s, 0.0), 1.0)
+        return min(max((t_s - self.t0) / self.duration_s, 0.0), 1.0)
 
     def return_now(self, t_s: float) -> None:
         """Go back to the start orientation from here: a cubic from the current rotation vector
         and its rate to rest at zero (continuous velocity, no jump)."""
         if self._return is not None:
             return
+        t_s = t_s - self.t0
         r0 = self._rotvec(t_s)
         dr = (self._rotvec(t_s + 1e-3) - self._rotvec(t_s - 1e-3)) / 2e-3
         T = max(1.5 * float(np.linalg.norm(r0)) / self.w, 3.0 * float(np.linalg.norm(dr)) / self.w * 0.5, self.dt)
@@ -301,6 +305,7 @@ class _Excursion:
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
         # body angular velocity over the period: log(R(t)^T R(t + dt)) / dt (held over the period)
+        t_s = t_s - self.t0
         R0 = matrix_from_rotvec(self._rotvec(t_s))
         R1 = matrix_from_rotvec(self._rotvec(t_s + self.dt))
         w = rotvec_from_matrix(R0.T @ R1) / self.dt
@@ -352,26 +357,24 @@ class SelfCalibratingController:
         self._make_plan = make_plan or self._optimal_plan
         self._x_start_px = np.asarray(plan.points(0.0), dtype=float)  # (n, 2): where the plan starts
         tilt = np.deg2rad(settings.excursion_tilt_deg)
-        phi0, off_rad = self._tilt_direction(self._x_start_px, image_size, self.K_user)
-        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s, phi0,
-                              float(np.clip(off_rad - tilt, 0.0, min(tilt, np.deg2rad(settings.excursion_centre_deg)))))
+        self._phi0 = self._tilt_direction(self._x_start_px, image_size)
+        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s, self._phi0)
+        self._recentred = False
         self.phase = "explore"
         why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
                f"cone ({'all of it' if full_excursion else 'back once K is accepted and confirmed'}), the user's K until then")
         self._event(0.0, "start", None, 0, False, why)
 
     @staticmethod
-    def _tilt_direction(x_px: np.ndarray, image_size, K_user) -> tuple:
-        """``(φ0, angle)`` (rad): φ0 the direction of the turn's first tilt, the one that
-        moves the points' centroid towards the image centre (at the image centre a rotation ω
-        moves the points by f (-ω_y, ω_x)), so that fewer leave the image; angle that of the
-        centroid's ray from the image centre's with the user's focal lengths. Image centre,
-        not the user's principal point: that is what is not known."""
+    def _tilt_direction(x_px: np.ndarray, image_size) -> float:
+        """φ0 (rad) of the turn's first tilt: the one that moves the points' centroid towards
+        the image centre (at the image centre a rotation ω moves the points by f (-ω_y, ω_x)),
+        so that fewer leave the image. Image centre, not the user's principal point: that is
+        what is not known."""
         c = np.nanmean(x_px, axis=0) - 0.5 * np.asarray(image_size, dtype=float)
         if not np.all(np.isfinite(c)) or np.hypot(*c) < 1.0:
-            return 0.0, 0.0
-        angle = float(np.arctan(np.hypot(c[0] / K_user[0, 0], c[1] / K_user[1, 1])))
-        return float(np.arctan2(c[0], -c[1])), angle  # ω ∝ (-c_y, c_x): the image moves by -c
+            return 0.0
+        return float(np.arctan2(c[0], -c[1]))  # ω ∝ (-c_y, c_x): the image moves by -c
 
     def _optimal_plan(self, x_px, x_goal_px, K):
         from relaynav.planning import plan_two_view
@@ -551,6 +554,17 @@ class SelfCalibratingController:
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
+        centre = min(self.seg.tilt, np.deg2rad(self.settings.excursion_centre_deg)) \
+            if isinstance(self.seg, _Excursion) else 0.0
+        if (stage_over and self.phase == "explore" and self.accepted_t_s is None and not self._recentred
+                and any(e.event == "excursion_cut" for e in self.events) and centre > 0):
+            # cut with K undetermined, back at rest: a second cone, its axis tilted towards
+            # the points (excursion_centre_deg)
+            self._recentred, stage_over = True, False
+            self.seg = _Excursion(self.seg.tilt, self.seg.w, self.n, self.period_s, self._phi0, centre, t_s)
+            self._event(t_s, "excursion_recentred", None, len(self.G_views) + 1, False,
+                        f"K not determined before the points left: a second cone, its axis tilted by "
+                        f"{np.rad2deg(centre):.0f} deg towards the points")
         if stage_over:
             # At rest: hold still for settle_s and plan from the features' mean over it. A
             # plan is made from its start image alone, and one made from a single frame with
