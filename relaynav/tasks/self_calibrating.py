@@ -87,6 +87,8 @@ class OnlineCalibrationSettings:
         moves by less than a pixel for a K 0.1 % off, but the path does not: fx and fy
         0.1 % apart bent a 100-150 deg roll's path by 0.5 % of its length (image features,
         measured), where a replan on the path's views (1-sigma ~0.03 %) straightened it.
+    confirm_floor_rel : the floor in the turn, where an estimate within 1 std of the
+        accepted one confirms it and ends the turn.
     late_s : no replan when the plan has less than this left (s): the switch's blend alone
         takes ``blend_s`` and bends a short rest of the path more than the new K
         straightens it (a replan with 1.4 s left: 0.47 % of the rest's length, measured).
@@ -126,6 +128,7 @@ class OnlineCalibrationSettings:
     blend_s: float = 1.0
     max_replans: int = 5
     std_floor_rel: float = 2e-4
+    confirm_floor_rel: float = 2e-3
     late_s: float = 2.0
     accept_rel_std: float = 0.01
     excursion_tilt_deg: float = 16.0
@@ -137,7 +140,7 @@ class OnlineCalibrationSettings:
 
     def __post_init__(self):
         for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px",
-                     "late_s"):
+                     "confirm_floor_rel", "late_s"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("excursion_speed", "excursion_max_lost"):
@@ -473,7 +476,11 @@ class SelfCalibratingController:
         if res is None:
             return
         f = 0.5 * (res.K[0, 0] + res.K[1, 1])
-        std = np.maximum(res.std, self.settings.std_floor_rel * f)
+        # In the turn the coarser floor confirms: with the fine one image features' estimates
+        # "refined" on, the turn went on and ended in another xArm6 configuration (the path
+        # from there at a joint limit, measured); the turn's most precise K is taken anyway.
+        floor = self.settings.confirm_floor_rel if self.phase in _PRE_PLAN else self.settings.std_floor_rel
+        std = np.maximum(res.std, floor * f)
         change = np.abs(np.array(k_params(res.K)) - np.array(k_params(self.K_used))) / std
         first = self.accepted_t_s is None
         if not first and change.max() <= 1.0:
