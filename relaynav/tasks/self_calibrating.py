@@ -7,7 +7,8 @@ image stays near the start image whatever K is, and calibrates from that turn:
 :class:`SelfCalibratingController`
 
 1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
-   features) and then around that cone (the orientation to the plane must change in two
+   features) and then around that cone (once more, its axis tilted towards the
+   features, if they left the image before K was determined: ``excursion_centre_deg``) (the orientation to the plane must change in two
    directions: views whose tilts lie along one axis leave K undetermined,
    ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as an accepted K
    is confirmed by a later estimate from more views (a few seconds), ``explore`` completes
@@ -19,10 +20,12 @@ image stays near the start image whatever K is, and calibrates from that turn:
 3. estimates K from the kept collineations with the planar self-calibration
    (:func:`relaynav.geometry.self_calibration.estimate_intrinsics_planar`, reference view
    the goal image), as soon as its refusal rules accept the views;
-4. plans from where the turn ends (at rest, back at the start orientation) with the new
-   K, then keeps views along the plan's path and replans when K changed by more than its
-   standard deviation (floored, see :class:`OnlineCalibrationSettings`), at most
-   ``max_replans`` times; such a switch is bumpless: the new plan's twist plus the
+4. plans from where the turn ends (at rest, back at the start orientation: if the robot
+   did not turn about the camera centre, a plan back to the start image first) with the
+   turn's most precise K, from the features' mean over a short hold at rest
+   (``settle_s``), then keeps views along the plan's path and replans when K changed by
+   more than its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at
+   most ``max_replans`` times and not in a plan's last ``late_s``; such a switch is bumpless: the new plan's twist plus the
    difference to the last command, decaying to zero on a smoothstep over ``blend_s``.
 
 If the turn does not determine K (the features leave the image, the refusal rules refuse)
@@ -57,6 +60,10 @@ K_INDEPENDENT_MOTIONS = ("rotation", "translation", "none")
 
 _log = logging.getLogger(__name__)
 
+#: Phases before the plan with the self-calibrated K: the turn, the return to its start, the
+#: hold at rest. No plan depends on K in them.
+_PRE_PLAN = ("explore", "return", "settle")
+
 
 @dataclass(frozen=True)
 class OnlineCalibrationSettings:
@@ -65,6 +72,8 @@ class OnlineCalibrationSettings:
     keep_px : keep a view when the tracked points moved by this much (mean, px) since
         the last kept view. min_points : fewest tracked points for a view's collineation.
     max_views : views kept at most (then every second one goes and ``keep_px`` doubles).
+        With 0.5 px of noise on 45 points in a 130 px strip, 24 views of a whole turn left
+        fx 1.2 % uncertain and 96 views 0.6 % (measured): the noise averages over views.
         refine_every : after acceptance, estimate again every
         this many new views.
     blend_s : duration of the bumpless switch between two plans (s).
@@ -74,36 +83,71 @@ class OnlineCalibrationSettings:
         it at once (with 0.5 px of noise on the features a turn's first estimate at 3 %
         was 3 % off, measured).
     std_floor_rel : the standard deviation a change of K is compared with is at least this
-        fraction of the focal length: exact views give a std of ~0 and a replan for a K
-        that changed by 0.1 % moves the plan by less than a pixel.
+        fraction of the focal length (exact views give a std of ~0). Small: the image
+        moves by less than a pixel for a K 0.1 % off, but the path does not: fx and fy
+        0.1 % apart bent a 100-150 deg roll's path by 0.5 % of its length (image features,
+        measured), where a replan on the path's views (1-sigma ~0.03 %) straightened it.
+    confirm_floor_rel : the floor in the turn, where an estimate within 1 std of the
+        accepted one confirms it and ends the turn.
+    late_s : no replan when the plan has less than this left (s): the switch's blend alone
+        takes ``blend_s`` and bends a short rest of the path more than the new K
+        straightens it (a replan with 1.4 s left: 0.47 % of the rest's length, measured).
     excursion_tilt_deg : tilt of the calibrating excursion (``explore``): 16 deg around a
         cone determine K to 2 % in 20 of 20 trials at 0.5 px of noise (worst 1.5 %), 20 deg
         at 1 px; 8 deg are refused or off by up to 9 %; tilts along one axis only do not
         determine K even at 30 deg (``tools/eval_self_calibration.py`` (c)).
+    excursion_centre_deg : points gathered at a border are pushed out by the cone's far
+        side (70 % of a 130 px strip at the image's right border left at a fifth of the
+        cone, before noisy views determined K, measured). A turn cut so with K still
+        undetermined is followed, once back at rest, by a second cone whose axis is tilted
+        towards the points by this (at most the half-angle; 0: none). Only then: a cone
+        tilted so from the start (planned for every start whose points' centroid is off the
+        image centre) ended on the xArm6 in another arm configuration, the path from there
+        at a joint limit (measured).
     excursion_speed : its angular speed, a fraction of the camera's limit.
     excursion_max_lost : the excursion turns back when this share of the points has left
         the image.
+    return_px : the turn is a rotation about the camera centre, so it ends where it
+        started, image and pose; a robot that does not execute it so (an arm damped near a
+        singularity drifted 2.4 cm in a turn and ended nearly singular: the plan started
+        there could not translate for 0.2 s and the path bent by 1.7 % of its length,
+        measured) ends with the features this far (mean, px) from the start image or
+        farther: the camera then goes back to the start image (a plan to it with the
+        self-calibrated K) before the plan to the goal starts, at rest.
+    settle_s : at rest at the turn's end (and the return's), the camera holds still this
+        long and the plan starts from the features' mean over it: a plan depends on its
+        start image alone, and a plan from a single frame with 0.5 px of noise on points
+        in a 130 px strip went wrong (tracking error 270 px, the plan from the noise-free
+        start image 5.8 px, measured).
     """
 
     keep_px: float = 8.0
     min_points: int = 8
-    max_views: int = 24
+    max_views: int = 96
     refine_every: int = 3
     blend_s: float = 1.0
     max_replans: int = 5
-    std_floor_rel: float = 2e-3
+    std_floor_rel: float = 2e-4
+    confirm_floor_rel: float = 2e-3
+    late_s: float = 2.0
     accept_rel_std: float = 0.01
     excursion_tilt_deg: float = 16.0
     excursion_speed: float = 0.5
+    excursion_centre_deg: float = 16.0
+    settle_s: float = 0.5
     excursion_max_lost: float = 0.7
+    return_px: float = 1.0
 
     def __post_init__(self):
-        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg"):
+        for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px",
+                     "confirm_floor_rel", "late_s"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
         for name in ("excursion_speed", "excursion_max_lost"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if not self.settle_s >= 0:
+            raise InputError(f"settle_s must be >= 0, got {self.settle_s!r}")
         if self.min_points < 4 or self.max_views < 5 or self.refine_every < 1 or self.max_replans < 0:
             raise InputError("min_points >= 4, max_views >= 5, refine_every >= 1 and max_replans >= 0 are needed")
 
@@ -119,7 +163,9 @@ class CalibrationEvent:
 
     t_s : time of the run. event : "start", "accepted" (first accepted estimate),
     "refined", "confirmed" (a later estimate within 1 std), "excursion_cut", "excursion_end",
-    "kept_user_K", "not_needed",
+    "kept_user_K", "not_needed", "return_to_start" (a plan back to the start image after a turn
+    the robot did not make about the camera centre), "excursion_recentred" (a second cone
+    after a cut one),
     "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
     1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
     included); replanned : a new plan starts here; reason : why, in words.
@@ -187,19 +233,43 @@ class _PlanSegment:
         return out.twist_cam, s_star
 
 
+class _Hold:
+    """At rest from ``t0_s`` for ``duration_s``: the features' positions are averaged over it
+    (:meth:`mean_px`, NaN for a point not tracked in every frame)."""
+
+    def __init__(self, n: int, t0_s: float, duration_s: float):
+        self.n, self.t0_s, self.duration_s = n, float(t0_s), float(duration_s)
+        self.frames: list[np.ndarray] = []
+
+    def progress(self, t_s: float) -> float:
+        return 1.0 if self.duration_s <= 0 else min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        self.frames.append(np.where(valid[:, None], s_px, np.nan))
+        return np.zeros(6), np.full((self.n, 2), np.nan)
+
+    def mean_px(self) -> np.ndarray:
+        """(n, 2) mean position over the held frames."""
+        return np.mean(np.array(self.frames), axis=0)
+
+
 class _Excursion:
     """Open-loop turn about the camera centre: out to ``tilt``, once around the cone, back.
 
-    The rotation vector of the camera relative to its start is ``θ (cos φ, sin φ, 0)``:
-    θ rises 0 -> tilt (φ = φ0), φ turns φ0 -> φ0 + 2π, θ falls back to 0, each phase on a
-    smoothstep (zero velocity at every phase boundary, so the command is continuous).
+    The rotation vector of the camera relative to its start is ``a (c u(φ0) + tilt u(φ))``
+    with ``u(φ) = (cos φ, sin φ, 0)``: a cone of half-angle ``tilt`` about an axis tilted by
+    ``centre`` (c) towards φ0. ``a`` rises 0 -> 1 (φ = φ0), φ turns φ0 -> φ0 + 2π, ``a``
+    falls back to 0, each phase on a smoothstep (zero velocity at every phase boundary, so
+    the command is continuous).
     :meth:`return_now` cuts it short. There is no image reference: the image motion of a
     rotation depends on K, which is what is not known yet.
     """
 
-    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0):
+    def __init__(self, tilt_rad: float, w_rad_s: float, n: int, period_s: float, phi0_rad: float = 0.0,
+                 centre_rad: float = 0.0, t0_s: float = 0.0):
         self.tilt, self.n, self.dt, self.phi0 = tilt_rad, n, period_s, float(phi0_rad)
-        self.t_out = 1.5 * tilt_rad / w_rad_s  # peak of the smoothstep's slope: 1.5
+        self.centre, self.t0 = float(centre_rad), float(t0_s)
+        self.t_out = 1.5 * (tilt_rad + self.centre) / w_rad_s  # peak of the smoothstep's slope: 1.5
         self.t_around = 1.5 * 2 * np.pi * tilt_rad / w_rad_s
         self.duration_s = 2 * self.t_out + self.t_around
 
@@ -207,13 +277,14 @@ class _Excursion:
         self._return = None  # (t0, rotvec, its rate, duration) once cut short
 
     def progress(self, t_s: float) -> float:
-        return min(max(t_s / self.duration_s, 0.0), 1.0)
+        return min(max((t_s - self.t0) / self.duration_s, 0.0), 1.0)
 
     def return_now(self, t_s: float) -> None:
         """Go back to the start orientation from here: a cubic from the current rotation vector
         and its rate to rest at zero (continuous velocity, no jump)."""
         if self._return is not None:
             return
+        t_s = t_s - self.t0
         r0 = self._rotvec(t_s)
         dr = (self._rotvec(t_s + 1e-3) - self._rotvec(t_s - 1e-3)) / 2e-3
         T = max(1.5 * float(np.linalg.norm(r0)) / self.w, 3.0 * float(np.linalg.norm(dr)) / self.w * 0.5, self.dt)
@@ -226,16 +297,18 @@ class _Excursion:
             u = min((t_s - t0) / T, 1.0)
             return (2 * u ** 3 - 3 * u ** 2 + 1) * r0 + (u ** 3 - 2 * u ** 2 + u) * T * dr
         if t_s < self.t_out:
-            theta, phi = self.tilt * smoothstep(t_s / self.t_out), self.phi0
+            a, phi = smoothstep(t_s / self.t_out), self.phi0
         elif t_s < self.t_out + self.t_around:
-            theta, phi = self.tilt, self.phi0 + 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
+            a, phi = 1.0, self.phi0 + 2 * np.pi * smoothstep((t_s - self.t_out) / self.t_around)
         else:
-            theta = self.tilt * (1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out))
+            a = 1.0 - smoothstep((t_s - self.t_out - self.t_around) / self.t_out)
             phi = self.phi0
-        return theta * np.array([np.cos(phi), np.sin(phi), 0.0])
+        u = lambda p: np.array([np.cos(p), np.sin(p), 0.0])
+        return a * (self.centre * u(self.phi0) + self.tilt * u(phi))
 
     def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
         # body angular velocity over the period: log(R(t)^T R(t + dt)) / dt (held over the period)
+        t_s = t_s - self.t0
         R0 = matrix_from_rotvec(self._rotvec(t_s))
         R1 = matrix_from_rotvec(self._rotvec(t_s + self.dt))
         w = rotvec_from_matrix(R0.T @ R1) / self.dt
@@ -269,6 +342,7 @@ class SelfCalibratingController:
         self.n = len(self.s_goal_px)
         self.K_user = np.array(K_user, dtype=float)
         self.K_used, self.std_used = self.K_user.copy(), None
+        self._std_raw_max = np.inf  # the largest 1-sigma (px) of the estimate in use, not floored
         self.d_goal, self.image_size = float(d_goal), tuple(int(v) for v in image_size)
         self.criterion, self.v_plan, self.w_plan = criterion, plan_v_max, plan_w_max
         self.gains, self.period_s, self.settings, self.mode = gains, period_s, settings, mode
@@ -286,8 +360,9 @@ class SelfCalibratingController:
         self._make_plan = make_plan or self._optimal_plan
         self._x_start_px = np.asarray(plan.points(0.0), dtype=float)  # (n, 2): where the plan starts
         tilt = np.deg2rad(settings.excursion_tilt_deg)
-        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s,
-                              self._tilt_direction(self._x_start_px, image_size))
+        self._phi0 = self._tilt_direction(self._x_start_px, image_size)
+        self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s, self._phi0)
+        self._recentred = False
         self.phase = "explore"
         why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
                f"cone ({'all of it' if full_excursion else 'back once K is accepted and confirmed'}), the user's K until then")
@@ -384,12 +459,15 @@ class SelfCalibratingController:
         kept = self._keep_view(s_px, v)
         if self.n_replans >= self.settings.max_replans or self._blend is not None:
             return
+        if self.phase not in _PRE_PLAN and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
+            return  # too late for a new K to straighten the path (late_s)
         new = len(self.G_views) - self._views_at_estimate
-        # before acceptance at every second new view (each estimate costs ~0.2-0.5 s of
-        # CPU); then when the views grew by half (a few estimates per run)
+        # before acceptance at every second new view, or when the views grew by an eighth
+        # (each estimate costs ~0.2-0.5 s of CPU at 20 views, more with more views); then
+        # when the views grew by half (a few estimates per run)
         # (during the turn, after acceptance, every refine_every views: the estimate that
         # confirms the accepted one ends the turn)
-        due = kept and (new >= 2 if self.accepted_t_s is None else new >= self.settings.refine_every
+        due = kept and (new >= max(2, self._views_at_estimate // 8) if self.accepted_t_s is None else new >= self.settings.refine_every
                         if self.phase == "explore" else
                         new >= max(self.settings.refine_every, 0.5 * self._views_at_estimate))
         if not (due or (force and new > 0)):
@@ -398,11 +476,25 @@ class SelfCalibratingController:
         if res is None:
             return
         f = 0.5 * (res.K[0, 0] + res.K[1, 1])
-        std = np.maximum(res.std, self.settings.std_floor_rel * f)
+        # In the turn the coarser floor confirms: with the fine one image features' estimates
+        # "refined" on, the turn went on and ended in another xArm6 configuration (the path
+        # from there at a joint limit, measured); the turn's most precise K is taken anyway.
+        floor = self.settings.confirm_floor_rel if self.phase in _PRE_PLAN else self.settings.std_floor_rel
+        std = np.maximum(res.std, floor * f)
         change = np.abs(np.array(k_params(res.K)) - np.array(k_params(self.K_used))) / std
         first = self.accepted_t_s is None
         if not first and change.max() <= 1.0:
-            self.std_used = std
+            if self.phase in _PRE_PLAN and np.max(res.std) <= self._std_raw_max:
+                # No plan depends on K yet: a more precise estimate is taken even within 1 std
+                # (keeping the first accepted one instead was the run's worst K: fx and fy
+                # 0.17 % apart, where the turn's later estimates were within 0.02 %, and a path
+                # bent by 0.65 % of its length, measured with image features). Not a less
+                # precise one: once the views were thinned (max_views) an estimate from 14
+                # views had twice the std of the one from 24 and was 0.17 % off, measured.
+                self.K_used, self._std_raw_max = res.K, float(np.max(res.std))
+                self.std_used = std
+            elif self.phase not in _PRE_PLAN:
+                self.std_used = std
             if self.phase == "explore" and not self.full_excursion and self.seg._return is None:
                 # confirmed by more views: auto turns back now (a first estimate alone was
                 # 0.5 % off with image features, 0.05 % once confirmed, measured)
@@ -412,12 +504,12 @@ class SelfCalibratingController:
                             "back now, the plan starts at its end")
             return
         old = self.K_used
-        self.K_used, self.std_used = res.K, std
+        self.K_used, self.std_used, self._std_raw_max = res.K, std, float(np.max(res.std))
         if first:
             self.accepted_t_s, self._accepted_views = float(t_s), res.n_views
         reason = (f"{'accepted' if first else 'refined'} from {res.n_views} images: K changed by "
                   f"{change.max():.1f} std (fx {old[0, 0]:.1f} -> {res.K[0, 0]:.1f})")
-        if self.phase == "explore":
+        if self.phase in _PRE_PLAN:
             # the plan starts at the excursion's end, at rest (auto turns back once a later
             # estimate confirms this one)
             self._event(t_s, "accepted" if first else "refined", std, res.n_views, False,
@@ -428,10 +520,16 @@ class SelfCalibratingController:
             self.phase = "calibrated"
 
     # ---------------------------------------------------------------------- replans
-    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
-        rows = np.flatnonzero(v)
+    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
+        """Switch to a plan from the current image ``s_px`` to ``target_px`` (n, 2) (default
+        the goal image) with the K in use. A plan to another image than the goal's is the
+        optimal one whatever ``make_plan`` makes: ``make_plan`` plans to the goal pose (the
+        potential field's joint terms place the path relative to it)."""
+        target = self.s_goal_px if target_px is None else target_px
+        maker = self._make_plan if target_px is None else self._optimal_plan
+        rows = np.flatnonzero(v & np.all(np.isfinite(target), axis=1))
         try:
-            plan = self._make_plan(s_px[rows], self.s_goal_px[rows], self.K_used)
+            plan = maker(s_px[rows], target[rows], self.K_used)
         except RelaynavError as exc:
             self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
             return False
@@ -449,7 +547,11 @@ class SelfCalibratingController:
         v = np.asarray(valid, dtype=bool) & np.all(np.isfinite(s_px), axis=1)
         if self._n_start is None:
             self._n_start = int(v.sum())
-        stage_over = self.phase == "explore" and self.seg.progress(t_s) >= 1.0
+        stage_over = self.phase in ("explore", "return") and self.seg.progress(t_s) >= 1.0
+        if self.phase == "return" and stage_over:
+            # back at the start image (or a second past the return plan's end)
+            back = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
+            stage_over = back < 0.5 * self.settings.return_px or t_s >= self.seg.t0_s + self.seg.duration_s + 1.0
         # An excursion that loses a share of the points turns back to its start at once: an
         # image tracker does not find a point again once it left the image (measured: 7 of 32
         # points left after a 16 deg cone cut at half of them, too few to plan on).
@@ -459,22 +561,51 @@ class SelfCalibratingController:
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
         self._observe(t_s, s_px, v, force=stage_over)
+        centre = min(self.seg.tilt, np.deg2rad(self.settings.excursion_centre_deg)) \
+            if isinstance(self.seg, _Excursion) else 0.0
+        if (stage_over and self.phase == "explore" and self.accepted_t_s is None and not self._recentred
+                and any(e.event == "excursion_cut" for e in self.events) and centre > 0):
+            # cut with K undetermined, back at rest: a second cone, its axis tilted towards
+            # the points (excursion_centre_deg)
+            self._recentred, stage_over = True, False
+            self.seg = _Excursion(self.seg.tilt, self.seg.w, self.n, self.period_s, self._phi0, centre, t_s)
+            self._event(t_s, "excursion_recentred", None, len(self.G_views) + 1, False,
+                        f"K not determined before the points left: a second cone, its axis tilted by "
+                        f"{np.rad2deg(centre):.0f} deg towards the points")
         if stage_over:
-            # The excursion ends at rest: the plan starts there as a plan starts at t = 0, no
-            # blend (blending in a plan from rest would only make the features lag its reference).
-            if self.accepted_t_s is not None:
-                why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
-                event = "excursion_end"
+            # At rest: hold still for settle_s and plan from the features' mean over it. A
+            # plan is made from its start image alone, and one made from a single frame with
+            # 0.5 px of noise on points in a 130 px strip was a wrong plan (its tracking
+            # error grew to 270 px where the plan from the noise-free start image's was
+            # 5.8 px, measured on the free camera).
+            self._after_hold, self.phase = self.phase, "settle"
+            self.seg = _Hold(self.n, t_s, self.settings.settle_s)
+        if self.phase == "settle" and self.seg.progress(t_s) >= 1.0 and self.seg.frames:
+            x_px = self.seg.mean_px()
+            xv = np.all(np.isfinite(x_px), axis=1)
+            drift = mean_distance_px(x_px, self._x_start_px, xv & np.all(np.isfinite(self._x_start_px), axis=1))
+            if (self._after_hold == "explore" and self.accepted_t_s is not None and drift >= self.settings.return_px
+                    and self._replan(t_s, x_px, xv, "return_to_start", self.std_used, len(self.G_views) + 1,
+                                     f"the turn ended {drift:.1f} px from the start image (the robot did not turn "
+                                     "about the camera centre): back to the start image first", blend=False,
+                                     target_px=self._x_start_px)):
+                self.phase = "return"
             else:
-                why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
-                event = "kept_user_K"
-            if not self._replan(t_s, s_px, v, event, self.std_used, len(self.G_views) + 1, why, blend=False):
-                # at rest with no plan to follow (the potential field's can fail where the
-                # arm cannot follow it): the run ends here, as a task whose plan fails
-                raise SafeStopRequest("no_plan", f"no plan from the end of the calibrating turn: "
-                                                 f"{self.events[-1].reason}")
-            self.n_replans += self.accepted_t_s is not None
-            self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
+                # The plan starts at rest as a plan starts at t = 0, no blend (blending in a
+                # plan from rest would only make the features lag its reference).
+                if self.accepted_t_s is not None:
+                    why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
+                    event = "excursion_end"
+                else:
+                    why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
+                    event = "kept_user_K"
+                if not self._replan(t_s, x_px, xv, event, self.std_used, len(self.G_views) + 1, why, blend=False):
+                    # at rest with no plan to follow (the potential field's can fail where the
+                    # arm cannot follow it): the run ends here, as a task whose plan fails
+                    raise SafeStopRequest("no_plan", f"no plan from the end of the calibrating turn: "
+                                                     f"{self.events[-1].reason}")
+                self.n_replans += self.accepted_t_s is not None
+                self.phase = "calibrated" if self.accepted_t_s is not None else "uncalibrated"
         twist, s_star = self.seg.command(t_s, s_px, v)
         if self._blend is not None:
             # Bumpless transfer: the new plan's twist plus the step it would make, decaying on
