@@ -166,3 +166,29 @@ def test_bad_mode_is_refused():
         TaskConfig(calibrate_on_the_way="always")
     with pytest.raises(InputError, match="excursion_speed"):
         OnlineCalibrationSettings(excursion_speed=0.0)
+
+
+def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tmp_path):
+    """A calibrated run's log holds every plan: the first (the user's K, never followed)
+    and the one made after the turn with the calibrated K, which the reader gives as the
+    run's plan: it starts where the camera was when it took over and ends at the goal
+    (the plane distance right here, so the plan's poses are metric: judged against the
+    simulator's poses), its image trajectory starting at the image seen then."""
+    from relaynav.logs import read_run_log
+
+    path = tmp_path / "calibrated.mcap"
+    cfg = TaskConfig(displacement=ROLL_AND_SHIFT, robot="free", features="ideal", renderer="tiny", k_error=0.5,
+                     seed=1, gain=10.0, calibrate_on_the_way="auto")
+    r = run_task(cfg, log_path=path)
+    assert r.metrics.status == "converged", r.message
+    switches = [e["t_s"] for e in r.calibration["events"] if e["replanned"]]
+    log = read_run_log(path)
+    assert log.plan_start_s == pytest.approx((0.0, *switches))
+    k = int(np.argmin(np.abs(log.t_s - switches[-1])))
+    c_plan, c_then = log.planned_T_world_cam[:, :3, 3], log.T_world_cam[k, :3, 3]
+    assert np.linalg.norm(c_plan[0] - c_then) < 2e-3
+    assert np.linalg.norm(c_plan[-1] - r.T_world_goal[:3, 3]) < 1e-3
+    assert log.planned_t_s[0] == pytest.approx(switches[-1])
+    s0 = log.planned_s_star_px[0]
+    ok = np.isfinite(s0).all(axis=1)
+    assert ok.sum() >= 8 and np.nanmax(np.abs(s0[ok] - log.s_px[k][ok])) < 1.0

@@ -8,12 +8,12 @@ image stays near the start image whatever K is, and calibrates from that turn:
 
 1. turns the camera out to ``excursion_tilt_deg`` (towards the image centre of the
    features) and then around that cone (once more, its axis tilted towards the
-   features, if they left the image before K was determined: ``excursion_centre_deg``) (the orientation to the plane must change in two
-   directions: views whose tilts lie along one axis leave K undetermined,
-   ``tools/eval_self_calibration.py`` (c)); ``auto`` turns back as soon as an accepted K
-   is confirmed by a later estimate from more views (a few seconds), ``explore`` completes
-   the cone (more views, a better K when the
-   features are noisy);
+   features, if they left the image before K was determined: ``excursion_centre_deg``);
+   the orientation to the plane must change in two directions: views whose tilts lie
+   along one axis leave K undetermined (``tools/eval_self_calibration.py`` (c)).
+   ``auto`` turns back as soon as an accepted K is confirmed by a later estimate from
+   more views (a few seconds), ``explore`` completes the cone (more views, a better K
+   when the features are noisy);
 2. keeps views on the way: a frame whose tracked points moved by ``keep_px`` (mean)
    since the last kept one gives the plane's collineation ``G_k_goal`` (``x_k ~ G x_goal``,
    robust, from the tracked points);
@@ -25,8 +25,10 @@ image stays near the start image whatever K is, and calibrates from that turn:
    turn's most precise K, from the features' mean over a short hold at rest
    (``settle_s``), then keeps views along the plan's path and replans when K changed by
    more than its standard deviation (floored, see :class:`OnlineCalibrationSettings`), at
-   most ``max_replans`` times and not in a plan's last ``late_s``; such a switch is bumpless: the new plan's twist plus the
-   difference to the last command, decaying to zero on a smoothstep over ``blend_s``.
+   most ``max_replans`` times and not in a plan's last ``late_s``; such a switch is
+   bumpless: the new plan's twist plus the difference to the last command, decaying to
+   zero on a smoothstep over ``blend_s``. Every plan switched to is kept
+   (:attr:`SelfCalibratingController.plans_used`, :class:`PlanInUse`) for the run's log.
 
 If the turn does not determine K (the features leave the image, the refusal rules refuse)
 the plan is made with the user's K and the report says so. Plans of pure rotations and
@@ -215,6 +217,22 @@ class OnlineCalibrationReport:
         return d
 
 
+@dataclass(frozen=True, eq=False)
+class PlanInUse:
+    """A plan the controller switched to during the run (after the turn, or a replan).
+
+    t_start_s : run time it took over (s). plan : the plan (its ``points``, ``camera_pose``).
+    K : (3, 3) the intrinsics it was made with. rows : (k,) the task's feature rows it holds
+    (``plan.points`` gives them in this order). duration_s : its timing at the plan speeds.
+    """
+
+    t_start_s: float
+    plan: object
+    K: np.ndarray
+    rows: np.ndarray
+    duration_s: float
+
+
 class _PlanSegment:
     """A plan followed from ``t0_s``: the planned controller on the plan's rows of the task's n features."""
 
@@ -353,6 +371,7 @@ class SelfCalibratingController:
         self.accepted_t_s = None
         self.last_refusal = ""
         self.events: list[CalibrationEvent] = []
+        self.plans_used: list[PlanInUse] = []  # every plan switched to, in time order (the run's log keeps them)
         self._blend = None  # (twist offset at the switch, switch time)
         self._last_twist = np.zeros(6)
         self._n_start = None  # points tracked at the first step
@@ -537,6 +556,7 @@ class SelfCalibratingController:
         duration = plan.duration(self.v_plan, self.w_plan)
         self._blend = (None, float(t_s)) if blend else None  # the offset is set at the next command
         self.seg = _PlanSegment(plan, self.K_used, rows, self.n, self.gains, duration, float(t_s), self.period_s)
+        self.plans_used.append(PlanInUse(float(t_s), plan, self.K_used.copy(), rows.copy(), float(duration)))
         self.n_switches += 1
         self._event(t_s, event, std, n_views, True, f"{reason}; new plan of {duration:.1f} s on {len(rows)} points")
         return True
@@ -674,6 +694,8 @@ def wrap_with_online_calibration(mode: str, plan, controller, x_goal_px, K_user,
 class _NotNeeded:
     """The report of a plan that does not depend on K."""
 
+    plans_used = ()  # the task's own plan, never replaced
+
     def __init__(self, mode, K_user, motion):
         self.mode, self.K, self.motion = mode, np.array(K_user, float), motion
 
@@ -686,5 +708,5 @@ class _NotNeeded:
 
 
 __all__ = ["CALIBRATE_MODES", "CalibrationEvent", "OnlineCalibrationReport", "OnlineCalibrationSettings",
-           "SelfCalibratingController", "format_calibration", "k_params", "plan_depends_on_K", "smoothstep",
-           "wrap_with_online_calibration"]
+           "PlanInUse", "SelfCalibratingController", "format_calibration", "k_params", "plan_depends_on_K",
+           "smoothstep", "wrap_with_online_calibration"]

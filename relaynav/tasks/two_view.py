@@ -223,10 +223,22 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
                                    max_time_s=cfg.max_time_s, log_path=log_path, log=log, progress=progress,
                                    render_frames=cfg.features == "image", live=live, truth=truth,
                                    before_finish=None if calib is None else
-                                   (lambda writer: writer.log_calibration(calib.report().to_dict())))
+                                   (lambda writer: _log_calibration(writer, calib, ep.T_world_goal, len(xg))))
         out = result(metrics, res, res.message, len(rows), diag, duration, Path(log_path) if log_path else None,
                      {k: 1e3 * v for k, v in res.cost_s.items()})
         return out if calib is None else dataclasses.replace(out, calibration=calib.report().to_dict())
+
+
+def _log_calibration(writer, calib, T_world_goal: np.ndarray, n: int) -> None:
+    """The self-calibration's report and every plan it switched to (the log's plan is then
+    the one that brought the camera to the goal; each one's start time is kept)."""
+    writer.log_calibration(calib.report().to_dict())
+    tt = np.linspace(0, 1, 101)
+    for used in calib.plans_used:
+        s_px = np.full((len(tt), n, 2), np.nan)
+        s_px[:, used.rows] = used.plan.points(tt)
+        writer.log_plan(T_world_goal @ used.plan.camera_pose(tt), s_px,
+                        t_planned_s=used.t_start_s + tt * used.duration_s, t_start_s=used.t_start_s)
 
 
 __all__ = ["TaskResult", "controller_intrinsics", "ideal_points", "run_task"]
