@@ -77,15 +77,24 @@ def run_one(kw):
         d = p - p[0]
         off = np.linalg.norm(d - np.outer(d @ u, u), axis=1)
         out["line_dev_from_last_replan"] = float(off.max() / np.linalg.norm(goal - p[0]))
-    # the command's largest step at a plan switch (over the blend) against the plan's own
-    # largest step after the last switch (its start from rest and its stop included)
+    # The command's largest step at a replan while moving (the bumpless switch, over its
+    # blend) against the plan's own largest step after the last switch (its stop included).
+    # A plan started at rest (after the turn, or back to the start image) is not blended:
+    # its first step is the plan's own start from rest, as at t = 0 of a run without
+    # calibration; it is reported apart, with the run's first command (its start at t = 0).
     step = np.linalg.norm(np.diff(s.twist_cam, axis=0), axis=1)
     t1 = s.t_s[1:]
-    if switches and len(step):
+    moving = [e["t_s"] for e in events if e["replanned"] and e["event"] in ("accepted", "refined")]
+    rest = [e["t_s"] for e in events if e["replanned"] and e["event"] not in ("accepted", "refined")]
+    out["first_command"] = float(np.linalg.norm(s.twist_cam[0]))
+    if rest and len(step):
+        k = np.searchsorted(t1, rest, side="left").clip(0, len(step) - 1)
+        out["rest_start_step"] = float(max(step[k].max(), step[(k + 1).clip(0, len(step) - 1)].max()))
+    if moving and len(step):
         blend = 1.0
         own = t1 >= t_last + blend
         at = np.zeros(len(t1), bool)
-        for tr in switches:
+        for tr in moving:
             at |= (t1 >= tr - 1e-9) & (t1 <= tr + blend)
         if own.any() and at.any():
             out["switch_step_ratio"] = float(step[at].max() / max(step[own].max(), 1e-12))
@@ -134,6 +143,9 @@ def summarize(results) -> list:
                    no_reference_s_median=stat([r.get("no_reference_s") for r in rs], np.median),
                    replans_max=stat([(r["calibration"] or {}).get("n_replans") for r in rs], np.max),
                    switch_step_ratio_max=stat([r.get("switch_step_ratio") for r in rs], np.max),
+                   n_moving_replans=sum(r.get("switch_step_ratio") is not None for r in rs),
+                   rest_start_step_max=stat([r.get("rest_start_step") for r in rs], np.max),
+                   first_command_max=stat([r.get("first_command") for r in rs], np.max),
                    line_dev_median=stat([r.get("line_dev_from_last_replan") for r in ok], np.median),
                    line_dev_max=stat([r.get("line_dev_from_last_replan") for r in ok], np.max),
                    line_dev_over_true_K_max=stat([r["line_dev_from_last_replan"] / true_dev[key(r)] for r in ok
