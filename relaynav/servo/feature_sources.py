@@ -138,6 +138,43 @@ def _grow_off_plane(gn, gp, G, F, xn_seed, xp_seed, x_plane, cfg):
     return cand[keep], np.where(ok[:, None], x, init)[keep]
 
 
+def align_plane(gray_a: np.ndarray, gray_b: np.ndarray, G_b_a: np.ndarray, cfg, passes: int = 3,
+                names: tuple = ("one image", "the other")):
+    """The plane's collineation ``x_b ~ G x_a`` refined by warp-and-align from an estimate
+    ``G_b_a`` (3, 3) (a SIFT homography, a stored one): a grid of A's textured pixels seen
+    in B, each aligned by KLT in A warped by G, the collineation refitted robustly on the
+    alignments within :data:`LINK_PLANE_TOL_PX` of it, ``passes`` times (the first pass
+    from the estimate, within a pixel or two, the others from the fit).
+
+    Returns ``(G (3, 3), x_a (m, 2) the grid, plane (m,) bool: the points on the final
+    collineation)``. Raises :class:`DegenerateGeometryError` (naming the images as
+    ``names``) when fewer than ``cfg.min_matches`` points are seen or on the plane.
+    """
+    from relaynav.features.alignment import align_points, apply_collineation, fit_plane_collineation, grid_points, \
+        visible_region
+
+    G = np.asarray(G_b_a, dtype=float)
+    xa = grid_points(gray_a, visible_region(G, gray_a.shape, gray_b.shape, cfg.border_px), cfg)
+    if len(xa) < cfg.min_matches:
+        raise DegenerateGeometryError(f"only {len(xa)} textured points of {names[0]} are seen in {names[1]}")
+    plane = np.zeros(len(xa), dtype=bool)
+    for k in range(passes):
+        x, ok = align_points(gray_a, gray_b, G, xa, cfg=cfg)
+        with np.errstate(invalid="ignore"):
+            res = np.linalg.norm(x - apply_collineation(G, xa), axis=1)
+        near = ok & (res < (4.0 if k == 0 else 2.0) * LINK_PLANE_TOL_PX)
+        G_new, inl = fit_plane_collineation(xa[near], x[near], LINK_PLANE_TOL_PX)
+        if G_new is None:
+            raise DegenerateGeometryError(f"only {int(near.sum())} points of {names[0]} align with the plane "
+                                          f"in {names[1]}")
+        G = G_new
+        plane = np.zeros(len(xa), dtype=bool)
+        plane[np.flatnonzero(near)[inl]] = True
+    if plane.sum() < cfg.min_matches:
+        raise DegenerateGeometryError(f"only {int(plane.sum())} points of {names[0]} are on the plane in {names[1]}")
+    return G, xa, plane
+
+
 def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
     """The points of the link ``(I_{i-1}, I_i)``: a grid of ``I_i``'s textured pixels found in
     ``I_{i-1}`` each by its own alignment, the plane's collineation fitted on them.
@@ -158,30 +195,12 @@ def match_link(img_prev, img_next, cfg=None, passes: int = 3) -> LinkMatch:
 
     Raises :class:`DegenerateGeometryError` when the images share too little.
     """
-    from relaynav.features.alignment import (AlignConfig, align_points, apply_collineation, fit_plane_collineation,
-                                             grid_points, sift_collineation, to_gray, visible_region)
+    from relaynav.features.alignment import AlignConfig, apply_collineation, sift_collineation, to_gray
 
     cfg = cfg or AlignConfig()
     gp, gn = to_gray(img_prev), to_gray(img_next)
     G, _, (xn_sift, xp_sift, _) = sift_collineation(gn, gp, cfg, with_matches=True)  # x_prev ~ G x_next
-    xn = grid_points(gn, visible_region(G, gn.shape, gp.shape, cfg.border_px), cfg)
-    if len(xn) < cfg.min_matches:
-        raise DegenerateGeometryError(f"only {len(xn)} textured points of I_i are seen in I_(i-1)")
-    plane = np.zeros(len(xn), dtype=bool)
-    for k in range(passes):
-        x, ok = align_points(gn, gp, G, xn, cfg=cfg)
-        with np.errstate(invalid="ignore"):
-            res = np.linalg.norm(x - apply_collineation(G, xn), axis=1)
-        # the first pass from SIFT's collineation (within a pixel or two), the others from the fit's
-        near = ok & (res < (4.0 if k == 0 else 2.0) * LINK_PLANE_TOL_PX)
-        G_new, inl = fit_plane_collineation(xn[near], x[near], LINK_PLANE_TOL_PX)
-        if G_new is None:
-            raise DegenerateGeometryError(f"only {int(near.sum())} points of I_i align with the plane in I_(i-1)")
-        G = G_new
-        plane = np.zeros(len(xn), dtype=bool)
-        plane[np.flatnonzero(near)[inl]] = True
-    if plane.sum() < cfg.min_matches:
-        raise DegenerateGeometryError(f"only {int(plane.sum())} points of I_i are on the plane in I_(i-1)")
+    G, xn, plane = align_plane(gn, gp, G, cfg, passes, names=("I_i", "I_(i-1)"))
     xn_off, xp_off = _off_plane_matches(gn, gp, G, xn_sift, xp_sift, cfg, x_plane=xn[plane])
     x_next = np.vstack([xn[plane], xn_off])
     x_prev = np.vstack([apply_collineation(G, xn[plane]), xp_off])

@@ -223,28 +223,14 @@ def aligned_collineation(gray_a: np.ndarray, gray_b: np.ndarray, G_b_a: np.ndarr
     measured by warp-and-align from the estimate ``G_b_a`` (a SIFT homography): a grid of
     A's textured pixels seen in B, each aligned by KLT in A warped by G, the collineation
     refitted on the alignments within :data:`~relaynav.servo.feature_sources.LINK_PLANE_TOL_PX`
-    of it, ``passes`` times (the plane part of
-    :func:`relaynav.servo.feature_sources.match_link`, started from a given homography
+    of it, ``passes`` times (:func:`relaynav.servo.feature_sources.align_plane`, the plane part
+    of :func:`~relaynav.servo.feature_sources.match_link`, started from a given homography
     instead of a SIFT match of its own: SIFT is most of that function's cost). Raises
     :class:`DegenerateGeometryError` when too few points align."""
-    from relaynav.features.alignment import (AlignConfig, align_points, apply_collineation, fit_plane_collineation,
-                                             grid_points, visible_region)
-    from relaynav.servo.feature_sources import LINK_PLANE_TOL_PX
+    from relaynav.features.alignment import AlignConfig
+    from relaynav.servo.feature_sources import align_plane
 
-    cfg = AlignConfig()
-    G = np.asarray(G_b_a, dtype=float)
-    xa = grid_points(gray_a, visible_region(G, gray_a.shape, gray_b.shape, cfg.border_px), cfg)
-    if len(xa) < cfg.min_matches:
-        raise DegenerateGeometryError(f"only {len(xa)} textured points of one image are seen in the other")
-    for k in range(passes):
-        x, ok = align_points(gray_a, gray_b, G, xa, cfg=cfg)
-        with np.errstate(invalid="ignore"):
-            res = np.linalg.norm(x - apply_collineation(G, xa), axis=1)
-        near = ok & (res < (4.0 if k == 0 else 2.0) * LINK_PLANE_TOL_PX)
-        G_new, inl = fit_plane_collineation(xa[near], x[near], LINK_PLANE_TOL_PX)
-        if G_new is None or inl.sum() < cfg.min_matches:
-            raise DegenerateGeometryError(f"only {int(near.sum())} points align with the plane's collineation")
-        G = G_new
+    G, _, _ = align_plane(gray_a, gray_b, G_b_a, AlignConfig(), passes)
     return _unit(G)
 
 
