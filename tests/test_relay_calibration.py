@@ -127,3 +127,18 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
         views["database_image_ids"])
     assert cal["K_final_std_px"][0] < 0.01 * fx and "turn" in cal["note"] and "database" in cal["note"]
     assert read_calibrated_K(copy) is None                                   # the database is not written
+
+
+def test_the_relay_turn_takes_every_call_the_turn_controller_makes():
+    """The relay turn overrides the turn controller's estimate and replan steps: each
+    override accepts every argument the controller passes (a return to the start image
+    passes ``target_px``, on a robot that drifted in the turn)."""
+    import inspect
+
+    from relaynav.tasks.relay_calibration import _JointTurn
+    from relaynav.tasks.self_calibrating import SelfCalibratingController
+
+    for name in ("_estimate", "_replan"):
+        base = inspect.signature(getattr(SelfCalibratingController, name)).parameters
+        over = inspect.signature(getattr(_JointTurn, name)).parameters
+        assert list(over) == list(base), name

@@ -291,8 +291,10 @@ class _JointTurn(SelfCalibratingController):
         self.last_accepted = (res, len(self.G_views))
         return res
 
-    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True) -> bool:
-        # the turn is over (at rest, back at the start orientation): the relay plan follows
+    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
+        # the turn is over (at rest): the relay plan follows, from where the camera is (also
+        # when the robot did not turn about the camera centre: the base class would plan back
+        # to the start image, ``target_px``; the relay run takes its start image again here)
         self.turn_over = True
         self._event(t_s, event, std, n_views, False, reason.replace("plan with", "the relay plan with"))
         return True
