@@ -14,3 +14,23 @@ def dump_database(db_dir) -> dict:
             "user_version": conn.execute("PRAGMA user_version").fetchall()}
     finally:
         conn.close()
+
+
+def relay_runs_off_and_auto(db_dir):
+    """The demo task through ``db_dir`` with the user's K 50 % off (seed 2: fy a third of
+    fx), once without calibration on the way and once with ``auto``: ``(off, auto)``
+    :class:`~relaynav.tasks.relay.RelayTaskResult`. The first must not converge (a relay
+    plan made with that K is refused by the chain check); the second is judged by the
+    caller against the simulator's K and the true goal."""
+    import dataclasses
+
+    from relaynav.tasks import TaskConfig
+    from relaynav.tasks.demo import demo_poses
+    from relaynav.tasks.relay import run_relay_task
+
+    goal6, disp = demo_poses()
+    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
+                     max_time_s=40)
+    off = run_relay_task(cfg, db_dir, k_source="user")
+    auto = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), db_dir, k_source="user")
+    return off, auto

@@ -7,7 +7,6 @@ centre first and estimates K from the turn's views and the database's together. 
 truth: the simulator's K and poses (never given to the online part).
 """
 
-import dataclasses
 import shutil
 
 import numpy as np
@@ -17,9 +16,9 @@ from relaynav.database.build import BuildConfig, SweepSource, build_database
 from relaynav.database.calibrate import calibrate_database, read_calibrated_K
 from relaynav.errors import DegenerateGeometryError
 from relaynav.sim.scene import load_scene, sweep_pose
-from relaynav.tasks import TaskConfig
-from relaynav.tasks.demo import DEMO_START, demo_poses
-from relaynav.tasks.relay import run_relay_task
+from relaynav.tasks.demo import DEMO_START
+
+from dbtools import relay_runs_off_and_auto
 
 N_VIEWS = 10
 
@@ -103,12 +102,8 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     db_dir, K_true = facing_db
     copy = tmp_path / "db"
     shutil.copytree(db_dir, copy)
-    goal6, disp = demo_poses()
-    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
-                     max_time_s=40)
-    off = run_relay_task(cfg, copy, k_source="user")
+    off, r = relay_runs_off_and_auto(copy)
     assert off.metrics.status != "converged"
-    r = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), copy, k_source="user")
     m = r.metrics
     assert m.status == "converged", r.message
     assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
@@ -129,16 +124,23 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     assert read_calibrated_K(copy) is None                                   # the database is not written
 
 
-def test_the_relay_turn_takes_every_call_the_turn_controller_makes():
-    """The relay turn overrides the turn controller's estimate and replan steps: each
-    override accepts every argument the controller passes (a return to the start image
-    passes ``target_px``, on a robot that drifted in the turn)."""
-    import inspect
-
+def test_a_turn_that_ends_off_its_start_image_ends_the_relay_turn():
+    """On a robot that did not turn about the camera centre, the turn controller asks, once
+    at rest, for a plan back to the start image (``target_px``); the relay turn ends there
+    instead (the relay plan starts from where the camera is, its start image taken again)
+    and records the step without a replan."""
+    from relaynav.servo.controllers import ServoGains
     from relaynav.tasks.relay_calibration import _JointTurn
-    from relaynav.tasks.self_calibrating import SelfCalibratingController
+    from relaynav.tasks.self_calibrating import OnlineCalibrationSettings
 
-    for name in ("_estimate", "_replan"):
-        base = inspect.signature(getattr(SelfCalibratingController, name)).parameters
-        over = inspect.signature(getattr(_JointTurn, name)).parameters
-        assert list(over) == list(base), name
+    x = np.array([[100.0 + 40 * i, 80.0 + 30 * j] for i in range(5) for j in range(5)])
+    turn = _JointTurn(x, np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]]), (640, 480), [],
+                      gains=ServoGains(), period_s=0.04, full_excursion=False, settings=OnlineCalibrationSettings(),
+                      mode="auto")
+    assert not turn.turn_over
+    assert turn._replan(4.0, x + 2.0, np.ones(len(x), bool), "return_to_start", None, 12, "2.0 px off: back first",
+                        blend=False, target_px=x)
+    assert turn.turn_over
+    last = turn.events[-1]
+    assert last.event == "return_to_start" and not last.replanned and last.t_s == 4.0
+    assert turn.plans_used == []

@@ -17,6 +17,8 @@ from relaynav.tasks import TaskConfig
 from relaynav.sim.footprint import view_overlap
 from relaynav.sim.scene import load_scene, sweep_pose
 
+from dbtools import relay_runs_off_and_auto
+
 
 @pytest.fixture(scope="module")
 def db(tmp_path_factory):
@@ -159,14 +161,8 @@ def test_relay_run_with_a_wrong_K_calibrates_from_an_uncalibrated_database(db, t
     shutil.copytree(db_dir, copy)
     with sqlite3.connect(copy / "database.sqlite") as con:           # as it was before `db calibrate`
         con.execute("DELETE FROM meta WHERE key = ?", (META_KEY,))
-    goal6, disp = demo_poses()
-    cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
-                     max_time_s=40)
-    off = run_relay_task(cfg, copy, k_source="user")
+    off, r = relay_runs_off_and_auto(copy)
     assert off.metrics.status != "converged"
-    import dataclasses
-
-    r = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), copy, k_source="user")
     m = r.metrics
     assert m.status == "converged", r.message
     assert m.final_position_error_m < 1e-3 and m.final_rotation_error_deg < 0.1
