@@ -124,23 +124,52 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     assert read_calibrated_K(copy) is None                                   # the database is not written
 
 
-def test_a_turn_that_ends_off_its_start_image_ends_the_relay_turn():
-    """On a robot that did not turn about the camera centre, the turn controller asks, once
-    at rest, for a plan back to the start image (``target_px``); the relay turn ends there
-    instead (the relay plan starts from where the camera is, its start image taken again)
-    and records the step without a replan."""
+def test_the_turn_alone_ends_at_rest_off_its_start_image_without_a_plan():
+    """``turn_only`` (the relay run's turn): a camera that does not turn about its centre (it
+    drifts sideways by 2 cm per radian turned, as an arm damped near a singularity did) ends
+    the turn off its start image; the turn
+    alone ends there at rest, makes no plan (not even one back to the start image), holds
+    still, and its K, from ideal projections of a plane with K off 50 %, is the true one.
+    Ground truth: the projection model's K and the integrated poses."""
+    from relaynav.geometry.se3 import se3_exp
     from relaynav.servo.controllers import ServoGains
-    from relaynav.tasks.relay_calibration import _JointTurn
-    from relaynav.tasks.self_calibrating import OnlineCalibrationSettings
+    from relaynav.tasks.self_calibrating import OnlineCalibrationSettings, SelfCalibratingController
 
-    x = np.array([[100.0 + 40 * i, 80.0 + 30 * j] for i in range(5) for j in range(5)])
-    turn = _JointTurn(x, np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]]), (640, 480), [],
-                      gains=ServoGains(), period_s=0.04, full_excursion=False, settings=OnlineCalibrationSettings(),
-                      mode="auto")
-    assert not turn.turn_over
-    assert turn._replan(4.0, x + 2.0, np.ones(len(x), bool), "return_to_start", None, 12, "2.0 px off: back first",
-                        blend=False, target_px=x)
-    assert turn.turn_over
-    last = turn.events[-1]
-    assert last.event == "return_to_start" and not last.replanned and last.t_s == 4.0
-    assert turn.plans_used == []
+    K_true = np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]])
+    K_user = np.array([[600.0, 0, 480], [0, 200, 120], [0, 0, 1]])
+    P_world = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 7) for y in np.linspace(-0.2, 0.2, 5)])
+    drift_m_per_rad = np.array([0.02, 0.0, 0.0])
+
+    def project(T_world_cam):
+        P = (P_world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        x = P @ K_true.T
+        return x[:, :2] / x[:, 2:]
+
+    T, period = np.eye(4), 0.04
+    x0 = project(T)
+
+    class _Start:
+        def points(self, t):
+            return x0
+
+    ctrl = SelfCalibratingController(_Start(), x0, K_user, 1.0, (640, 480), criterion="energy", plan_v_max=0.1,
+                                     plan_w_max=0.5, gains=ServoGains(), period_s=period,
+                                     settings=OnlineCalibrationSettings(), turn_only=True, name="calibrating-turn")
+    t, turned_at = 0.0, None
+    while t < 30.0 and turned_at is None:
+        out = ctrl.command(t, project(T), np.ones(len(x0), bool))
+        v, w = out.twist_cam[:3], out.twist_cam[3:]
+        T = T @ se3_exp(np.r_[v + np.linalg.norm(w) * drift_m_per_rad, w], period)
+        turned_at = t if ctrl.turn_over else None
+        t += period
+    assert turned_at is not None, [e.event for e in ctrl.events]
+    assert np.mean(np.linalg.norm(project(T) - x0, axis=1)) > ctrl.settings.return_px   # ended off the start image
+    assert ctrl.plans_used == [] and ctrl.events[-1].event == "excursion_end"
+    assert "return_to_start" not in [e.event for e in ctrl.events]
+    K = ctrl.K_used
+    assert abs(K[0, 0] / 400 - 1) < 0.01 and abs(K[1, 1] / 400 - 1) < 0.01
+    assert np.hypot(K[0, 2] - 320, K[1, 2] - 240) < 2.0
+    res, n_path = ctrl.last_estimate
+    assert 4 <= n_path <= len(ctrl.G_views) and len(res.inlier_views) == n_path    # no extra views given
+    for k in range(3):                                                       # it holds still from then on
+        assert np.allclose(ctrl.command(t + k * period, project(T), np.ones(len(x0), bool)).twist_cam, 0.0)

@@ -94,8 +94,8 @@ def _turns(db_dir: Path, seed: int, k_error: float, mode: str) -> list[dict]:
                    "accepted_after_s": ctrl.accepted_t_s, "turn_views_kept": len(ctrl.G_views),
                    "n_estimates": ctrl.n_estimates, "n_refused": ctrl.n_refused,
                    "wall_s": time.perf_counter() - t0}
-            if ctrl.last_accepted is not None:
-                res, n_turn = ctrl.last_accepted
+            if ctrl.last_estimate is not None:
+                res, n_turn = ctrl.last_estimate
                 inl = np.asarray(res.inlier_views, bool)
                 row.update(K_px=[float(v) for v in (res.K[0, 0], res.K[1, 1], res.K[0, 2], res.K[1, 2])],
                            std_px=[float(v) for v in res.std], turn_views_used=int(inl[:n_turn].sum()),

@@ -56,8 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relaynav.errors import DegenerateGeometryError, InputError, RelaynavError
-from relaynav.geometry.self_calibration.planar import estimate_intrinsics_planar
+from relaynav.errors import DegenerateGeometryError, InputError
 from relaynav.tasks.self_calibrating import (CalibrationEvent, OnlineCalibrationReport, OnlineCalibrationSettings,
                                              SelfCalibratingController, k_params)
 
@@ -260,48 +259,8 @@ class _StartView:
         return self._x
 
 
-class _JointTurn(SelfCalibratingController):
-    """The two-view task's calibrating turn (its excursion, view keeping, acceptance and
-    confirmation: :class:`SelfCalibratingController`) whose reference image is the start
-    image, whose every estimate adds the database's views (collineations to the start image)
-    to the turn's, and which makes no plan at its end (the relay plan follows): ``turn_over``
-    is set there."""
-
-    def __init__(self, x_start_px, K_start, image_size, db_views, *, gains, period_s, full_excursion, settings,
-                 mode):
-        self.db_views = [np.asarray(G, float) for G in db_views]
-        self.turn_over, self.last_accepted = False, None
-        super().__init__(_StartView(x_start_px), x_start_px, K_start, 1.0, image_size, criterion="energy",
-                         plan_v_max=gains.v_max, plan_w_max=gains.w_max, gains=gains, period_s=period_s,
-                         full_excursion=full_excursion, settings=settings, mode=mode, name="calibrating-turn")
-
-    def _estimate(self, t_s: float):
-        views = list(self.G_views) + self.db_views
-        if not self.G_views or len(views) < 4:
-            return None
-        self.n_estimates += 1
-        self._views_at_estimate = len(self.G_views)
-        try:
-            res = estimate_intrinsics_planar(views, self.image_size, K_init=self.K_used,
-                                             max_rel_std=self.settings.accept_rel_std)
-        except RelaynavError as exc:
-            self.n_refused += 1
-            self.last_refusal = str(exc)
-            return None
-        self.last_accepted = (res, len(self.G_views))
-        return res
-
-    def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
-        # the turn is over (at rest): the relay plan follows, from where the camera is (also
-        # when the robot did not turn about the camera centre: the base class would plan back
-        # to the start image, ``target_px``; the relay run takes its start image again here)
-        self.turn_over = True
-        self._event(t_s, event, std, n_views, False, reason.replace("plan with", "the relay plan with"))
-        return True
-
-
 def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode: str, max_turn_s: float = 60.0):
-    """Turn the camera (``_JointTurn``) from the episode's start; ``(controller, turn_s,
+    """Turn the camera (the calibrating turn alone) from the episode's start; ``(controller, turn_s,
     episode at the turn's end)``. The points are a grid of the start image tracked by
     warp-and-align against it (:class:`relaynav.features.alignment.WarpAlignTracker`)."""
     from relaynav.features.alignment import WarpAlignTracker, grid_points, to_gray
@@ -313,8 +272,13 @@ def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode
     if len(x) < setup.settings.min_points:
         raise DegenerateGeometryError(f"only {len(x)} textured points in the start image to track during the turn")
     tracker = WarpAlignTracker(start, x, x, np.eye(3))
-    ctrl = _JointTurn(x, K_start, (ep.width_px, ep.height_px), list(G_db), gains=setup.gains,
-                      period_s=setup.period_s, full_excursion=mode == "explore", settings=setup.settings, mode=mode)
+    # the two-view task's calibrating turn, its reference image the start image, every
+    # estimate with the database's views, no plan at its end (the relay plan follows)
+    ctrl = SelfCalibratingController(
+        _StartView(x), x, K_start, 1.0, (ep.width_px, ep.height_px), criterion="energy",
+        plan_v_max=setup.gains.v_max, plan_w_max=setup.gains.w_max, gains=setup.gains, period_s=setup.period_s,
+        full_excursion=mode == "explore", settings=setup.settings, mode=mode, name="calibrating-turn",
+        extra_views=list(G_db), turn_only=True)
     robot, t = ep.robot, 0.0
     ep.sim.set_camera_pose(ep.T_world_start)
     while t <= max_turn_s:
@@ -409,7 +373,7 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
     events = [{**start, "t_s": -turn_s}, {**_with_reason(db_event, why_turn), "t_s": -turn_s}]
     for e in ctrl.events:
         events.append({**e.to_dict(), "t_s": e.t_s - turn_s})
-    acc = ctrl.last_accepted if ctrl.accepted_t_s is not None else None
+    acc = ctrl.last_estimate if ctrl.accepted_t_s is not None else None
     views = {"reference": "the start image", "database_images_given": len(G_db), "path_views_kept": len(ctrl.G_views),
              "database": db_msg}
     if dbv is not None:

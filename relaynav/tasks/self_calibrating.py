@@ -350,12 +350,22 @@ class SelfCalibratingController:
         the tracked rows (the plan's ``kept_rows`` index them), default the optimal plan
         (:func:`relaynav.planning.plan_two_view` with ``d_goal`` and ``criterion``);
     name : the controller's name in the log.
+    extra_views : (3, 3) collineations ``x_view ~ G x_ref`` of other views of the plane into
+        the same reference image (the goal image), added to every estimate of K (a relay
+        run's database views); :attr:`last_estimate` is ``(result, n_path_views)`` of the
+        last accepted estimate, the path's views first in its ``inlier_views``.
+    turn_only : the calibrating turn alone: at its end (at rest, after the hold) no plan is
+        made, :attr:`turn_over` is set and the camera holds still (a relay run plans from
+        there with the K found).
     """
 
     def __init__(self, plan, x_goal_px: np.ndarray, K_user: np.ndarray, d_goal: float, image_size, *,
                  criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains, period_s: float,
                  full_excursion: bool = False, settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
-                 mode: str = "auto", make_plan=None, name: str = "planned"):
+                 mode: str = "auto", make_plan=None, name: str = "planned", extra_views=(),
+                 turn_only: bool = False):
+        self.extra_views = [np.asarray(G, dtype=float) for G in extra_views]
+        self.turn_only, self.turn_over, self.last_estimate = bool(turn_only), False, None
         self.s_goal_px = np.asarray(x_goal_px, dtype=float)
         self.n = len(self.s_goal_px)
         self.K_user = np.array(K_user, dtype=float)
@@ -459,23 +469,28 @@ class SelfCalibratingController:
         return True
 
     def _estimate(self, t_s: float):
-        """A new accepted estimate ``(K, std)``, or None (refused, or too few views)."""
-        if len(self.G_views) < 4:
+        """A new accepted estimate ``(K, std)`` from the kept views and ``extra_views``, or
+        None (refused, or too few views)."""
+        views = list(self.G_views) + self.extra_views
+        if not self.G_views or len(views) < 4:
             return None
         self.n_estimates += 1
         self._views_at_estimate = len(self.G_views)
         try:
-            res = estimate_intrinsics_planar(self.G_views, self.image_size, K_init=self.K_used,
+            res = estimate_intrinsics_planar(views, self.image_size, K_init=self.K_used,
                                              max_rel_std=self.settings.accept_rel_std)
         except RelaynavError as exc:
             self.n_refused += 1
             self.last_refusal = str(exc)
             return None
+        self.last_estimate = (res, len(self.G_views))
         return res
 
     def _observe(self, t_s: float, s_px: np.ndarray, v: np.ndarray, *, force: bool = False):
         """Keep the view if it is new; estimate K when due; replan when K changed."""
         kept = self._keep_view(s_px, v)
+        if self.turn_over:
+            return
         if self.n_replans >= self.settings.max_replans or self._blend is not None:
             return
         if self.phase not in _PRE_PLAN and self.seg.t0_s + self.seg.duration_s - t_s < self.settings.late_s:
@@ -604,7 +619,17 @@ class SelfCalibratingController:
             x_px = self.seg.mean_px()
             xv = np.all(np.isfinite(x_px), axis=1)
             drift = mean_distance_px(x_px, self._x_start_px, xv & np.all(np.isfinite(self._x_start_px), axis=1))
-            if (self._after_hold == "explore" and self.accepted_t_s is not None and drift >= self.settings.return_px
+            if self.turn_only:
+                # the turn alone: whoever plans next plans from here (no return to the start
+                # image either: the next plan starts where the camera is)
+                self.turn_over, self.phase = True, "turned"
+                self._event(t_s, "excursion_end" if self.accepted_t_s is not None else "kept_user_K", self.std_used,
+                            len(self.G_views) + 1, False,
+                            f"turn over ({len(self.G_views) + 1} images): "
+                            + ("the next plan with the self-calibrated K" if self.accepted_t_s is not None else
+                               "K not determined, the user's K is kept"))
+                self.seg = _Hold(self.n, t_s, np.inf)
+            elif (self._after_hold == "explore" and self.accepted_t_s is not None and drift >= self.settings.return_px
                     and self._replan(t_s, x_px, xv, "return_to_start", self.std_used, len(self.G_views) + 1,
                                      f"the turn ended {drift:.1f} px from the start image (the robot did not turn "
                                      "about the camera centre): back to the start image first", blend=False,
