@@ -16,12 +16,12 @@ def dump_database(db_dir) -> dict:
         conn.close()
 
 
-def relay_runs_off_and_auto(db_dir):
+def relay_runs_off_and_auto(db_dir, log_path=None):
     """The demo task through ``db_dir`` with the user's K 50 % off (seed 2: fy a third of
-    fx), once without calibration on the way and once with ``auto``: ``(off, auto)``
-    :class:`~relaynav.tasks.relay.RelayTaskResult`. The first must not converge (a relay
-    plan made with that K is refused by the chain check); the second is judged by the
-    caller against the simulator's K and the true goal."""
+    fx), once without calibration on the way and once with ``auto`` (its MCAP log to
+    ``log_path`` when given): ``(off, auto)`` :class:`~relaynav.tasks.relay.RelayTaskResult`.
+    The first must not converge (a relay plan made with that K is refused by the chain
+    check); the second is judged by the caller against the simulator's K and the true goal."""
     import dataclasses
 
     from relaynav.tasks import TaskConfig
@@ -32,5 +32,6 @@ def relay_runs_off_and_auto(db_dir):
     cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
                      max_time_s=40)
     off = run_relay_task(cfg, db_dir, k_source="user")
-    auto = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), db_dir, k_source="user")
+    auto = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), db_dir, k_source="user",
+                          log_path=log_path)
     return off, auto

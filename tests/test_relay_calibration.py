@@ -7,6 +7,7 @@ centre first and estimates K from the turn's views and the database's together. 
 truth: the simulator's K and poses (never given to the online part).
 """
 
+import json
 import shutil
 
 import numpy as np
@@ -98,11 +99,28 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     """K 50 % off (fy a third of fx), the database's views alone refused: with ``auto`` the
     camera turns about its centre, the turn's views and the database's give K within 2 % of
     the simulator's, the run converges on the true goal pose, and the report says which
-    views were used. Without calibration the chain is refused."""
+    views were used. Without calibration the chain is refused.
+
+    The run's log holds the turn and the relay run on one timeline, judged against the
+    simulator: the first step at the episode's start pose, the turn's steps about the
+    camera centre (free camera) with its tracked points measured within a pixel of their
+    true positions (the start view's depth) and no reference, the relay run's first step
+    at the turn's end time and where the turn's last command took the camera, each K event
+    at its time inside the run, the final pose on the true goal; the metrics are the whole
+    run's (the turn's time and path included, the tracking error the relay plan's), the
+    same in the result, the log and the review, which names the turn."""
+    from relaynav.geometry.se3 import se3_exp
+    from relaynav.logs import format_review, read_run_log, review_log
+    from relaynav.logs.review import TURN_STATUS
+    from relaynav.metrics import compute_run_metrics
+    from relaynav.tasks.config import pose_from_6
+    from relaynav.tasks.demo import demo_poses
+
     db_dir, K_true = facing_db
     copy = tmp_path / "db"
     shutil.copytree(db_dir, copy)
-    off, r = relay_runs_off_and_auto(copy)
+    path = tmp_path / "auto.mcap"
+    off, r = relay_runs_off_and_auto(copy, log_path=path)
     assert off.metrics.status != "converged"
     m = r.metrics
     assert m.status == "converged", r.message
@@ -115,13 +133,67 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     assert r.k_source == "db+turn" and np.allclose(r.K_hat[0, 0], fx)
     # what the report says: the database refused alone, a turn before the run, both kinds of views
     assert "do not determine K" in cal["events"][1]["reason"]
-    assert cal["turn_s"] > 0 and -cal["turn_s"] <= cal["accepted_t_s"] < 0 and cal["n_replans"] == 0
+    turn_s = cal["turn_s"]
+    assert turn_s > 0 and 0 < cal["accepted_t_s"] < turn_s and cal["n_replans"] == 0
     views = cal["views"]
     assert views["path_views"] >= 4 and views["database_images"] >= 4
     assert views["path_views"] <= views["path_views_kept"] and views["database_images"] <= len(
         views["database_image_ids"])
     assert cal["K_final_std_px"][0] < 0.01 * fx and "turn" in cal["note"] and "database" in cal["note"]
     assert read_calibrated_K(copy) is None                                   # the database is not written
+
+    # --- the log: the turn, then the relay run, on one timeline (truth: the simulator's poses)
+    log = read_run_log(path)
+    goal6, disp = demo_poses()
+    T_goal = pose_from_6(goal6, "goal")
+    T_start = T_goal @ pose_from_6(disp, "displacement")
+    n_turn, p = cal["turn"]["steps"], cal["turn"]["tracked_points"]
+    assert log.step_status[:n_turn] == (TURN_STATUS,) * n_turn and TURN_STATUS not in log.step_status[n_turn:]
+    assert log.steps == n_turn + len(r.servo.t_s) == m.iterations
+    assert np.allclose(log.T_world_cam[0], T_start, atol=1e-9)               # the episode's start pose
+    c = log.T_world_cam[:, :3, 3]
+    assert np.linalg.norm(c[: n_turn + 1] - c[0], axis=1).max() < 2e-3       # a turn about the centre
+    turned = [np.degrees(np.arccos(np.clip((np.trace(T_start[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+              for T in log.T_world_cam[:n_turn]]
+    assert max(turned) > 3.0                                                 # ... and a turn
+    # the turn's steps: its own points measured (the first p features, no goal), no reference
+    assert np.isnan(log.s_goal_px[:p]).all() and np.isfinite(log.s_goal_px[p:]).any()
+    assert np.isfinite(log.s_px[0, :p]).all()
+    assert np.isnan(log.s_star_px[:n_turn]).all() and np.isnan(log.s_px[:n_turn, p:]).all()
+    assert np.isnan(log.s_px[n_turn:, :p]).all()
+    err = np.linalg.norm(log.s_px[:n_turn, :p] - log.s_true_px[:n_turn, :p], axis=-1)
+    assert np.isfinite(err).sum() > 0.5 * n_turn * p and np.nanmedian(err) < 0.1, np.nanmedian(err)
+    assert log.topic("/camera/image/compressed").count == log.steps          # every step's image
+    # the relay run starts at the turn's end time, where the turn's last command took the camera
+    assert log.t_s[n_turn] == pytest.approx(turn_s) and log.t_s[n_turn - 1] < turn_s
+    T_end = log.T_world_cam[n_turn - 1] @ se3_exp(np.r_[log.v_cam[n_turn - 1], log.w_cam[n_turn - 1]],
+                                                    turn_s - log.t_s[n_turn - 1])
+    assert np.allclose(log.T_world_cam[n_turn], T_end, atol=1e-9)
+    assert np.allclose(log.T_world_cam[n_turn:], r.servo.T_world_cam, atol=1e-9)
+    assert log.plan_start_s == pytest.approx((turn_s,)) and log.planned_t_s[0] == pytest.approx(turn_s)
+    assert np.linalg.norm(log.T_world_cam[-1, :3, 3] - T_goal[:3, 3]) < 1e-3  # on the true goal
+    # the K events: the log's report is the result's, in time order, inside the logged run
+    assert log.calibration == json.loads(json.dumps(cal))
+    t_ev = [e["t_s"] for e in cal["events"]]
+    assert t_ev == sorted(t_ev) and log.t_s[0] <= t_ev[0] and t_ev[-1] <= log.t_s[-1]
+    assert t_ev[-1] == pytest.approx(turn_s) and cal["events"][-1]["event"] == "accepted"
+    # the metrics: the whole run's (the turn's time and path included), tracking the relay plan's
+    assert m.sim_time_s == pytest.approx(turn_s + r.servo.t_s[-1])
+    path_turn = np.linalg.norm(np.diff(c[: n_turn + 1], axis=0), axis=1).sum()
+    assert path_turn == pytest.approx(cal["turn"]["path_length_m"])
+    assert m.path_length_m == pytest.approx(path_turn + np.linalg.norm(np.diff(c[n_turn:], axis=0), axis=1).sum())
+    sv = r.servo   # the relay servo alone: the turn adds nothing to the tracking error (no reference)
+    relay_only = compute_run_metrics(sv.t_s, sv.T_world_cam[:, :3, 3], sv.T_world_cam[:, :3, :3], sv.s_px,
+                                     sv.s_star_px, log.s_goal_px[p:], T_goal, log.width, log.height,
+                                     status=m.status, controller=m.controller, features=m.features)
+    assert m.max_tracking_error_px == pytest.approx(relay_only.max_tracking_error_px)
+    assert m.final_error_px == pytest.approx(relay_only.final_error_px)
+    rev = review_log(path)
+    assert rev.metrics.to_dict() == pytest.approx(m.to_dict()) and log.logged_metrics == pytest.approx(m.to_dict())
+    text = format_review(rev)
+    line = next(ln for ln in text.splitlines() if ln.startswith("  turn "))
+    assert "calibrating turn" in line and f"t 0.00-{turn_s:.2f} s" in line and f"{n_turn} steps" in line
+    assert "accepted" in text and "K (" in text
 
 
 def test_the_turn_alone_ends_at_rest_off_its_start_image_without_a_plan():

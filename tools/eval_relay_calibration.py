@@ -88,7 +88,8 @@ def _turns(db_dir: Path, seed: int, k_error: float, mode: str) -> list[dict]:
         setup = RelayTurnSetup(ep, db, ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max), cfg.dt_s)
         for name, G in (("turn and database", views.G_view_query), ("turn alone", np.zeros((0, 3, 3)))):
             t0 = time.perf_counter()
-            ctrl, turn_s, _ = _run_turn(setup, K_user, G, mode)
+            done = _run_turn(setup, K_user, G, mode)
+            ctrl, turn_s = done.controller, done.turn_s
             row = {"views": name, "seed": seed, "mode": mode, "database_views_given": len(G),
                    "database_links_s": t_links if len(G) else 0.0, "turn_s": turn_s,
                    "accepted_after_s": ctrl.accepted_t_s, "turn_views_kept": len(ctrl.G_views),
@@ -129,7 +130,9 @@ def _relay_run(db_dir: Path, seed: int, k_error: float, mode: str) -> dict:
     return {"seed": seed, "mode": mode, "off_status": off.metrics.status, "status": m.status, "k_source": r.k_source,
             "final_position_error_m": m.final_position_error_m, "final_rotation_error_deg": m.final_rotation_error_deg,
             "max_tracking_error_px": m.max_tracking_error_px, "K_final_px": cal.get("K_final_px"),
-            "turn_s": cal.get("turn_s"), "views": cal.get("views"), "note": cal.get("note"), "wall_s_both_runs": wall}
+            "turn_s": cal.get("turn_s"), "turn": cal.get("turn"), "sim_time_s": m.sim_time_s,
+            "path_length_m": m.path_length_m, "views": cal.get("views"), "note": cal.get("note"),
+            "wall_s_both_runs": wall}
 
 
 def main(argv=None) -> int:

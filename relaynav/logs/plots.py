@@ -281,7 +281,10 @@ def feature_sources(log: RunLog) -> tuple[np.ndarray, np.ndarray, list[str]] | N
     last = ids[-1]
     labels = ["start image" if r == 0 else "goal image" if r == last else f"relay image {r}" for r in ids]
     if log.planned_t_s is not None and len(log.planned_t_s):
-        t = t * float(log.planned_t_s[-1])  # normalized plan time to seconds
+        # normalized plan time to seconds (a plan may start after the run's start: a relay
+        # run's after its calibrating turn)
+        t0 = float(log.planned_t_s[0])
+        t = t0 + t * (float(log.planned_t_s[-1]) - t0)
     return t, n, labels
 
 

@@ -10,11 +10,17 @@ import json
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from relaynav.errors import InputError
 from relaynav.logs.reader import RunLog, read_run_log
 from relaynav.metrics import RunMetrics
 
-__all__ = ["RunReview", "review_log", "review_to_dict", "format_review"]
+__all__ = ["TURN_STATUS", "RunReview", "calibrating_turn", "review_log", "review_to_dict", "format_review"]
+
+#: the status of the steps of a calibrating turn logged before a relay run's servo
+#: (:mod:`relaynav.tasks.relay_calibration`): the log's first steps
+TURN_STATUS = "calibrating_turn"
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +42,46 @@ def review_log(path) -> RunReview:
         return RunReview(log, log.compute_metrics(), None)
     except InputError as exc:
         return RunReview(log, None, str(exc))
+
+
+def calibrating_turn(log: RunLog) -> dict | None:
+    """The calibrating turn a run made before its servo, from the log alone (its steps are
+    the first ones, of status :data:`TURN_STATUS`); None for a run without one.
+
+    Returns ``steps`` and ``servo_steps``; ``t_start_s``, ``t_end_s`` (the servo's first
+    step, where the turn ended; the last step if the run ended in the turn); ``run_time_s``;
+    ``path_length_m`` of the turn (to where it ended) and ``run_path_length_m`` of the whole
+    run; ``max_centre_offset_m`` and ``max_rotation_deg`` of the camera from its start
+    during the turn; ``tracked_points`` (the log's first features, those the turn measured:
+    the servo's own come after them).
+    """
+    turning = np.array([st == TURN_STATUS for st in log.step_status], dtype=bool)
+    if not turning.any():
+        return None
+    k = int(np.argmin(turning)) if not turning.all() else len(turning)   # the turn's steps: the first k
+    end = min(k, log.steps - 1)
+    c = log.T_world_cam[:, :3, 3]
+    R = log.T_world_cam[:, :3, :3]
+    cos = (np.einsum("ij,kij->k", R[0], R[: end + 1]) - 1.0) / 2.0      # trace(R0^T Rk)
+    measured = np.flatnonzero(np.isfinite(log.s_px[:k]).all(axis=-1).any(axis=0))
+    return {"steps": k, "servo_steps": int(log.steps - k), "t_start_s": float(log.t_s[0]),
+            "t_end_s": float(log.t_s[end]), "run_time_s": float(log.t_s[-1] - log.t_s[0]),
+            "path_length_m": float(np.linalg.norm(np.diff(c[: end + 1], axis=0), axis=1).sum()),
+            "run_path_length_m": float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()),
+            "max_centre_offset_m": float(np.linalg.norm(c[: end + 1] - c[0], axis=1).max()),
+            "max_rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max()),
+            "tracked_points": int(measured[-1]) + 1 if len(measured) else 0}
+
+
+def _turn_text(turn: dict) -> str:
+    p = turn["tracked_points"]
+    return (f"  turn        a calibrating turn first: t {turn['t_start_s']:.2f}-{turn['t_end_s']:.2f} s, "
+            f"{turn['steps']} steps, its {p} tracked points the features 0-{p - 1} (no goal position); camera "
+            f"centre within {1e3 * turn['max_centre_offset_m']:.1f} mm of its start, turned up to "
+            f"{turn['max_rotation_deg']:.1f} deg; of the run's {turn['run_time_s']:.2f} s and "
+            f"{turn['run_path_length_m']:.4f} m, the turn's {turn['t_end_s'] - turn['t_start_s']:.2f} s and "
+            f"{turn['path_length_m']:.4f} m; then the servo from t {turn['t_end_s']:.2f} s "
+            f"({turn['servo_steps']} steps)")
 
 
 def _json_safe(obj):
@@ -72,6 +118,7 @@ def review_to_dict(review: RunReview) -> dict:
         "config": log.config,
         "plan": log.plan_info,
         "calibration": log.calibration,
+        "turn": calibrating_turn(log),
         "versions": log.versions,
         "metrics": None if review.metrics is None else review.metrics.to_dict(),
         "metrics_error": review.metrics_error,
@@ -121,8 +168,11 @@ def format_review(review: RunReview) -> str:
              f"{len(log.s_goal_px)} features, plan {'yes' if log.planned_T_world_cam is not None else 'no'}",
              f"  duration    {log.duration_s:.3f} s, {log.steps} steps, "
              f"{log.message_count} messages",
-             f"  times       {_time_base(log)}",
-             "  topics"]
+             f"  times       {_time_base(log)}"]
+    turn = calibrating_turn(log)
+    if turn is not None:
+        lines.append(_turn_text(turn))
+    lines.append("  topics")
     width = max((len(t.topic) for t in log.topics), default=10)
     swidth = max((len(t.schema_name) for t in log.topics), default=10)
     for t in log.topics:

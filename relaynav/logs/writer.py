@@ -337,6 +337,18 @@ class RunLogWriter:
         self._check_open()
         self._metadata(S.META_CALIBRATION, {str(k): json.dumps(v, default=to_json_value) for k, v in report.items()})
 
+    def log_note(self, t_s: float, text: str, level: int = 2) -> None:
+        """A line of text on ``/log`` at the run time ``t_s`` (s, >= 0): what a reader of the
+        log should know from then on (e.g. where a calibrating turn ends). ``level``: 1 debug,
+        2 info, 3 warning, 4 error."""
+        self._check_open()
+        if level not in (1, 2, 3, 4):
+            raise InputError(f"log_note level must be 1, 2, 3 or 4, got {level!r}")
+        t_s = float(t_s)
+        if not np.isfinite(t_s) or t_s < 0:
+            raise InputError(f"log_note t_s must be a finite time >= 0, got {t_s}")
+        self._log_text(self._wall_ns(int(round(t_s * 1e9))), level, str(text))
+
     def log_faults(self, t_s: float, step: dict) -> None:
         """Record what the faults did at the step of time ``t_s`` (a
         :class:`relaynav.sim.faults.FaultStep` as a dict) on ``/faults``."""
@@ -353,7 +365,9 @@ class RunLogWriter:
         """Record the planned trajectory (call before the first step), and again for each plan
         that replaces it during the run (a replan: ``t_start_s``, the run time it took over;
         the log keeps every plan, a reader's plan is the last one, the ``relaynav.plan``
-        summary stays the first plan's).
+        summary stays the first plan's). A run's first plan may also start later than its
+        first step (``t_start_s``: a relay run's plan after its calibrating turn); it is
+        then logged at that time, after the steps before it.
 
         Parameters
         ----------
@@ -379,7 +393,6 @@ class RunLogWriter:
         if t_planned_s is not None:
             t_plan = check_array("t_planned_s", t_planned_s, (p,))
         c_plan = T_plan[:, :3, 3]
-        self._planned_c_world = c_plan
         doc = {"T_world_cam": nan_to_null(T_plan),
                "s_star_px": None if s_plan is None else nan_to_null(s_plan),
                "t_s": None if t_plan is None else nan_to_null(t_plan),
@@ -389,7 +402,9 @@ class RunLogWriter:
             self._mcap.attach(create_time=time.time_ns(), log_time=t_ns,
                               name=S.ATTACHMENT_PLAN, media_type="application/json",
                               data=M.dumps(doc))
-        if t_start_s is not None:  # a replan: the summary stays the first plan's
+        first = self._planned_c_world is None
+        self._planned_c_world = c_plan
+        if not first:  # a replan: the summary stays the first plan's
             self._flush()
             return
         info = {"poses": str(p),

@@ -5,7 +5,9 @@ tracks. Everything else is here, written once:
 
 1. :func:`open_episode`: the scene, the simulator, the goal and start renders (with the
    reachability errors a user can act on);
-2. :func:`run_episode`: the MCAP log, the progress bar, the servo loop, the metrics.
+2. :func:`run_episode`: the MCAP log, the progress bar, the servo loop, the metrics;
+   with the steps the camera made before the servo (:class:`PreludeSteps`, a relay run's
+   calibrating turn) first on the same timeline.
 """
 
 from __future__ import annotations
@@ -193,6 +195,73 @@ class LiveView:
     on_ready: object = None
 
 
+@dataclass(frozen=True, eq=False)
+class PreludeSteps:
+    """Steps the camera made before the servo run, with features of their own (a relay run's
+    calibrating turn about the camera centre, :mod:`relaynav.tasks.relay_calibration`).
+
+    :func:`run_episode` logs them first, from t = 0, and the servo run after them: its time
+    t on the log's timeline is ``end_s + t``. Their features are the log's first ``p``
+    features (no goal position, no planned position), the servo's follow them.
+
+    name : in words ("calibrating turn"). status : each step's status in the log.
+    t_s : (m,) times from 0, strictly increasing, all before ``end_s``; end_s : when the
+    prelude ended and the servo started, s. T_world_cam : (m, 4, 4) camera poses;
+    T_world_link6 : (m, 4, 4) the arm's flange or None (free camera). s_px : (m, p, 2) the
+    features measured (NaN: lost). twist_cam : (m, 6) the command, camera frame, m/s and
+    rad/s. q, q_norm : (m, k) joints (rad, and normalized to [-1, 1]) or None.
+    images_rgb : m (H, W, 3) uint8 renders, or None (not kept: no log was written).
+    s_true_px : (m, p, 2) the features' true positions (simulation, EVALUATION ONLY) or None.
+    """
+
+    name: str
+    status: str
+    t_s: np.ndarray
+    end_s: float
+    T_world_cam: np.ndarray
+    T_world_link6: np.ndarray | None
+    s_px: np.ndarray
+    twist_cam: np.ndarray
+    q: np.ndarray | None = None
+    q_norm: np.ndarray | None = None
+    images_rgb: tuple | None = None
+    s_true_px: np.ndarray | None = None
+
+    def __post_init__(self):
+        m = len(self.t_s)
+        if m == 0:
+            raise InputError(f"the {self.name} has no step")
+        if self.s_px.shape[:1] != (m,) or self.T_world_cam.shape != (m, 4, 4) or self.twist_cam.shape != (m, 6):
+            raise InputError(f"the {self.name}'s arrays do not have one row per step ({m}): s_px "
+                             f"{self.s_px.shape}, T_world_cam {self.T_world_cam.shape}, twist_cam {self.twist_cam.shape}")
+        if np.any(np.diff(self.t_s) <= 0) or self.t_s[0] < 0 or not self.end_s > self.t_s[-1]:
+            raise InputError(f"the {self.name}'s times must increase from 0 and end before end_s "
+                             f"({self.t_s[0]:.3f}-{self.t_s[-1]:.3f} s, end_s {self.end_s:.3f} s)")
+
+    @property
+    def steps(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.s_px.shape[1])
+
+
+def _prelude_columns(prelude: PreludeSteps | None, x_px: np.ndarray | None) -> np.ndarray | None:
+    """``x_px`` (..., n, 2) of the servo's features as the log's columns: after the
+    prelude's own features (NaN there); unchanged without a prelude."""
+    if prelude is None or x_px is None:
+        return x_px
+    x_px = np.asarray(x_px, dtype=float)
+    pad = np.full(x_px.shape[:-2] + (prelude.n_points, 2), np.nan)
+    return np.concatenate([pad, x_px], axis=-2)
+
+
+def _servo_columns(prelude: PreludeSteps, x_px: np.ndarray, n: int) -> np.ndarray:
+    """The prelude's features (m, p, 2) as the log's columns: before the servo's ``n`` (NaN there)."""
+    return np.concatenate([np.asarray(x_px, dtype=float), np.full((len(x_px), n, 2), np.nan)], axis=1)
+
+
 #: The nominal run duration the faults are timed on when the law has no plan (IBVS), s.
 NOMINAL_FAULT_DURATION_S = 6.0
 
@@ -257,7 +326,7 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                 plan_end_s: float, max_time_s: float, log_path=None, log: EpisodeLog | None = None,
                 progress: bool = False, render_frames: bool = True,
                 live: LiveView | None = None, truth=None,
-                before_finish=None) -> tuple[ServoResult, RunMetrics]:
+                before_finish=None, prelude: PreludeSteps | None = None) -> tuple[ServoResult, RunMetrics]:
     """Servo from the start pose, logging and showing progress; return the record and metrics.
 
     ``render_frames``: the features need the rendered image (image mode); in ideal mode
@@ -268,6 +337,14 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     (:func:`setup_faults`) and each step's faults go to the log's ``/faults`` topic.
     ``before_finish(writer)``: called with the log's writer after the last step, before the
     file is closed (what only the end of the run knows, e.g. the self-calibration's report).
+
+    ``prelude``: steps the camera made before (:class:`PreludeSteps`), at their own times
+    from 0; the servo starts at ``prelude.end_s`` of the log's timeline, and its steps, its
+    plan (``log.t_plan_s`` are the servo's times, offset here) and its faults are logged at
+    that offset. The metrics are then those of the whole run, the prelude included (time,
+    steps, path length, border margin, measurement errors; the tracking error is the plan's
+    only: a prelude has no reference), as the log's are. The returned record is the servo's,
+    in its own time from 0. Without a prelude nothing changes.
     """
     cfg, sim = ep.cfg, ep.sim
     faults = setup_faults(ep, features, controller, plan_end_s=plan_end_s, log=log, truth=truth) \
@@ -275,6 +352,7 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
     render = sim.render if render_frames else None
     if faults is not None:
         features, controller, render = faults.features, faults.controller, faults.render
+    t0_s = 0.0 if prelude is None else float(prelude.end_s)   # the servo's t = 0 on the log's timeline
     with contextlib.ExitStack() as stack:
         writer = None
         if log is not None and (log_path is not None or live is not None):
@@ -282,7 +360,8 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
 
             writer = stack.enter_context(RunLogWriter(
                 log_path, config=log.config, K=ep.K_true, width=ep.width_px, height=ep.height_px,
-                T_world_goal=ep.T_world_goal, s_goal_px=log.s_goal_px, controller=log.controller,
+                T_world_goal=ep.T_world_goal, s_goal_px=_prelude_columns(prelude, log.s_goal_px),
+                controller=log.controller,
                 features=cfg.features, robot=cfg.robot if ep.has_arm else None,
                 live_port=None if live is None else live.port,
                 live_host="127.0.0.1" if live is None else live.host))
@@ -291,9 +370,12 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                     live.on_ready(writer.live_url)
                 if live.wait_s > 0:
                     writer.wait_for_viewer(live.wait_s)
+            if prelude is not None:
+                _log_prelude(writer, prelude, len(log.s_goal_px), truth is not None)
             if log.T_world_plan is not None:
-                writer.log_plan(log.T_world_plan, log.x_plan_px, t_planned_s=log.t_plan_s,
-                                summary=log.plan_summary or {})
+                t_plan = log.t_plan_s if prelude is None or log.t_plan_s is None else log.t_plan_s + t0_s
+                writer.log_plan(log.T_world_plan, _prelude_columns(prelude, log.x_plan_px), t_planned_s=t_plan,
+                                summary=log.plan_summary or {}, t_start_s=None if prelude is None else t0_s)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -317,15 +399,16 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                 fs = faults.injector.record(t_s, rec["frame"] is not None and faults.features.frame_lost,
                                             None if meas is None else meas.t_measured_s, hidden)
                 if writer is not None:
-                    writer.log_faults(t_s, fs.to_dict())
+                    writer.log_faults(t_s + t0_s, fs.to_dict())
             if writer is None:
                 return
             frame = rec["frame"] if rec["frame"] is not None else sim.render()  # ideal mode: for the log only
-            writer.log_step(t_s, T_world_cam=rec["T_world_cam"],
+            writer.log_step(t_s + t0_s, T_world_cam=rec["T_world_cam"],
                             T_world_link6=sim.T_world_link6() if ep.has_arm else None,
-                            s_px=rec["s_px"], s_star_px=rec["s_star_px"], v_cam=rec["twist_cam"][:3],
+                            s_px=_prelude_columns(prelude, rec["s_px"]),
+                            s_star_px=_prelude_columns(prelude, rec["s_star_px"]), v_cam=rec["twist_cam"][:3],
                             w_cam=rec["twist_cam"][3:], q=rec["q"], q_norm=rec["q_norm"], image_rgb=frame.rgb,
-                            s_true_px=s_true[-1] if truth is not None else None)
+                            s_true_px=_prelude_columns(prelude, s_true[-1]) if truth is not None else None)
 
         sim.set_camera_pose(ep.T_world_start)
         safety = None
@@ -339,12 +422,28 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                         ServoConfig(dt_s=cfg.dt_s, max_time_s=max_time_s, safety=safety),
                         render=render, on_step=on_step, progress=bar,
                         T_world_goal=ep.T_world_goal, plan_end_s=plan_end_s)
-        T = res.T_world_cam
-        metrics = compute_run_metrics(res.t_s, T[:, :3, 3], T[:, :3, :3], res.s_px, res.s_star_px, s_goal_px,
-                                      ep.T_world_goal, ep.width_px, ep.height_px, q_norm=res.q_norm,
+        t, T, s_px, s_star, q_norm = res.t_s, res.T_world_cam, res.s_px, res.s_star_px, res.q_norm
+        s_goal, s_true_all = s_goal_px, (np.stack(s_true) if s_true else None)
+        if prelude is not None:
+            # the whole run: the prelude's steps, then the servo's at its offset, on the log's columns
+            n = np.asarray(s_goal_px).shape[0]
+            t = np.concatenate([prelude.t_s, res.t_s + t0_s])
+            T = np.concatenate([prelude.T_world_cam, res.T_world_cam])
+            s_px = np.concatenate([_servo_columns(prelude, prelude.s_px, n), _prelude_columns(prelude, res.s_px)])
+            s_star = np.concatenate([np.full((prelude.steps, prelude.n_points + n, 2), np.nan),
+                                     _prelude_columns(prelude, res.s_star_px)])
+            q_norm = None if prelude.q_norm is None or res.q_norm is None else np.concatenate([prelude.q_norm,
+                                                                                                res.q_norm])
+            s_goal = _prelude_columns(prelude, s_goal_px)
+            if s_true_all is not None:
+                pre = (np.full((prelude.steps, prelude.n_points, 2), np.nan) if prelude.s_true_px is None
+                       else prelude.s_true_px)
+                s_true_all = np.concatenate([_servo_columns(prelude, pre, n), _prelude_columns(prelude, s_true_all)])
+        metrics = compute_run_metrics(t, T[:, :3, 3], T[:, :3, :3], s_px, s_star, s_goal,
+                                      ep.T_world_goal, ep.width_px, ep.height_px, q_norm=q_norm,
                                       status=res.status, controller=controller_name, features=cfg.features)
         if truth is not None and s_true:
-            te = truth_errors(res.s_px, res.s_star_px, np.stack(s_true))
+            te = truth_errors(s_px, s_star, s_true_all)
             metrics = dataclasses.replace(
                 metrics, measurement_error_median_px=te.measurement_median_px,
                 measurement_error_max_px=te.measurement_max_px, true_tracking_error_median_px=te.tracking_median_px,
@@ -352,9 +451,35 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
         if writer is not None:
             if before_finish is not None:
                 before_finish(writer)  # what only the end of the run knows, written before the file closes
-            writer.finish(res.status, metrics, detail=res.message)
+            detail = res.message if prelude is None else (
+                f"{res.message} (times from the {prelude.name}'s end, t = {t0_s:.2f} s of the log)")
+            writer.finish(res.status, metrics, detail=detail)
     return res, metrics
 
 
-__all__ = ["Episode", "EpisodeLog", "FaultSetup", "FreeCamera", "LiveView", "no_run_metrics", "open_episode",
-           "plane_distance_m", "run_episode", "setup_faults", "task_poses"]
+def _log_prelude(writer, prelude: PreludeSteps, n: int, with_truth: bool) -> None:
+    """The prelude's steps (its features the log's first columns, before the servo's ``n``),
+    with a note at its start and end on ``/log``."""
+    p = prelude.n_points
+    writer.log_note(0.0, f"{prelude.name}: {prelude.steps} steps, its {p} tracked points are the log's "
+                         f"features 0-{p - 1} (no goal, no planned position); the servo from t = "
+                         f"{prelude.end_s:.2f} s")
+    s_px = _servo_columns(prelude, prelude.s_px, n)
+    s_true = None
+    if with_truth:   # every step or none has true positions (the reader keeps them only then)
+        pre = np.full(prelude.s_px.shape, np.nan) if prelude.s_true_px is None else prelude.s_true_px
+        s_true = _servo_columns(prelude, pre, n)
+    for k in range(prelude.steps):
+        tw = prelude.twist_cam[k]
+        writer.log_step(prelude.t_s[k], T_world_cam=prelude.T_world_cam[k],
+                        T_world_link6=None if prelude.T_world_link6 is None else prelude.T_world_link6[k],
+                        s_px=s_px[k], s_star_px=None, v_cam=tw[:3], w_cam=tw[3:],
+                        q=None if prelude.q is None else prelude.q[k],
+                        q_norm=None if prelude.q_norm is None else prelude.q_norm[k],
+                        image_rgb=None if prelude.images_rgb is None else prelude.images_rgb[k],
+                        status=prelude.status, s_true_px=None if s_true is None else s_true[k])
+    writer.log_note(prelude.end_s, f"{prelude.name} over at t = {prelude.end_s:.2f} s: the servo starts")
+
+
+__all__ = ["Episode", "EpisodeLog", "FaultSetup", "FreeCamera", "LiveView", "PreludeSteps", "no_run_metrics",
+           "open_episode", "plane_distance_m", "run_episode", "setup_faults", "task_poses"]

@@ -42,7 +42,10 @@ class RelayTaskResult:
     """A relay run: the metrics of ``relaynav run --json`` plus the chain's figures.
 
     ``plan``: the plan the servo followed (None without one); ``relay_ids``: the database
-    ids of its relay images, in the chain's order (start and goal excluded).
+    ids of its relay images, in the chain's order (start and goal excluded). After a
+    calibrating turn (``calibration["turn"]``) the metrics are the whole run's, the turn
+    included (its time, steps and path; the tracking error is the relay plan's), as the
+    log's; ``servo`` is the relay servo's record alone, in its own time from the turn's end.
     """
 
     metrics: RunMetrics
@@ -262,7 +265,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             goal = load_goal_image(cfg.goal_image, db, db_dir)   # localized in the database
         ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height, goal=goal)
         K_hat, used = controller_intrinsics(cfg, ep.K_true)
-        calibration, db_cal = None, None
+        calibration, db_cal, turn = None, None, None
         if cfg.calibrate_on_the_way != "off":
             # The user does not trust their K: the database's views determine it before the
             # run, or, where they do not, a calibrating turn's views and the database's
@@ -270,10 +273,13 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             # (relaynav.tasks.relay_calibration).
             from relaynav.tasks.relay_calibration import RelayTurnSetup, relay_intrinsics
 
+            # The turn's steps go first into the run's log and metrics, its renders kept only
+            # for a log.
             chosen = relay_intrinsics(cfg.calibrate_on_the_way, K_hat, db_dir, turn=RelayTurnSetup(
-                ep, db, ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max), cfg.dt_s))
+                ep, db, ServoGains(gain=cfg.gain, v_max=cfg.v_max, w_max=cfg.w_max), cfg.dt_s,
+                keep_images=log_path is not None or live is not None))
             K_hat, used, calibration = chosen.K, chosen.source, chosen.report
-            db_cal = chosen.database_calibration
+            db_cal, turn = chosen.database_calibration, chosen.turn
             ep = chosen.episode or ep
         if used in ("db", "db+turn"):
             from relaynav.database.calibrate import read_calibrated_K
@@ -353,6 +359,9 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         duration = plan.duration(cfg.plan_v_max, cfg.plan_w_max)
         ctrl, feats, diagnostics, summary = _servo_parts(cfg, plan, K_hat, gains, duration, relay_imgs, start_rgb,
                                                          relays, d_hat)
+        if turn is not None and "segment_times_s" in summary:
+            # the log's timeline: the relay run starts at the turn's end
+            summary = {**summary, "segment_times_s": [turn.end_s + t for t in summary["segment_times_s"]]}
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "db": str(db_dir), "k_source_used": used,
                                  **({} if goal is None else {"goal_pose_source": goal.pose_source}),
                                  "relays": relays, "chain": chain_info},
@@ -363,7 +372,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
         res, metrics = run_episode(ep, feats, ctrl, s_goal_px=ctrl.s_goal_px, controller_name=RELAY_CONTROLLER,
                                    plan_end_s=duration, max_time_s=max(cfg.max_time_s, duration + 10),
                                    log_path=log_path, log=log, progress=progress, live=live,
-                                   truth=truth,
+                                   truth=truth, prelude=turn,
                                    before_finish=(None if calibration is None else
                                                   (lambda writer: writer.log_calibration(calibration))))
         if cfg.relay_path == "optimal":

@@ -43,10 +43,15 @@ gives f to a few tenths of a percent.
 The choice is reported as an :class:`~relaynav.tasks.self_calibrating.OnlineCalibrationReport`
 (``relaynav run --json``'s ``calibration``, the log's ``relaynav.calibration``) with a
 ``views`` entry (the database images and pairs, the start links and the turn's views the
-estimate used, their inliers) and ``turn_s``. Times of events before the run are negative
-(the turn ends at t = 0, where the relay run's clock starts); the relay plan is made once,
-with the final K, so nothing is replanned. The turn's steps are not in the run's log (it
-records the relay servo from t = 0) and not in its metrics (path length, tracking).
+estimate used, their inliers), ``turn_s`` and, after a turn, ``turn`` (its steps, tracked
+points and path length). The run has one timeline: the turn from t = 0 to ``turn_s``, the
+relay run after it (its plan made once, at ``turn_s``, with the final K, so nothing is
+replanned); the events are at their times on it. The turn's steps
+(:class:`~relaynav.tasks.episode.PreludeSteps`: the simulator's camera poses, the start
+image's points it tracked, its commands, the renders when a log is written) go first into
+the run's log and metrics (:func:`~relaynav.tasks.episode.run_episode`): its time and path
+length count in the run's, its points are the log's first features (no goal position), its
+steps' status ``calibrating_turn``; the tracking error is the relay plan's alone.
 """
 
 from __future__ import annotations
@@ -57,10 +62,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from relaynav.errors import DegenerateGeometryError, InputError
+from relaynav.logs.review import TURN_STATUS
 from relaynav.tasks.self_calibrating import (CalibrationEvent, OnlineCalibrationReport, OnlineCalibrationSettings,
                                              SelfCalibratingController, k_params)
 
-__all__ = ["DatabaseViews", "RelayIntrinsics", "RelayTurnSetup", "database_views_to_image", "relay_intrinsics"]
+__all__ = ["CalibratingTurn", "DatabaseViews", "RelayIntrinsics", "RelayTurnSetup", "TURN_STATUS",
+           "database_views_to_image", "relay_intrinsics"]
 
 #: the database's views are chained to the start image through at most this many links (its
 #: link to a database image, then the database's pairs): ``relaynav db calibrate`` keeps its
@@ -75,6 +82,7 @@ MAX_START_LINKS = 6
 MAX_DB_VIEWS = 24
 
 
+
 @dataclass(frozen=True)
 class RelayIntrinsics:
     """``K`` (3, 3) the relay run plans and servoes with; ``source``: "db" (the database's
@@ -83,13 +91,15 @@ class RelayIntrinsics:
     ``database_calibration``: the :class:`~relaynav.database.calibrate.DatabaseCalibration`
     the K came from or was checked with (its ``K_nominal`` is the database's camera; None
     when the user's K was kept); ``episode``: the episode to run the relay servo in, its start
-    at the turn's end (None: no turn, the original start)."""
+    at the turn's end (None: no turn, the original start); ``turn``: the turn's steps
+    (:class:`~relaynav.tasks.episode.PreludeSteps`, for the run's log and metrics; None: no turn)."""
 
     K: np.ndarray
     source: str
     report: dict
     database_calibration: object = None
     episode: object = None
+    turn: object = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,13 +108,29 @@ class RelayTurnSetup:
     (:class:`~relaynav.tasks.episode.Episode`, camera at its start), the open ``db``
     (:class:`~relaynav.database.ImageDatabase`), the servo's ``gains`` (its angular speed
     limit times ``settings.excursion_speed`` is the turn's speed), the loop's ``period_s``,
-    the ``settings`` of the turn and its estimates."""
+    the ``settings`` of the turn and its estimates; ``keep_images``: keep the turn's renders
+    (for the run's log; without a log they are not needed)."""
 
     episode: object
     db: object
     gains: object
     period_s: float
     settings: OnlineCalibrationSettings = dataclasses.field(default_factory=OnlineCalibrationSettings)
+    keep_images: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class CalibratingTurn:
+    """A calibrating turn before a relay run: the turn's ``controller``
+    (:class:`~relaynav.tasks.self_calibrating.SelfCalibratingController`), ``turn_s`` (when
+    it ended, s from its start: the relay run starts there), the ``episode`` at its end (the
+    camera there, its image the relay run's start image) and its ``steps``
+    (:class:`~relaynav.tasks.episode.PreludeSteps`)."""
+
+    controller: object
+    turn_s: float
+    episode: object
+    steps: object
 
 
 @dataclass(frozen=True)
@@ -259,11 +285,15 @@ class _StartView:
         return self._x
 
 
-def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode: str, max_turn_s: float = 60.0):
-    """Turn the camera (the calibrating turn alone) from the episode's start; ``(controller, turn_s,
-    episode at the turn's end)``. The points are a grid of the start image tracked by
+def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode: str,
+              max_turn_s: float = 60.0) -> CalibratingTurn:
+    """Turn the camera (the calibrating turn alone) from the episode's start, recording every
+    step whose command was applied (the step at which the turn is over is the relay run's
+    first: same time, same pose). The points are a grid of the start image tracked by
     warp-and-align against it (:class:`relaynav.features.alignment.WarpAlignTracker`)."""
     from relaynav.features.alignment import WarpAlignTracker, grid_points, to_gray
+    from relaynav.tasks.episode import PreludeSteps
+    from relaynav.tasks.groundtruth import FeatureTruth, points_from_depth
 
     ep = setup.episode
     start = ep.start_frame.rgb
@@ -279,18 +309,53 @@ def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode
         plan_v_max=setup.gains.v_max, plan_w_max=setup.gains.w_max, gains=setup.gains, period_s=setup.period_s,
         full_excursion=mode == "explore", settings=setup.settings, mode=mode, name="calibrating-turn",
         extra_views=list(G_db), turn_only=True)
+    # EVALUATION ONLY (the log's true positions): the grid's points on the scene, through the
+    # start view's rendered depth; the turn never sees them
+    truth = FeatureTruth(points_from_depth(ep.K_true, ep.T_world_start, ep.start_frame.depth_m, x),
+                         ep.K_true, ep.width_px, ep.height_px)
     robot, t = ep.robot, 0.0
+    rec = {k: [] for k in ("t", "T", "link6", "s", "tw", "q", "qn", "rgb", "true")}
     ep.sim.set_camera_pose(ep.T_world_start)
     while t <= max_turn_s:
-        s, valid = tracker.measure(robot.T_world_cam(), ep.sim.render(), t_s=t)
+        T = np.array(robot.T_world_cam())
+        frame = ep.sim.render()
+        s, valid = tracker.measure(T, frame, t_s=t)
         out = ctrl.command(t, s, valid)
         if ctrl.turn_over:
             break
+        qn = robot.normalized_joints()
+        for key, val in (("t", t), ("T", T), ("link6", ep.sim.T_world_link6() if ep.has_arm else None),
+                         ("s", np.where(np.asarray(valid, bool)[:, None], s, np.nan)), ("tw", out.twist_cam),
+                         ("q", None if qn is None else ep.sim.joint_positions()), ("qn", qn),
+                         ("rgb", frame.rgb if setup.keep_images else None),
+                         ("true", truth.true_positions(T, frame.depth_m))):
+            rec[key].append(val)
         robot.apply_camera_twist(out.twist_cam, setup.period_s)
         t += setup.period_s
     T_end = np.array(robot.T_world_cam())
     ep_end = dataclasses.replace(ep, T_world_start=T_end, start_frame=ep.sim.render())
-    return ctrl, t, ep_end
+
+    def stack(key):
+        return None if not rec[key] or rec[key][0] is None else np.array(rec[key], dtype=float)
+
+    steps = PreludeSteps(
+        name="calibrating turn", status=TURN_STATUS, t_s=np.array(rec["t"]), end_s=float(t),
+        T_world_cam=stack("T"), T_world_link6=stack("link6"), s_px=stack("s"), twist_cam=stack("tw"),
+        q=stack("q"), q_norm=stack("qn"), images_rgb=tuple(rec["rgb"]) if setup.keep_images else None,
+        s_true_px=stack("true")) if rec["t"] else None
+    return CalibratingTurn(ctrl, float(t), ep_end, steps)
+
+
+def _turn_summary(turn: CalibratingTurn) -> dict:
+    """The report's ``turn``: where it is in the run's log and what the camera did."""
+    st = turn.steps
+    if st is None:
+        return {"t_start_s": 0.0, "t_end_s": turn.turn_s, "steps": 0, "tracked_points": 0, "path_length_m": 0.0}
+    c = np.vstack([st.T_world_cam[:, :3, 3], turn.episode.T_world_start[None, :3, 3]])
+    return {"t_start_s": 0.0, "t_end_s": turn.turn_s, "steps": st.steps, "tracked_points": st.n_points,
+            "path_length_m": float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()),
+            "log": f"the log's first {st.steps} steps (status {TURN_STATUS}) and its features "
+                   f"0-{st.n_points - 1}, the relay run from t = {turn.turn_s:.2f} s"}
 
 
 def _event(t_s, event, K, std, n_views, reason) -> dict:
@@ -299,7 +364,7 @@ def _event(t_s, event, K, std, n_views, reason) -> dict:
 
 
 def _report(mode, K_user, K, std, events, note, *, accepted_t_s, n_estimates, n_refused, n_views_kept=0,
-            views=None, turn_s=0.0) -> dict:
+            views=None, turn_s=0.0, turn=None) -> dict:
     rep = OnlineCalibrationReport(
         mode=mode, K_user_px=k_params(K_user), K_final_px=k_params(K),
         K_final_std_px=None if std is None else tuple(float(s) for s in std), accepted_t_s=accepted_t_s,
@@ -308,6 +373,8 @@ def _report(mode, K_user, K, std, events, note, *, accepted_t_s, n_estimates, n_
     rep["events"] = list(events)
     rep["views"] = views or {}
     rep["turn_s"] = float(turn_s)
+    if turn is not None:
+        rep["turn"] = turn
     return rep
 
 
@@ -365,14 +432,14 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
     except DegenerateGeometryError as exc:
         dbv, G_db, db_msg = None, np.zeros((0, 3, 3)), f"no database view in the estimate: {exc}"
     K_start = cal.K if cal is not None else K_user
-    ctrl, turn_s, ep_end = _run_turn(turn, K_start, G_db, mode)
+    done = _run_turn(turn, K_start, G_db, mode)
+    ctrl, turn_s, ep_end, steps, turn_info = done.controller, done.turn_s, done.episode, done.steps, _turn_summary(done)
     why_turn = (("explore: " if mode == "explore" else "") + (db_why if not good else db_why + " (within the bound)")
                 + "; the camera turns about its centre and K is estimated from the turn's views and the "
                   "database's together")
-    # the database's self-calibration was tried before the turn, which ends at t = 0
-    events = [{**start, "t_s": -turn_s}, {**_with_reason(db_event, why_turn), "t_s": -turn_s}]
-    for e in ctrl.events:
-        events.append({**e.to_dict(), "t_s": e.t_s - turn_s})
+    # one timeline: the database's self-calibration tried before the turn (t = 0), the
+    # turn's events at their times, the relay plan made at its end (turn_s)
+    events = [start, _with_reason(db_event, why_turn)] + [e.to_dict() for e in ctrl.events]
     acc = ctrl.last_estimate if ctrl.accepted_t_s is not None else None
     views = {"reference": "the start image", "database_images_given": len(G_db), "path_views_kept": len(ctrl.G_views),
              "database": db_msg}
@@ -392,28 +459,29 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
                                     message=res.message)
         note = (f"K from a calibrating turn ({turn_s:.1f} s, {views['path_views']} of its views) and "
                 f"{views['database_images']} database views together, before the run")
-        final = _event(0.0, "accepted", K, std, res.n_views,
+        final = _event(turn_s, "accepted", K, std, res.n_views,
                        f"the relay plan is made with the joint estimate of {views['path_views']} turn views and "
                        f"{views['database_images']} database views (of {len(G_db)}), reference the start image")
         return RelayIntrinsics(K, "db+turn", _report(
-            mode, K_user, K, std, events + [final], note, accepted_t_s=ctrl.accepted_t_s - turn_s,
+            mode, K_user, K, std, events + [final], note, accepted_t_s=ctrl.accepted_t_s,
             n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused + (cal is None),
-            n_views_kept=len(ctrl.G_views), views=views, turn_s=turn_s), joint, ep_end)
+            n_views_kept=len(ctrl.G_views), views=views, turn_s=turn_s, turn=turn_info), joint, ep_end, steps)
     refusal = ctrl.last_refusal.split(";")[0] if ctrl.last_refusal else "too few views"
     if cal is not None:
         note = (f"the turn's and the database's views together did not determine K better ({refusal}): the "
                 f"database's own estimate is used (1-sigma {100 * rel:.2g} % of f)")
-        final = _event(0.0, "accepted", cal.K, cal.std_px, cal.n_views, note)
+        final = _event(turn_s, "accepted", cal.K, cal.std_px, cal.n_views, note)
         return RelayIntrinsics(cal.K, "db", _report(
-            mode, K_user, cal.K, cal.std_px, events + [final], note, accepted_t_s=0.0,
+            mode, K_user, cal.K, cal.std_px, events + [final], note, accepted_t_s=turn_s,
             n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused, n_views_kept=len(ctrl.G_views),
-            views={**views, "database_images": cal.n_views, "path_views": 0}, turn_s=turn_s), cal, ep_end)
+            views={**views, "database_images": cal.n_views, "path_views": 0}, turn_s=turn_s, turn=turn_info), cal,
+            ep_end, steps)
     note = f"the user's K kept: the turn's and the database's views together do not determine K ({refusal})"
-    final = _event(0.0, "kept_user_K", K_user, None, 0, note)
+    final = _event(turn_s, "kept_user_K", K_user, None, 0, note)
     return RelayIntrinsics(K_user, "user", _report(
         mode, K_user, K_user, None, events + [final], note, accepted_t_s=None, n_estimates=ctrl.n_estimates + 1,
         n_refused=ctrl.n_refused + 1, n_views_kept=len(ctrl.G_views),
-        views={**views, "database_images": 0, "path_views": 0}, turn_s=turn_s), None, ep_end)
+        views={**views, "database_images": 0, "path_views": 0}, turn_s=turn_s, turn=turn_info), None, ep_end, steps)
 
 
 def _with_reason(event: dict, reason: str) -> dict:
