@@ -256,3 +256,68 @@ def test_a_replan_is_logged_and_read_back_as_the_runs_plan(tmp_path, run):
     one = tmp_path / "one.mcap"
     write_synthetic_log(one, run, images=False)
     assert read_run_log(one).plan_start_s == (0.0,)
+
+
+def test_a_calibrating_turn_before_the_servo_is_named_with_its_share_of_the_run(tmp_path, capsys, run):
+    """A log whose first steps are a turn about the camera centre (status calibrating_turn,
+    4 points of its own, no goal for them) and then the servo (its plan starting at the
+    turn's end): the review names the turn, its times, steps, points, how far it turned
+    (12 deg, by construction) and its share of the run's time and path; the metrics are
+    the whole run's, the tracking error the plan's alone. A log without a turn has none."""
+    from relaynav.geometry.camera import make_pose
+    from relaynav.logs import read_run_log
+    from relaynav.logs.review import TURN_STATUS, calibrating_turn, format_review, review_log, review_to_dict
+
+    dt, angles = 0.05, np.deg2rad([0.0, 4.0, 8.0, 12.0, 8.0, 4.0])
+    t0 = dt * len(angles)                                        # the servo's first step: back at the start
+    t_servo = run.t_s - run.t_s[0]                               # the servo's own times, from 0
+    T0 = run.T_world_cam[0]
+    p, n = 4, run.s_goal_px.shape[0]
+    pad = np.full((p, 2), np.nan)
+    path = tmp_path / "turn.mcap"
+    writer = RunLogWriter(path, config={"controller": run.controller}, K=run.K, width=run.width, height=run.height,
+                          T_world_goal=run.T_world_goal, s_goal_px=np.vstack([pad, run.s_goal_px]),
+                          controller=run.controller, features=run.features)
+    for k, a in enumerate(angles):                                # about the optical axis, centre fixed
+        Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        s_turn = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 150.0], [100.0, 150.0]]) + k
+        writer.log_step(k * dt, T_world_cam=make_pose(T0[:3, :3] @ Rz, T0[:3, 3]),
+                        s_px=np.vstack([s_turn, np.full((n, 2), np.nan)]), v_cam=np.zeros(3),
+                        w_cam=np.zeros(3), status=TURN_STATUS)
+    writer.log_plan(run.T_world_cam_planned, np.concatenate([np.full((run.steps, p, 2), np.nan), run.s_star_px], 1),
+                    t_planned_s=t0 + t_servo, summary={"criterion": "straight line"}, t_start_s=t0)
+    for k in range(run.steps):
+        writer.log_step(t0 + t_servo[k], T_world_cam=run.T_world_cam[k], s_px=np.vstack([pad, run.s_px[k]]),
+                        s_star_px=np.vstack([pad, run.s_star_px[k]]), v_cam=run.v_cam[k], w_cam=run.w_cam[k])
+    writer.finish("converged")
+
+    log = read_run_log(path)
+    assert log.plan_start_s == (t0,) and log.plan_info["criterion"] == "straight line"   # the first plan, later
+    turn = calibrating_turn(log)
+    c = run.T_world_cam[:, :3, 3]
+    run_path = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
+    assert turn["steps"] == len(angles) and turn["servo_steps"] == run.steps and turn["tracked_points"] == p
+    assert turn["t_start_s"] == 0.0 and turn["t_end_s"] == pytest.approx(t0)
+    assert turn["max_rotation_deg"] == pytest.approx(12.0) and turn["max_centre_offset_m"] < 1e-12
+    assert turn["path_length_m"] < 1e-12 and turn["run_path_length_m"] == pytest.approx(run_path)
+    assert turn["run_time_s"] == pytest.approx(t0 + t_servo[-1])
+    servo_only = compute_run_metrics(
+        t_servo, c, run.T_world_cam[:, :3, :3], run.s_px, run.s_star_px, run.s_goal_px, run.T_world_goal,
+        run.width, run.height, status="converged", controller=run.controller, features=run.features)
+    rev = review_log(path)
+    assert rev.metrics.sim_time_s == pytest.approx(t0 + t_servo[-1]) and rev.metrics.iterations == log.steps
+    assert rev.metrics.path_length_m == pytest.approx(run_path)
+    for key in ("max_tracking_error_px", "final_error_px", "final_position_error_m"):
+        assert getattr(rev.metrics, key) == pytest.approx(getattr(servo_only, key)), key
+    assert review_to_dict(rev)["turn"] == pytest.approx(turn)
+    line = next(ln for ln in format_review(rev).splitlines() if ln.startswith("  turn "))
+    assert "a calibrating turn first: t 0.00-0.30 s, 6 steps" in line and "features 0-3" in line
+    assert "turned up to 12.0 deg" in line and "then the servo from t 0.30 s (30 steps)" in line
+    code, out, _ = _cli(capsys, "review", str(path), "--json")
+    assert code == 0 and json.loads(out)["turn"]["steps"] == len(angles)
+
+    plain = tmp_path / "plain.mcap"
+    write_synthetic_log(plain, run, images=False)
+    rev = review_log(plain)
+    assert calibrating_turn(rev.log) is None and review_to_dict(rev)["turn"] is None
+    assert not any(ln.startswith("  turn ") for ln in format_review(rev).splitlines())
