@@ -77,10 +77,10 @@ def _turn_text(turn: dict) -> str:
     p = turn["tracked_points"]
     return (f"  turn        a calibrating turn first: t {turn['t_start_s']:.2f}-{turn['t_end_s']:.2f} s, "
             f"{turn['steps']} steps, its {p} tracked points the features 0-{p - 1} (no goal position); camera "
-            f"centre within {1e3 * turn['max_centre_offset_m']:.1f} mm of its start, turned up to "
+            f"centre within {1e3 * turn['max_centre_offset_m']:.2g} mm of its start, turned up to "
             f"{turn['max_rotation_deg']:.1f} deg; of the run's {turn['run_time_s']:.2f} s and "
-            f"{turn['run_path_length_m']:.4f} m, the turn's {turn['t_end_s'] - turn['t_start_s']:.2f} s and "
-            f"{turn['path_length_m']:.4f} m; then the servo from t {turn['t_end_s']:.2f} s "
+            f"{turn['run_path_length_m']:.4g} m, the turn's {turn['t_end_s'] - turn['t_start_s']:.2f} s and "
+            f"{turn['path_length_m']:.3g} m; then the servo from t {turn['t_end_s']:.2f} s "
             f"({turn['servo_steps']} steps)")
 
 

@@ -247,7 +247,7 @@ class PreludeSteps:
         return int(self.s_px.shape[1])
 
 
-def _prelude_columns(prelude: PreludeSteps | None, x_px: np.ndarray | None) -> np.ndarray | None:
+def _servo_in_log(prelude: PreludeSteps | None, x_px: np.ndarray | None) -> np.ndarray | None:
     """``x_px`` (..., n, 2) of the servo's features as the log's columns: after the
     prelude's own features (NaN there); unchanged without a prelude."""
     if prelude is None or x_px is None:
@@ -257,7 +257,7 @@ def _prelude_columns(prelude: PreludeSteps | None, x_px: np.ndarray | None) -> n
     return np.concatenate([pad, x_px], axis=-2)
 
 
-def _servo_columns(prelude: PreludeSteps, x_px: np.ndarray, n: int) -> np.ndarray:
+def _prelude_in_log(prelude: PreludeSteps, x_px: np.ndarray, n: int) -> np.ndarray:
     """The prelude's features (m, p, 2) as the log's columns: before the servo's ``n`` (NaN there)."""
     return np.concatenate([np.asarray(x_px, dtype=float), np.full((len(x_px), n, 2), np.nan)], axis=1)
 
@@ -360,7 +360,7 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
 
             writer = stack.enter_context(RunLogWriter(
                 log_path, config=log.config, K=ep.K_true, width=ep.width_px, height=ep.height_px,
-                T_world_goal=ep.T_world_goal, s_goal_px=_prelude_columns(prelude, log.s_goal_px),
+                T_world_goal=ep.T_world_goal, s_goal_px=_servo_in_log(prelude, log.s_goal_px),
                 controller=log.controller,
                 features=cfg.features, robot=cfg.robot if ep.has_arm else None,
                 live_port=None if live is None else live.port,
@@ -374,7 +374,7 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
                 _log_prelude(writer, prelude, len(log.s_goal_px), truth is not None)
             if log.T_world_plan is not None:
                 t_plan = log.t_plan_s if prelude is None or log.t_plan_s is None else log.t_plan_s + t0_s
-                writer.log_plan(log.T_world_plan, _prelude_columns(prelude, log.x_plan_px), t_planned_s=t_plan,
+                writer.log_plan(log.T_world_plan, _servo_in_log(prelude, log.x_plan_px), t_planned_s=t_plan,
                                 summary=log.plan_summary or {}, t_start_s=None if prelude is None else t0_s)
         bar = None
         if progress:
@@ -405,10 +405,10 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
             frame = rec["frame"] if rec["frame"] is not None else sim.render()  # ideal mode: for the log only
             writer.log_step(t_s + t0_s, T_world_cam=rec["T_world_cam"],
                             T_world_link6=sim.T_world_link6() if ep.has_arm else None,
-                            s_px=_prelude_columns(prelude, rec["s_px"]),
-                            s_star_px=_prelude_columns(prelude, rec["s_star_px"]), v_cam=rec["twist_cam"][:3],
+                            s_px=_servo_in_log(prelude, rec["s_px"]),
+                            s_star_px=_servo_in_log(prelude, rec["s_star_px"]), v_cam=rec["twist_cam"][:3],
                             w_cam=rec["twist_cam"][3:], q=rec["q"], q_norm=rec["q_norm"], image_rgb=frame.rgb,
-                            s_true_px=_prelude_columns(prelude, s_true[-1]) if truth is not None else None)
+                            s_true_px=_servo_in_log(prelude, s_true[-1]) if truth is not None else None)
 
         sim.set_camera_pose(ep.T_world_start)
         safety = None
@@ -429,16 +429,16 @@ def run_episode(ep: Episode, features, controller, *, s_goal_px: np.ndarray, con
             n = np.asarray(s_goal_px).shape[0]
             t = np.concatenate([prelude.t_s, res.t_s + t0_s])
             T = np.concatenate([prelude.T_world_cam, res.T_world_cam])
-            s_px = np.concatenate([_servo_columns(prelude, prelude.s_px, n), _prelude_columns(prelude, res.s_px)])
+            s_px = np.concatenate([_prelude_in_log(prelude, prelude.s_px, n), _servo_in_log(prelude, res.s_px)])
             s_star = np.concatenate([np.full((prelude.steps, prelude.n_points + n, 2), np.nan),
-                                     _prelude_columns(prelude, res.s_star_px)])
+                                     _servo_in_log(prelude, res.s_star_px)])
             q_norm = None if prelude.q_norm is None or res.q_norm is None else np.concatenate([prelude.q_norm,
                                                                                                 res.q_norm])
-            s_goal = _prelude_columns(prelude, s_goal_px)
+            s_goal = _servo_in_log(prelude, s_goal_px)
             if s_true_all is not None:
                 pre = (np.full((prelude.steps, prelude.n_points, 2), np.nan) if prelude.s_true_px is None
                        else prelude.s_true_px)
-                s_true_all = np.concatenate([_servo_columns(prelude, pre, n), _prelude_columns(prelude, s_true_all)])
+                s_true_all = np.concatenate([_prelude_in_log(prelude, pre, n), _servo_in_log(prelude, s_true_all)])
         metrics = compute_run_metrics(t, T[:, :3, 3], T[:, :3, :3], s_px, s_star, s_goal,
                                       ep.T_world_goal, ep.width_px, ep.height_px, q_norm=q_norm,
                                       status=res.status, controller=controller_name, features=cfg.features)
@@ -464,11 +464,11 @@ def _log_prelude(writer, prelude: PreludeSteps, n: int, with_truth: bool) -> Non
     writer.log_note(0.0, f"{prelude.name}: {prelude.steps} steps, its {p} tracked points are the log's "
                          f"features 0-{p - 1} (no goal, no planned position); the servo from t = "
                          f"{prelude.end_s:.2f} s")
-    s_px = _servo_columns(prelude, prelude.s_px, n)
+    s_px = _prelude_in_log(prelude, prelude.s_px, n)
     s_true = None
     if with_truth:   # every step or none has true positions (the reader keeps them only then)
         pre = np.full(prelude.s_px.shape, np.nan) if prelude.s_true_px is None else prelude.s_true_px
-        s_true = _servo_columns(prelude, pre, n)
+        s_true = _prelude_in_log(prelude, pre, n)
     for k in range(prelude.steps):
         tw = prelude.twist_cam[k]
         writer.log_step(prelude.t_s[k], T_world_cam=prelude.T_world_cam[k],
