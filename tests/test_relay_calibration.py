@@ -110,7 +110,7 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     run's (the turn's time and path included, the tracking error the relay plan's), the
     same in the result, the log and the review, which names the turn."""
     from relaynav.geometry.se3 import se3_exp
-    from relaynav.logs import format_review, read_run_log, review_log
+    from relaynav.logs import format_review, review_log
     from relaynav.logs.review import TURN_STATUS
     from relaynav.metrics import compute_run_metrics
     from relaynav.tasks.config import pose_from_6
@@ -143,7 +143,8 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     assert read_calibrated_K(copy) is None                                   # the database is not written
 
     # --- the log: the turn, then the relay run, on one timeline (truth: the simulator's poses)
-    log = read_run_log(path)
+    rev = review_log(path)   # the log read back, its metrics recomputed from it alone
+    log = rev.log
     goal6, disp = demo_poses()
     T_goal = pose_from_6(goal6, "goal")
     T_start = T_goal @ pose_from_6(disp, "displacement")
@@ -188,7 +189,6 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
                                      status=m.status, controller=m.controller, features=m.features)
     assert m.max_tracking_error_px == pytest.approx(relay_only.max_tracking_error_px)
     assert m.final_error_px == pytest.approx(relay_only.final_error_px)
-    rev = review_log(path)
     assert rev.metrics.to_dict() == pytest.approx(m.to_dict()) and log.logged_metrics == pytest.approx(m.to_dict())
     text = format_review(rev)
     line = next(ln for ln in text.splitlines() if ln.startswith("  turn "))
