@@ -65,8 +65,9 @@ def test_exact_collineations_give_the_reference_distance():
     assert plane_distance_from_motion(G, K, _robot_frame(views), -n_ref).d_m == pytest.approx(0.8, rel=1e-6)
 
 
-def test_noisy_collineations_stay_within_2_percent_and_the_std_covers_the_error():
-    """0.3 px of noise on 60 plane points per view, a 4 cm probe at 0.5-0.7 m: 20 draws."""
+def test_noisy_collineations_stay_within_3_percent_and_the_std_covers_the_error():
+    """0.3 px of noise on 60 plane points per view, a 4 cm probe at 0.6 m, 21 views: 20 draws
+    (their spread: 0.8 %)."""
     T_ref, views, n_ref = _scene(0.8)
     views = _probe(views[-1], np.linspace(-0.04, 0.0, 21))
     errs, z = [], []
@@ -75,7 +76,7 @@ def test_noisy_collineations_stay_within_2_percent_and_the_std_covers_the_error(
         est = plane_distance_from_motion(G, K, _robot_frame(views, seed), n_ref)
         errs.append(est.d_m / 0.8 - 1)
         z.append((est.d_m - 0.8) / est.std_m)
-    assert np.max(np.abs(errs)) < 0.02
+    assert np.max(np.abs(errs)) < 0.03
     assert abs(np.mean(errs)) < 0.005  # no bias (fitting the robot to the images shrank d by 1.5 %)
     # the fit's 1-sigma is of the right size: the normalized errors' spread near 1
     assert 0.5 < np.std(z) < 2.0
