@@ -53,8 +53,10 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     events = [e["event"] for e in c["events"]]
     assert events[0] == "start" and "excursion_end" in events
     # auto turns back once K is confirmed: the turn is short, the full cone would take 11.6 s
+    # (then the probe of the plane's distance, out and back at half the speed limit, and a hold)
     turn_end = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_end")
-    assert turn_end < 6.0
+    st = OnlineCalibrationSettings()
+    assert turn_end - (2 * 1.5 * st.probe_m / (st.probe_speed * 0.1) + st.settle_s) < 6.0
     # the tracking error is of the plans only: undefined during the turn, defined after it
     assert np.all(np.isnan(s.tracking_error_px[s.t_s < turn_end - 0.05]))
     assert np.all(np.isfinite(s.tracking_error_px[s.t_s > turn_end + 0.05]))
@@ -63,6 +65,39 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     assert 1 <= len(replans) <= 5 and c["n_replans"] <= 5
     (sv, sw), (ov, ow) = _switch_steps(s, replans, OnlineCalibrationSettings().blend_s)
     assert sv <= 2 * ov and sw <= 2 * ow
+
+
+def test_the_plane_distance_is_measured_by_a_probe_and_the_plans_use_it():
+    """d given x2: images alone do not show the metric distance, the robot's reports of its
+    camera's displacement do. After the turn the camera moves back along its optical axis
+    and returns; from those views (with the self-calibrated K) and the distances the
+    robot says it moved, the distance is within 2 % of the simulator's plane distance,
+    the plans after the turn use it, and the plan is tracked as with the true d (the same
+    run with d x2 kept: 1.25 px, measured)."""
+    r = run_task(_task(TILTED, "auto"))
+    m, c, s = r.metrics, r.calibration, r.servo
+    assert m.status == "converged", r.message
+    assert m.final_error_px < 0.5 and m.final_position_error_m < 1e-3
+    assert c["d_user_m"] == pytest.approx(2 * r.d_true_m)  # the user's distance was 2x off
+    assert c["d_source"] == "probe" and abs(c["d_final_m"] / r.d_true_m - 1) < 0.02
+    measured = next(e for e in c["events"] if e["event"] == "distance_measured")
+    plans = [e for e in c["events"] if e["replanned"]]
+    assert plans and all(e["t_s"] >= measured["t_s"] and e["d_m"] == c["d_final_m"] for e in plans)
+    assert all(e["d_m"] == c["d_user_m"] for e in c["events"] if e["t_s"] < measured["t_s"])
+    assert m.max_tracking_error_px < 0.3
+    # the probe, between the turn's confirmation and the measurement, is a pure translation
+    # along the camera's optical axis (the simulator's poses): 4 cm back and return
+    t0 = next(e["t_s"] for e in c["events"] if e["event"] == "confirmed")
+    k = np.flatnonzero((s.t_s > t0) & (s.t_s <= measured["t_s"]))
+    T = s.T_world_cam[k]
+    moving = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) > 1e-6
+    first = k[0] + np.flatnonzero(moving)[0]  # the probe starts when the camera starts translating
+    probe = s.T_world_cam[first:k[-1] + 1]
+    back = (probe[:, :3, 3] - probe[0, :3, 3]) @ probe[0, :3, 2]
+    assert back.min() == pytest.approx(-OnlineCalibrationSettings().probe_m, rel=0.02)
+    assert np.allclose(probe[:, :3, :3], probe[0, :3, :3], atol=1e-6)
+    off_axis = (probe[:, :3, 3] - probe[0, :3, 3]) - np.outer(back, probe[0, :3, 2])
+    assert np.abs(off_axis).max() < 1e-6 and abs(back[-1]) < 1e-4
 
 
 def test_with_half_a_pixel_of_noise_the_estimate_stays_within_2_percent():
@@ -149,6 +184,9 @@ def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
     assert "user's K was kept" in rep["note"]
     assert any(e["event"] == "kept_user_K" and e["replanned"] for e in rep["events"])
     assert rep["n_refused"] == rep["n_estimates"] > 0  # the refusal rules, not a shortcut, decided
+    # no K, no probe: a distance measured with the user's K would be as wrong as it
+    assert rep["d_source"] == "user" and rep["d_final_m"] == rep["d_user_m"] == 0.9
+    assert "K not determined" in rep["d_note"]
 
 
 def test_a_pure_roll_needs_no_calibration():

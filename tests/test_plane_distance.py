@@ -7,7 +7,9 @@ import pytest
 
 from relaynav.errors import DegenerateGeometryError, InputError
 from relaynav.geometry.camera import intrinsics_from_fov, make_pose
-from relaynav.geometry.plane_distance import camera_centres_over_distance, plane_distance_from_motion
+from relaynav.geometry.camera import project_points
+from relaynav.geometry.plane_distance import (camera_centres_over_distance, plane_distance_from_motion,
+                                              plane_distance_from_translation, plane_distance_ratio, plane_in_view)
 from relaynav.geometry.rotations import matrix_from_rotvec_deg
 from relaynav.geometry.synthetic import plane_collineations
 
@@ -115,3 +117,64 @@ def test_bad_inputs_are_named():
     # the robot moved, the images did not: no distance fits
     with pytest.raises(DegenerateGeometryError, match="no translation"):
         plane_distance_from_motion(np.repeat(G[:1], 9, axis=0), K, np.array(views), n_ref)
+
+
+def test_the_distance_ratio_of_another_view():
+    """A view 0.65 m above the plane, tilted 10 deg, against the reference 0.8 m above: the
+    plane's distance from it (along its normal: the height) over the reference's."""
+    T_ref, views, _ = _scene(0.8)
+    G = plane_collineations(K, SIZE, [T_ref, views[-1]])[0]
+    assert plane_distance_ratio(G, K) == pytest.approx(0.65 / 0.8, rel=1e-9)
+    assert plane_distance_ratio(-3.0 * G, K) == pytest.approx(0.65 / 0.8, rel=1e-9)  # any scale and sign
+    with pytest.raises(InputError, match="G must be"):
+        plane_distance_ratio(np.eye(2), K)
+
+
+def _strip_probe(noise_px, seed):
+    """45 plane points in a 130 px strip at the right border of a view 0.4 m above the plane
+    (tilted 13 deg), a 4 cm probe back along its optical axis and forward again (29 views);
+    the reference image is the mean of 12 noisy frames at rest, as the servo's hold."""
+    T0 = _looking_down([0.1, 0.05, 0.40], [10.0, -8.0, 100.0])
+    views = _probe(T0, np.concatenate([np.linspace(-0.04, 0.0, 15), np.linspace(0.0, -0.04, 15)[1:]]))
+    rng = np.random.default_rng(seed)
+    x0 = np.column_stack([rng.uniform(500, 630, 45), rng.uniform(20, 460, 45)])
+    rays = np.column_stack([x0, np.ones(45)]) @ np.linalg.inv(K).T @ T0[:3, :3].T
+    P = T0[:3, 3] + (-T0[2, 3] / rays[:, 2])[:, None] * rays
+    hold = np.mean([x0 + noise_px * rng.normal(size=x0.shape) for _ in range(12)], axis=0)
+    xv = np.array([project_points(K, T, P)[0] + noise_px * rng.normal(size=x0.shape) for T in views])
+    n0 = T0[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    return hold, xv, n0, T0, np.array(views)
+
+
+def test_a_translation_probe_gives_the_distance_of_its_start():
+    """Exact: the view's height above the plane; 0.5 px of noise on the strip: within 1 %
+    over 10 draws, where the general decomposition of each view's collineation from a goal
+    image spreads by ~4 % (measured)."""
+    hold, xv, n0, T0, views = _strip_probe(0.0, 0)
+    robot = _robot_frame(np.concatenate([T0[None], views]))  # the poses in a robot's base frame
+    est = plane_distance_from_translation(hold, xv, K, n0, robot[0], robot[1:])
+    assert est.d_m == pytest.approx(0.40, rel=1e-9)
+    assert est.baseline_m > 0 and est.std_m < 1e-9
+    errs = []
+    for seed in range(10):
+        hold, xv, n0, T0, views = _strip_probe(0.5, seed)
+        est = plane_distance_from_translation(hold, xv, K, n0, T0, views)
+        errs.append(est.d_m / 0.40 - 1)
+    assert np.max(np.abs(errs)) < 0.01
+
+
+def test_a_translation_probe_without_translation_is_refused():
+    hold, xv, n0, T0, views = _strip_probe(0.0, 0)
+    with pytest.raises(DegenerateGeometryError, match="no translation"):
+        plane_distance_from_translation(hold, xv, K, n0, T0, np.repeat(T0[None], len(xv), axis=0))
+    with pytest.raises(InputError, match="x_views_px"):
+        plane_distance_from_translation(hold, xv[:1], K, n0, T0, views[:1])
+
+
+def test_the_plane_in_another_view():
+    """The normal in the view's frame and the distance ratio, against the poses."""
+    T_ref, views, n_ref = _scene(0.8)
+    G = plane_collineations(K, SIZE, [T_ref, views[-1]])[0]
+    n_view, ratio = plane_in_view(G, K, n_ref)
+    assert np.allclose(n_view, views[-1][:3, :3].T @ np.array([0.0, 0.0, -1.0]), atol=1e-9)
+    assert ratio == pytest.approx(0.65 / 0.8, rel=1e-9)

@@ -11,7 +11,9 @@ every ``--modes`` of ``calibrate_on_the_way`` ("off", "auto", "explore"). Per gr
 mode): success, final error, the tracking error over the whole run (max over the run,
 median and max over the converged runs; the calibrating turn follows no image reference,
 so it is the plans' tracking error) and after K was accepted, the K error after
-calibration (max of |fx|, |fy| relative; median, max), the time K was accepted, replans,
+calibration (max of |fx|, |fy| relative; median, max), the error of the plane distance the
+plans used last (relative to the simulator's; the probe's after the turn, else the one
+given), the time K was accepted, replans,
 the largest command step at a plan switch over the plan's own largest step, and the
 straight-line deviation of the camera centre from its position at the last replan to the
 goal (the same start's true-K run, from its start, alongside). With ``--db`` the
@@ -53,6 +55,12 @@ def run_one(kw):
                K_user_px=[r.K_hat[0, 0], r.K_hat[1, 1], r.K_hat[0, 2], r.K_hat[1, 2]],
                # the K the run started with against the truth (the database's for "database K")
                k_start_error_pct=100 * max(abs(r.K_hat[0, 0] / K[0, 0] - 1), abs(r.K_hat[1, 1] / K[1, 1] - 1)))
+    # the plane distance the plans used last against the simulator's (goal camera)
+    out["d_true_m"], out["d_user_m"] = float(r.d_true_m), float(r.d_hat_m)
+    out["d_error_pct"] = 100 * abs(r.d_hat_m / r.d_true_m - 1)  # the one given, unless calibrated
+    if c and c.get("d_final_m") is not None:
+        out["d_final_m"], out["d_source"] = float(c["d_final_m"]), c.get("d_source", "user")
+        out["d_error_pct"] = 100 * abs(c["d_final_m"] / r.d_true_m - 1)
     if s is None or not len(s.t_s):
         return out
     events = (c or {}).get("events", [])
@@ -112,10 +120,10 @@ def summarize(results) -> list:
                 r.get("line_dev_from_last_replan") for r in results
                 if r["ok"] and r["label"] == "true K" and r["metrics"]["status"] == "converged"}
     print(f"\n{'features':>8} {'ctrl':>9} {'mode':>10} {'runs':>4} {'succ':>5} {'final px':>13} {'track px':>13} "
-          f"{'track after K':>13} {'K err %':>13} {'accepted s':>10} {'repl':>4} {'step':>5} {'line dev':>15}  "
-          "statuses")
+          f"{'track after K':>13} {'K err %':>13} {'d err %':>13} {'accepted s':>10} {'repl':>4} {'step':>5} "
+          f"{'line dev':>15}  statuses")
     print(f"{'':>8} {'':>9} {'':>10} {'':>4} {'':>5} {'med / max':>13} {'med / max':>13} {'med / max':>13} "
-          f"{'med / max':>13} {'median':>10} {'max':>4} {'max':>5} {'med (true K)':>15}")
+          f"{'med / max':>13} {'med / max':>13} {'median':>10} {'max':>4} {'max':>5} {'med (true K)':>15}")
     groups = sorted({(r["kw"]["features"], r["kw"]["controller"], r["label"]) for r in results if r["ok"]},
                     key=lambda g: (g[0] != "ideal", g[1], g[2] != "true K", g[2]))
     for feat, ctrl, mode in groups:
@@ -137,6 +145,9 @@ def summarize(results) -> list:
                    k_error_pct_median=stat([r.get("k_error_pct") for r in rs], np.median),
                    k_error_pct_max=stat([r.get("k_error_pct") for r in rs], np.max),
                    pp_error_px_max=stat([r.get("pp_error_px") for r in rs], np.max),
+                   d_error_pct_median=stat([r.get("d_error_pct") for r in rs], np.median),
+                   d_error_pct_max=stat([r.get("d_error_pct") for r in rs], np.max),
+                   n_d_probe=sum(r.get("d_source") == "probe" for r in rs),
                    n_accepted=sum(r.get("k_error_pct") is not None for r in rs),
                    accepted_s_median=stat([(r["calibration"] or {}).get("accepted_t_s") for r in rs], np.median),
                    accepted_s_max=stat([(r["calibration"] or {}).get("accepted_t_s") for r in rs], np.max),
@@ -164,7 +175,8 @@ def summarize(results) -> list:
               f"{row['final_px_median']:6.3f}/{row['final_px_max']:6.3f} "
               f"{row['tracking_px_median']:6.2f}/{row['tracking_px_max']:6.2f} "
               f"{row['tracking_after_accept_px_median']:6.2f}/{row['tracking_after_accept_px_max']:6.2f} "
-              f"{row['k_error_pct_median']:6.3f}/{row['k_error_pct_max']:6.3f} {row['accepted_s_median']:10.2f} "
+              f"{row['k_error_pct_median']:6.3f}/{row['k_error_pct_max']:6.3f} "
+              f"{row['d_error_pct_median']:6.3f}/{row['d_error_pct_max']:6.3f} {row['accepted_s_median']:10.2f} "
               f"{row['replans_max']:4.0f} {row['switch_step_ratio_max']:5.2f} "
               f"{row['line_dev_median']:7.4f} ({row['line_dev_true_K_same_starts_median']:.4f})  {st}")
     return rows
@@ -182,6 +194,8 @@ def main() -> None:
     ap.add_argument("--image-start", type=int, default=0, help="the image-mode runs start at this start's index "
                     "(to continue an earlier benchmark)")
     ap.add_argument("--image-only", action="store_true", help="no ideal-feature runs")
+    ap.add_argument("--starts", help="comma-separated start indices: only these of the first --count starts "
+                    "(e.g. the failing ones of an earlier benchmark)")
     ap.add_argument("--controllers", default="planned", help="planned, potential or both (comma-separated)")
     ap.add_argument("--modes", default="true K,off,auto,explore",
                     help='comma-separated: "true K", "d x2" (true K, plane distance x2), "database K" (the --db '
@@ -212,8 +226,11 @@ def main() -> None:
     print(f"{len(starts)} reachable random starts (seed {args.seed}), robot {args.robot}; the first "
           f"{min(args.image_count, len(starts))} also with image features", flush=True)
     jobs = []  # the ideal suite first (a partial run still has it), then the image-mode starts
+    only = None if not args.starts else {int(v) for v in args.starts.split(",")}
     for feat, i, d in [("ideal", i, d) for i, d in enumerate(starts) if not args.image_only] + \
             [("image", i, d) for i, d in enumerate(starts[:args.image_count]) if i >= args.image_start]:
+        if only is not None and i not in only:
+            continue
         for ctrl in args.controllers.split(","):
             for mode in args.modes.split(","):
                 base = dict(displacement=d, robot=args.robot, features=feat, controller=ctrl, seed=i,

@@ -3,7 +3,9 @@
 The loop knows the robot, the features and the control law only through the protocols of
 :mod:`relaynav.servo.protocols` (:class:`~relaynav.servo.protocols.Robot`,
 :class:`~relaynav.servo.protocols.FeatureSource`, :class:`~relaynav.servo.protocols.ControlLaw`):
-the PyBullet arm, the PyBullet free camera and the kinematic camera all serve.
+the PyBullet arm, the PyBullet free camera and the kinematic camera all serve. A law with
+``observe_robot`` (:class:`~relaynav.servo.protocols.RobotObservingLaw`) is also told the
+robot's camera pose at each step.
 """
 
 from __future__ import annotations
@@ -116,6 +118,9 @@ def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, con
     # a law that answers faults itself (lost frames, delays: relaynav.servo.safety) is given
     # the time of the frame its features came from, and decides itself when they are lost
     timed = hasattr(controller, "command_measured")
+    # a law that uses where the robot says its camera is (RobotObservingLaw: the plane's
+    # metric distance from the camera's own displacement) is told it before each command
+    observing = hasattr(controller, "observe_robot")
     stopping, stop_t0, last_twist = None, None, np.zeros(6)
     while True:
         T = robot.T_world_cam()
@@ -125,6 +130,8 @@ def run_servo(robot: Robot, features: FeatureSource, controller: ControlLaw, con
             c1 = time.perf_counter()
             s, valid = features.measure(T, frame, t_s=t)
             c2 = time.perf_counter()
+            if observing:
+                controller.observe_robot(t, T)
             n_valid = int(valid.sum())
             stop = None
             if n_valid < config.min_features and not timed:

@@ -85,6 +85,20 @@ class TimedControlLaw(ControlLaw, Protocol):
 
 
 @runtime_checkable
+class RobotObservingLaw(ControlLaw, Protocol):
+    """A control law that uses where the robot says its camera is
+    (:class:`relaynav.tasks.self_calibrating.SelfCalibratingController`: the plane's metric
+    distance from the distances its camera travels). :func:`relaynav.servo.loop.run_servo`
+    calls :meth:`observe_robot` before each command when the law has it."""
+
+    def observe_robot(self, t_s: float, T_world_cam: np.ndarray) -> None:
+        """The (4, 4) camera pose :meth:`Robot.T_world_cam` gave at ``t_s``, the one the
+        step's features are measured at (for the xArm6 its forward kinematics, for the free
+        camera the integrated twists). A law that needs only distances travelled does not
+        depend on the world frame nor on the camera's mounting rotation."""
+
+
+@runtime_checkable
 class ServoPlan(Protocol):
     """Planned image trajectories, on normalized time ``t`` in [0, 1]."""
 
@@ -101,4 +115,5 @@ class ServoPlan(Protocol):
         """Seconds for the whole motion within the speed limits (m/s, rad/s)."""
 
 
-__all__ = ["ControlLaw", "FeatureSource", "Robot", "ServoPlan", "TimedControlLaw", "TimedFeatureSource"]
+__all__ = ["ControlLaw", "FeatureSource", "Robot", "RobotObservingLaw", "ServoPlan", "TimedControlLaw",
+           "TimedFeatureSource"]

@@ -63,8 +63,8 @@ K_INDEPENDENT_MOTIONS = ("rotation", "translation", "none")
 _log = logging.getLogger(__name__)
 
 #: Phases before the plan with the self-calibrated K: the turn, the return to its start, the
-#: hold at rest. No plan depends on K in them.
-_PRE_PLAN = ("explore", "return", "settle")
+#: hold at rest, the probe of the plane's distance. No plan depends on K in them.
+_PRE_PLAN = ("explore", "return", "settle", "probe")
 
 
 @dataclass(frozen=True)
@@ -121,6 +121,19 @@ class OnlineCalibrationSettings:
         start image alone, and a plan from a single frame with 0.5 px of noise on points
         in a 130 px strip went wrong (tracking error 270 px, the plan from the noise-free
         start image 5.8 px, measured).
+    return_speed : the plan back to the start image is timed at this fraction of the plan
+        speeds.
+    probe_m : the plane's metric distance: images give it only up to scale, so at the
+        turn's end (K accepted) the camera moves this far (m) back along its optical axis
+        and returns, a pure translation whose image only scales about the principal point
+        whatever K is (the features stay in view); the robot's reports of where its camera
+        is (:meth:`SelfCalibratingController.observe_robot`) give the probe's metric length,
+        the probe's views with the self-calibrated K its length over the distance
+        (:func:`relaynav.geometry.plane_distance.plane_distance_from_motion`). 0: no probe,
+        the user's distance is kept.
+    probe_speed : the probe's peak speed, a fraction of the camera's limit.
+    probe_max_rel_std : the probe's distance is used when its 1-sigma is at most this
+        fraction of it; otherwise the user's distance is kept and the report says so.
     """
 
     keep_px: float = 8.0
@@ -139,13 +152,20 @@ class OnlineCalibrationSettings:
     settle_s: float = 0.5
     excursion_max_lost: float = 0.7
     return_px: float = 1.0
+    return_speed: float = 0.4
+    probe_m: float = 0.04
+    probe_speed: float = 0.5
+    probe_max_rel_std: float = 0.03
 
     def __post_init__(self):
         for name in ("keep_px", "blend_s", "std_floor_rel", "accept_rel_std", "excursion_tilt_deg", "return_px",
                      "confirm_floor_rel", "late_s"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("excursion_speed", "excursion_max_lost"):
+        if not self.probe_m >= 0 or not self.probe_max_rel_std > 0:
+            raise InputError(f"probe_m must be >= 0 and probe_max_rel_std positive, got {self.probe_m!r} and "
+                             f"{self.probe_max_rel_std!r}")
+        for name in ("excursion_speed", "excursion_max_lost", "probe_speed", "return_speed"):
             if not 0 < getattr(self, name) <= 1:
                 raise InputError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
         if not self.settle_s >= 0:
@@ -168,9 +188,12 @@ class CalibrationEvent:
     "kept_user_K", "not_needed", "return_to_start" (a plan back to the start image after a turn
     the robot did not make about the camera centre), "excursion_recentred" (a second cone
     after a cut one),
-    "replan_failed". K_px : (fx, fy, cx, cy) px used from then on; std_px : the estimate's
-    1-sigma (px) or None for the user's K; n_views : images the estimate used (the goal
-    included); replanned : a new plan starts here; reason : why, in words.
+    "replan_failed", "distance_measured" (the plane's distance from the probe),
+    "kept_user_d" (the probe did not determine it). K_px : (fx, fy, cx, cy) px used from
+    then on; std_px : the estimate's 1-sigma (px) or None for the user's K; n_views :
+    images the estimate used (the goal included); replanned : a new plan starts here;
+    reason : why, in words. d_m : the plane distance (goal camera, m) used from then on;
+    d_std_m : its 1-sigma (None for the user's); d_source : "user" or "probe".
     """
 
     t_s: float
@@ -180,6 +203,9 @@ class CalibrationEvent:
     n_views: int
     replanned: bool
     reason: str
+    d_m: float | None = None
+    d_std_m: float | None = None
+    d_source: str = "user"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -196,6 +222,9 @@ class OnlineCalibrationReport:
     excursion's end, included). n_views_kept, n_estimates,
     n_refused : views, estimation attempts and refusals. events : the
     :class:`CalibrationEvent` list. note : one sentence for the user.
+    d_user_m, d_final_m : the plane distance (goal camera, m) given and last used;
+    d_final_std_m : its 1-sigma (None for the user's); d_source : "user" or "probe";
+    d_note : how the distance was decided, in words.
     """
 
     mode: str
@@ -210,6 +239,11 @@ class OnlineCalibrationReport:
     n_refused: int
     events: tuple
     note: str
+    d_user_m: float | None = None
+    d_final_m: float | None = None
+    d_final_std_m: float | None = None
+    d_source: str = "user"
+    d_note: str = ""
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -333,6 +367,40 @@ class _Excursion:
         return np.concatenate([np.zeros(3), w]), np.full((self.n, 2), np.nan)
 
 
+class _Probe:
+    """Open-loop translation along the camera's optical axis: ``probe_m`` back (away from
+    the plane: the image shrinks towards the principal point, the features stay in view)
+    and forward again, each way on a smoothstep (zero velocity at the ends and at the turn
+    back). No rotation: the camera's centre moves as every point of the tool does, so the
+    distance it moved is the flange's whatever the camera's mounting (hand-eye) is.
+
+    The frames it sees are kept with the robot's pose of each (:meth:`record`) for the
+    plane's distance."""
+
+    def __init__(self, distance_m: float, v_m_s: float, n: int, period_s: float, t0_s: float):
+        self.distance, self.n, self.dt, self.t0_s = float(distance_m), n, period_s, float(t0_s)
+        self.t_way = max(1.5 * self.distance / v_m_s, period_s)  # peak of the smoothstep's slope: 1.5
+        self.duration_s = 2 * self.t_way
+        self.frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (T_world_cam, s_px, valid)
+
+    def progress(self, t_s: float) -> float:
+        return min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+
+    def _z(self, t_s: float) -> float:
+        """The camera's displacement along its optical axis (m, negative: back) at ``t_s``."""
+        u = t_s - self.t0_s
+        if u < self.t_way:
+            return -self.distance * float(smoothstep(max(u, 0.0) / self.t_way))
+        return -self.distance * (1.0 - float(smoothstep(min((u - self.t_way) / self.t_way, 1.0))))
+
+    def record(self, T_world_cam: np.ndarray, s_px: np.ndarray, valid: np.ndarray) -> None:
+        self.frames.append((np.array(T_world_cam, dtype=float), s_px.copy(), valid.copy()))
+
+    def command(self, t_s: float, s_px: np.ndarray, valid: np.ndarray):
+        vz = (self._z(t_s + self.dt) - self._z(t_s)) / self.dt  # the secant over the held period
+        return np.array([0.0, 0.0, vz, 0.0, 0.0, 0.0]), np.full((self.n, 2), np.nan)
+
+
 class SelfCalibratingController:
     """The planned controller with self-calibration on the way (see the module doc).
 
@@ -346,9 +414,10 @@ class SelfCalibratingController:
     period_s : the loop's period; full_excursion : complete the calibrating cone
         (``explore``) rather than turn back once K is accepted and confirmed (``auto``);
     settings : :class:`OnlineCalibrationSettings`; mode : reported only; make_plan :
-        ``make_plan(x_px, x_goal_px, K) -> plan`` for (m, 2) current and goal positions of
-        the tracked rows (the plan's ``kept_rows`` index them), default the optimal plan
-        (:func:`relaynav.planning.plan_two_view` with ``d_goal`` and ``criterion``);
+        ``make_plan(x_px, x_goal_px, K, d_goal) -> plan`` for (m, 2) current and goal
+        positions of the tracked rows (the plan's ``kept_rows`` index them) and the plane
+        distance in use (the probe's once measured, else ``d_goal``), default the optimal
+        plan (:func:`relaynav.planning.plan_two_view` with ``criterion``);
     name : the controller's name in the log.
     extra_views : (3, 3) collineations ``x_view ~ G x_ref`` of other views of the plane into
         the same reference image (the goal image), added to every estimate of K (a relay
@@ -357,13 +426,17 @@ class SelfCalibratingController:
     turn_only : the calibrating turn alone: at its end (at rest, after the hold) no plan is
         made, :attr:`turn_over` is set and the camera holds still (a relay run plans from
         there with the K found).
+    probe_distance : after the turn, translate along the optical axis and measure the
+        plane's distance (``settings.probe_m``); default: unless ``turn_only``. It needs the
+        robot's camera poses: the servo loop hands them to :meth:`observe_robot`; a
+        controller never told them keeps the user's distance (the report says so).
     """
 
     def __init__(self, plan, x_goal_px: np.ndarray, K_user: np.ndarray, d_goal: float, image_size, *,
                  criterion: str, plan_v_max: float, plan_w_max: float, gains: ServoGains, period_s: float,
                  full_excursion: bool = False, settings: OnlineCalibrationSettings = OnlineCalibrationSettings(),
                  mode: str = "auto", make_plan=None, name: str = "planned", extra_views=(),
-                 turn_only: bool = False):
+                 turn_only: bool = False, probe_distance: bool | None = None):
         self.extra_views = [np.asarray(G, dtype=float) for G in extra_views]
         self.turn_only, self.turn_over, self.last_estimate = bool(turn_only), False, None
         self.s_goal_px = np.asarray(x_goal_px, dtype=float)
@@ -372,6 +445,13 @@ class SelfCalibratingController:
         self.K_used, self.std_used = self.K_user.copy(), None
         self._std_raw_max = np.inf  # the largest 1-sigma (px) of the estimate in use, not floored
         self.d_goal, self.image_size = float(d_goal), tuple(int(v) for v in image_size)
+        # the plane distance plans are made with: the user's until the probe measured it
+        self.d_used, self.d_std_m, self.d_source = self.d_goal, None, "user"
+        self.probe_distance = (not turn_only) if probe_distance is None else bool(probe_distance)
+        self.d_estimate = None  # the probe's PlaneDistanceEstimate, once made
+        self._d_note = ("no probe: the user's plane distance is kept" if not self.probe_distance
+                        or settings.probe_m <= 0 else "")
+        self._T_robot = None  # (t_s, T_world_cam) the robot last reported (observe_robot)
         self.criterion, self.v_plan, self.w_plan = criterion, plan_v_max, plan_w_max
         self.gains, self.period_s, self.settings, self.mode = gains, period_s, settings, mode
         self.G_views: list[np.ndarray] = []
@@ -391,7 +471,7 @@ class SelfCalibratingController:
         tilt = np.deg2rad(settings.excursion_tilt_deg)
         self._phi0 = self._tilt_direction(self._x_start_px, image_size)
         self.seg = _Excursion(tilt, settings.excursion_speed * gains.w_max, self.n, period_s, self._phi0)
-        self._recentred = False
+        self._recentred, self._probed = False, False
         self.phase = "explore"
         why = (f"calibrating turn about the camera centre first: {settings.excursion_tilt_deg:g} deg around a "
                f"cone ({'all of it' if full_excursion else 'back once K is accepted and confirmed'}), the user's K until then")
@@ -408,10 +488,16 @@ class SelfCalibratingController:
             return 0.0
         return float(np.arctan2(c[0], -c[1]))  # ω ∝ (-c_y, c_x): the image moves by -c
 
-    def _optimal_plan(self, x_px, x_goal_px, K):
+    def _optimal_plan(self, x_px, x_goal_px, K, d_goal):
         from relaynav.planning import plan_two_view
 
-        return plan_two_view(x_px, x_goal_px, K, d_goal=self.d_goal, criterion=self.criterion, on_behind="drop")
+        return plan_two_view(x_px, x_goal_px, K, d_goal=d_goal, criterion=self.criterion, on_behind="drop")
+
+    def observe_robot(self, t_s: float, T_world_cam: np.ndarray) -> None:
+        """Where the robot says its camera is (the servo loop calls this before each
+        :meth:`command`, with the pose the features are measured at): (4, 4), m. Only the
+        distances the camera travels in the probe are used (:class:`_Probe`)."""
+        self._T_robot = (float(t_s), np.asarray(T_world_cam, dtype=float))
 
     # ------------------------------------------------------------------ bookkeeping
     @property
@@ -424,7 +510,7 @@ class SelfCalibratingController:
     def _event(self, t_s, event, std, n_views, replanned, reason):
         e = CalibrationEvent(float(t_s), event, k_params(self.K_used),
                              None if std is None else tuple(float(v) for v in std), int(n_views), bool(replanned),
-                             reason)
+                             reason, float(self.d_used), self.d_std_m, self.d_source)
         self.events.append(e)
         _log.info("t = %.2f s: %s, K (fx, fy, cx, cy) = (%.1f, %.1f, %.1f, %.1f): %s", t_s, event, *e.K_px, reason)
 
@@ -436,12 +522,17 @@ class SelfCalibratingController:
         else:
             note = (f"K accepted at t = {self.accepted_t_s:.2f} s from {self._accepted_views} images "
                     f"({len(self.G_views) + 1} by the end), {self.n_replans} replan(s) (at most {s.max_replans})")
+        d_note = self._d_note or "the user's plane distance is kept (no probe made)"
+        if self.d_source == "probe":
+            note += (f"; plane distance {self.d_used:.4f} m ± {1e3 * self.d_std_m:.2g} mm from the probe (given "
+                     f"{self.d_goal:.4f} m)")
         return OnlineCalibrationReport(
             mode=self.mode, K_user_px=k_params(self.K_user), K_final_px=k_params(self.K_used),
             K_final_std_px=None if self.std_used is None else tuple(float(v) for v in self.std_used),
             accepted_t_s=self.accepted_t_s, n_replans=self.n_replans, n_plan_switches=self.n_switches,
             n_views_kept=len(self.G_views), n_estimates=self.n_estimates, n_refused=self.n_refused,
-            events=tuple(self.events), note=note)
+            events=tuple(self.events), note=note, d_user_m=self.d_goal, d_final_m=float(self.d_used),
+            d_final_std_m=self.d_std_m, d_source=self.d_source, d_note=d_note)
 
     # --------------------------------------------------------------------- views, K
     def _keep_view(self, s_px: np.ndarray, v: np.ndarray) -> bool:
@@ -553,6 +644,71 @@ class SelfCalibratingController:
             self.n_replans += 1
             self.phase = "calibrated"
 
+    # ------------------------------------------------------------- plane distance
+    def _probe_due(self) -> bool:
+        """Whether the probe of the plane's distance is to be made now (at rest after the
+        turn); when it is not, the reason goes to the report's ``d_note``."""
+        if not self.probe_distance or self.settings.probe_m <= 0 or self._probed:
+            return False
+        if self.accepted_t_s is None:
+            self._d_note = ("K not determined: no probe (a distance measured with the user's K would be as "
+                            "wrong as it), the user's plane distance is kept")
+            return False
+        if self._T_robot is None:
+            self._d_note = ("the robot did not report its camera pose (observe_robot): no probe, the user's plane "
+                            "distance is kept")
+            return False
+        return True
+
+    def _distance_ratio(self, x_px: np.ndarray) -> float:
+        """The plane's distance in the view of the (n, 2) image ``x_px`` over the goal
+        camera's (:func:`relaynav.geometry.plane_distance.plane_distance_ratio`)."""
+        from relaynav.geometry.plane_distance import plane_distance_ratio
+
+        ok = np.all(np.isfinite(x_px), axis=1) & np.all(np.isfinite(self.s_goal_px), axis=1)
+        G = estimate_collineation(self.s_goal_px[ok], x_px[ok], threshold_px=1.0).G_dst_src
+        return plane_distance_ratio(G, self.K_used)
+
+    def _measure_distance(self, t_s: float) -> None:
+        """The plane's distance from the probe's frames against its start (the features'
+        mean over the hold before it, the robot's pose then), with the K in use and the
+        plane normal of the last estimate of K; used when its 1-sigma is within
+        ``probe_max_rel_std``."""
+        from relaynav.geometry.plane_distance import plane_distance_from_translation, plane_in_view
+
+        x0, T0 = self._probe_start
+        seen0 = np.all(np.isfinite(x0), axis=1)
+        frames = [f for f in self.seg.frames if (f[2] & seen0).sum() >= self.settings.min_points]
+        try:
+            if self.last_estimate is None:
+                raise RelaynavError("no estimate of K gave the plane's normal")
+            ok = np.all(np.isfinite(x0), axis=1) & np.all(np.isfinite(self.s_goal_px), axis=1)
+            G0 = estimate_collineation(self.s_goal_px[ok], x0[ok], threshold_px=1.0).G_dst_src
+            # the normal in the probe's start frame, and its plane distance over the goal's
+            n0, ratio = plane_in_view(G0, self.K_used, self.last_estimate[0].n_ref)
+            xs = np.array([np.where(v_k[:, None], s_k, np.nan) for _, s_k, v_k in frames]).reshape(-1, self.n, 2)
+            est0 = plane_distance_from_translation(x0, xs, self.K_used, n0, T0,
+                                                   np.array([T_k for T_k, _, _ in frames]).reshape(-1, 4, 4))
+        except RelaynavError as exc:
+            self._d_note = f"the probe did not determine the plane's distance ({exc}): the user's is kept"
+            self._event(t_s, "kept_user_d", self.std_used, len(frames), False, self._d_note)
+            return
+        # the goal camera's distance: the probe's start's over their ratio
+        est = dataclasses.replace(est0, d_m=est0.d_m / ratio, std_m=est0.std_m / ratio)
+        n_views = est.n_views
+        self.d_estimate = est
+        if est.rel_std > self.settings.probe_max_rel_std:
+            self._d_note = (f"the probe's plane distance {est.d_m:.4f} m is {100 * est.rel_std:.1f} % uncertain "
+                            f"(> {100 * self.settings.probe_max_rel_std:g} %): the user's "
+                            f"{self.d_goal:.4f} m is kept")
+            self._event(t_s, "kept_user_d", self.std_used, n_views, False, self._d_note)
+            return
+        self.d_used, self.d_std_m, self.d_source = float(est.d_m), float(est.std_m), "probe"
+        self._d_note = (f"plane distance {est.d_m:.4f} m ± {1e3 * est.std_m:.2g} mm (1-sigma) from a "
+                        f"{100 * self.settings.probe_m:g} cm probe along the optical axis ({est.n_views} views, "
+                        f"{est.n_rejected} left out; given {self.d_goal:.4f} m)")
+        self._event(t_s, "distance_measured", self.std_used, n_views, False, self._d_note)
+
     # ---------------------------------------------------------------------- replans
     def _replan(self, t_s, s_px, v, event, std, n_views, reason, blend: bool = True, target_px=None) -> bool:
         """Switch to a plan from the current image ``s_px`` to ``target_px`` (n, 2) (default
@@ -563,12 +719,19 @@ class SelfCalibratingController:
         maker = self._make_plan if target_px is None else self._optimal_plan
         rows = np.flatnonzero(v & np.all(np.isfinite(target), axis=1))
         try:
-            plan = maker(s_px[rows], target[rows], self.K_used)
+            # a plan's distance is its target view's: the goal's, or for another target
+            # image the goal's times the ratio its collineation from the goal image shows
+            d = self.d_used if target_px is None else self.d_used * self._distance_ratio(target)
+            plan = maker(s_px[rows], target[rows], self.K_used, d)
         except RelaynavError as exc:
             self._event(t_s, "replan_failed", std, n_views, False, f"{reason}; no plan from here: {exc}")
             return False
         rows = rows[plan.kept_rows]
-        duration = plan.duration(self.v_plan, self.w_plan)
+        # a plan back to the start image is short (a drift of 1-3 cm) and starts where the
+        # arm drifted to, near a singularity: timed at the plan speeds it lasted 0.5 s and
+        # the damped arm lagged its reference by 4.7 px (measured); at return_speed 1.2 s
+        f = 1.0 if target_px is None else self.settings.return_speed
+        duration = plan.duration(f * self.v_plan, f * self.w_plan)
         self._blend = (None, float(t_s)) if blend else None  # the offset is set at the next command
         self.seg = _PlanSegment(plan, self.K_used, rows, self.n, self.gains, duration, float(t_s), self.period_s)
         self.plans_used.append(PlanInUse(float(t_s), plan, self.K_used.copy(), rows.copy(), float(duration)))
@@ -582,7 +745,9 @@ class SelfCalibratingController:
         v = np.asarray(valid, dtype=bool) & np.all(np.isfinite(s_px), axis=1)
         if self._n_start is None:
             self._n_start = int(v.sum())
-        stage_over = self.phase in ("explore", "return") and self.seg.progress(t_s) >= 1.0
+        if self.phase == "probe" and self._T_robot is not None:
+            self.seg.record(self._T_robot[1], s_px, v)
+        stage_over = self.phase in ("explore", "return", "probe") and self.seg.progress(t_s) >= 1.0
         if self.phase == "return" and stage_over:
             # back at the start image (or a second past the return plan's end)
             back = mean_distance_px(s_px, self._x_start_px, v & np.all(np.isfinite(self._x_start_px), axis=1))
@@ -595,7 +760,13 @@ class SelfCalibratingController:
             self.seg.return_now(t_s)
             self._event(t_s, "excursion_cut", None, len(self.G_views) + 1, False,
                         f"{100 * lost:.0f} % of the points left the image at t = {t_s:.2f} s: the excursion turns back")
-        self._observe(t_s, s_px, v, force=stage_over)
+        if self.phase == "probe":
+            # the probe's views are kept apart, for the distance: a translation does not
+            # change the plane's orientation to the camera, so it adds nothing to K
+            if stage_over:
+                self._measure_distance(t_s)
+        else:
+            self._observe(t_s, s_px, v, force=stage_over)
         centre = min(self.seg.tilt, np.deg2rad(self.settings.excursion_centre_deg)) \
             if isinstance(self.seg, _Excursion) else 0.0
         if (stage_over and self.phase == "explore" and self.accepted_t_s is None and not self._recentred
@@ -629,7 +800,17 @@ class SelfCalibratingController:
                             + ("the next plan with the self-calibrated K" if self.accepted_t_s is not None else
                                "K not determined, the user's K is kept"))
                 self.seg = _Hold(self.n, t_s, np.inf)
-            elif (self._after_hold == "explore" and self.accepted_t_s is not None and drift >= self.settings.return_px
+            elif self._after_hold == "explore" and self._probe_due():
+                # the plane's distance before any plan (the return's too): a pure translation
+                # along the optical axis, out and back (OnlineCalibrationSettings.probe_m;
+                # the return plan made with d x2 was tracked within 1.8 px, measured)
+                self._probed, self.phase = True, "probe"
+                self._probe_start = (x_px, self._T_robot[1].copy())  # the hold's mean, the pose there
+                self.seg = _Probe(self.settings.probe_m, self.settings.probe_speed * self.gains.v_max, self.n,
+                                  self.period_s, t_s)
+                self.seg.record(self._T_robot[1], s_px, v)
+            elif (self._after_hold in ("explore", "probe") and self.accepted_t_s is not None
+                    and drift >= self.settings.return_px
                     and self._replan(t_s, x_px, xv, "return_to_start", self.std_used, len(self.G_views) + 1,
                                      f"the turn ended {drift:.1f} px from the start image (the robot did not turn "
                                      "about the camera centre): back to the start image first", blend=False,
@@ -639,7 +820,9 @@ class SelfCalibratingController:
                 # The plan starts at rest as a plan starts at t = 0, no blend (blending in a
                 # plan from rest would only make the features lag its reference).
                 if self.accepted_t_s is not None:
-                    why = f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K"
+                    why = (f"excursion over ({len(self.G_views) + 1} images): plan with the self-calibrated K and "
+                           + ("the probe's" if self.d_source == "probe" else "the user's")
+                           + f" plane distance {self.d_used:.4f} m")
                     event = "excursion_end"
                 else:
                     why = f"K not determined by the excursion ({len(self.G_views) + 1} images): the user's K is kept"
@@ -677,10 +860,13 @@ def format_calibration(report: dict) -> str:
     """The lines ``relaynav run`` prints for an :meth:`OnlineCalibrationReport.to_dict`."""
     lines = [f"calibration on the way ({report['mode']}): {report['note']}; replans {report['n_replans']}, "
              f"views kept {report['n_views_kept']}, estimates {report['n_estimates']} ({report['n_refused']} refused)"]
+    if report.get("d_note"):
+        lines.append(f"  plane distance: {report['d_note']}")
     for e in report["events"]:
         k = ", ".join(f"{v:.1f}" for v in e["K_px"])
         sd = "" if e["std_px"] is None else " ± (" + ", ".join(f"{v:.2f}" for v in e["std_px"]) + ")"
-        lines.append(f"  t = {e['t_s']:6.2f} s  {e['event']:<14} K (fx, fy, cx, cy) = ({k}){sd}: {e['reason']}")
+        dd = "" if e.get("d_m") is None else f", d = {e['d_m']:.4f} m ({e.get('d_source', 'user')})"
+        lines.append(f"  t = {e['t_s']:6.2f} s  {e['event']:<14} K (fx, fy, cx, cy) = ({k}){sd}{dd}: {e['reason']}")
     return "\n".join(lines)
 
 
@@ -708,7 +894,7 @@ def wrap_with_online_calibration(mode: str, plan, controller, x_goal_px, K_user,
     if mode == "off":
         return controller, plan_end_s, None
     if not plan_depends_on_K(plan):
-        return controller, plan_end_s, _NotNeeded(mode, K_user, plan.diagnostics.motion)
+        return controller, plan_end_s, _NotNeeded(mode, K_user, plan.diagnostics.motion, d_goal)
     ctrl = SelfCalibratingController(plan, x_goal_px, K_user, d_goal, image_size, criterion=criterion,
                                      plan_v_max=plan_v_max, plan_w_max=plan_w_max, gains=gains, period_s=period_s,
                                      full_excursion=mode == "explore", settings=settings, mode=mode,
@@ -721,15 +907,17 @@ class _NotNeeded:
 
     plans_used = ()  # the task's own plan, never replaced
 
-    def __init__(self, mode, K_user, motion):
+    def __init__(self, mode, K_user, motion, d_goal=None):
         self.mode, self.K, self.motion = mode, np.array(K_user, float), motion
+        self.d = None if d_goal is None else float(d_goal)
 
     def report(self) -> OnlineCalibrationReport:
         why = (f"the plan is a pure {self.motion}: it does not depend on K (spec section 3), "
                "no calibration needed; the user's K is kept")
-        e = CalibrationEvent(0.0, "not_needed", k_params(self.K), None, 0, False, why)
+        e = CalibrationEvent(0.0, "not_needed", k_params(self.K), None, 0, False, why, self.d, None, "user")
         return OnlineCalibrationReport(self.mode, k_params(self.K), k_params(self.K), None, None, 0, 0, 0, 0, 0,
-                                       (e,), why)
+                                       (e,), why, d_user_m=self.d, d_final_m=self.d,
+                                       d_note="no calibrating turn, no probe: the user's plane distance is kept")
 
 
 __all__ = ["CALIBRATE_MODES", "CalibrationEvent", "OnlineCalibrationReport", "OnlineCalibrationSettings",

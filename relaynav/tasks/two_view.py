@@ -197,9 +197,10 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
         if cfg.calibrate_on_the_way != "off" and cfg.controller in ("planned", "potential"):
             from relaynav.tasks.self_calibrating import wrap_with_online_calibration
 
-            def make_plan(x_px, x_goal_px, K_new):
-                # the controller's plans, from where it is (the arm's joints now, for the field)
-                return _plan(cfg, ep, x_px, x_goal_px, K_new, d_hat)
+            def make_plan(x_px, x_goal_px, K_new, d_new):
+                # the controller's plans, from where it is (the arm's joints now, for the
+                # field), with its K and plane distance (the probe's once measured)
+                return _plan(cfg, ep, x_px, x_goal_px, K_new, d_new)
 
             ctrl, plan_end, calib = wrap_with_online_calibration(
                 cfg.calibrate_on_the_way, plan, ctrl, xg, K_hat, d_hat, (ep.width_px, ep.height_px),
