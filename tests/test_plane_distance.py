@@ -130,12 +130,15 @@ def test_the_distance_ratio_of_another_view():
         plane_distance_ratio(np.eye(2), K)
 
 
-def _strip_probe(noise_px, seed):
+def _strip_probe(noise_px, seed, turn_deg=0.0):
     """45 plane points in a 130 px strip at the right border of a view 0.4 m above the plane
     (tilted 13 deg), a 4 cm probe back along its optical axis and forward again (29 views);
     the reference image is the mean of 12 noisy frames at rest, as the servo's hold."""
     T0 = _looking_down([0.1, 0.05, 0.40], [10.0, -8.0, 100.0])
-    views = _probe(T0, np.concatenate([np.linspace(-0.04, 0.0, 15), np.linspace(0.0, -0.04, 15)[1:]]))
+    steps = np.concatenate([np.linspace(-0.04, 0.0, 15), np.linspace(0.0, -0.04, 15)[1:]])
+    # an arm that also turns its camera a little as it translates (up to turn_deg at 4 cm)
+    views = [T @ make_pose(matrix_from_rotvec_deg([turn_deg * z / 0.04, 0.1 * turn_deg * z / 0.04, 0.0]), np.zeros(3))
+             for z, T in zip(steps, _probe(T0, steps))]
     rng = np.random.default_rng(seed)
     x0 = np.column_stack([rng.uniform(500, 630, 45), rng.uniform(20, 460, 45)])
     rays = np.column_stack([x0, np.ones(45)]) @ np.linalg.inv(K).T @ T0[:3, :3].T
@@ -178,3 +181,11 @@ def test_the_plane_in_another_view():
     n_view, ratio = plane_in_view(G, K, n_ref)
     assert np.allclose(n_view, views[-1][:3, :3].T @ np.array([0.0, 0.0, -1.0]), atol=1e-9)
     assert ratio == pytest.approx(0.65 / 0.8, rel=1e-9)
+
+
+def test_a_probe_that_also_turns_a_little_is_measured_with_the_robot_s_rotation():
+    """The camera turns by up to 0.25 deg while it translates (an arm damped near a
+    singularity did, and the distance read as from a pure translation was 8 % off,
+    measured on the xArm6): with the rotation the robot reports the distance is exact."""
+    hold, xv, n0, T0, views = _strip_probe(0.0, 0, turn_deg=0.25)
+    assert plane_distance_from_translation(hold, xv, K, n0, T0, views).d_m == pytest.approx(0.40, rel=1e-9)

@@ -265,17 +265,18 @@ def plane_distance_from_motion(G_views, K: np.ndarray, T_world_cam, normal_ref: 
 
 
 def translation_over_distance(x_ref_px: np.ndarray, x_view_px: np.ndarray, K: np.ndarray,
-                              normal_ref: np.ndarray) -> np.ndarray:
-    """(3,) ``b / d``: a view's translation over the plane's distance, the view known to be
-    translated only (no rotation) from the reference.
+                              normal_ref: np.ndarray, R_view_ref: np.ndarray | None = None) -> np.ndarray:
+    """(3,) ``b / d``: a view's translation over the plane's distance, its rotation from the
+    reference known (``X_view = R X_ref + b``).
 
     x_ref_px, x_view_px : (n, 2) the plane's points in both images (pixels; rows with NaN
     are left out, at least 4 needed); K : (3, 3); normal_ref : (3,) the plane's normal in
-    the reference frame, towards the plane (the other sign gives ``-b / d``).
-    Without rotation ``H = I + (b / d) n^T``: each point ``m_v ∝ m_r + (b / d)(n^T m_r)``
-    (normalized coordinates) gives ``(n^T m_r) [m_v]_x (b / d) = -m_v x m_r``, linear in
-    ``b / d`` (three unknowns: far better conditioned than a general collineation's eight
-    when the points lie in a strip).
+    the reference frame, towards the plane (the other sign gives ``-b / d``); R_view_ref :
+    (3, 3) the rotation, default none (identity).
+    ``H = R + (b / d) n^T``: each point ``m_v ∝ R m_r + (b / d)(n^T m_r)`` (normalized
+    coordinates) gives ``(n^T m_r) [m_v]_x (b / d) = -m_v x R m_r``, linear in ``b / d``
+    (three unknowns: far better conditioned than a general collineation's eight when the
+    points lie in a strip).
     """
     K = check_intrinsics(K)
     a = np.asarray(x_ref_px, dtype=float)
@@ -289,10 +290,14 @@ def translation_over_distance(x_ref_px: np.ndarray, x_view_px: np.ndarray, K: np
     ok = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1)
     if ok.sum() < 4:
         raise DegenerateGeometryError(f"only {int(ok.sum())} points are seen in both images; at least 4 are needed")
+    R = np.eye(3) if R_view_ref is None else np.asarray(R_view_ref, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise InputError(f"R_view_ref must be a finite (3, 3) rotation, got shape {R.shape}")
     Kinv = np.linalg.inv(K)
     mr = np.column_stack([a[ok], np.ones(ok.sum())]) @ Kinv.T
     mv = np.column_stack([b[ok], np.ones(ok.sum())]) @ Kinv.T
     w = mr @ (n / np.linalg.norm(n))
+    mr = mr @ R.T
     # [m_v]_x for every point, (k, 3, 3)
     X = np.zeros((len(mv), 3, 3))
     X[:, 0, 1], X[:, 0, 2], X[:, 1, 2] = -mv[:, 2], mv[:, 1], -mv[:, 0]
@@ -307,7 +312,7 @@ def plane_distance_from_translation(x_ref_px: np.ndarray, x_views_px, K: np.ndar
                                     T_world_cam_ref: np.ndarray, T_world_cam_views, *,
                                     min_baseline_m: float = MIN_BASELINE_M) -> PlaneDistanceEstimate:
     """The plane's metric distance from the reference camera, from views translated from it
-    (no rotation: a probe) whose camera centres the robot reports.
+    (a probe) whose camera poses the robot reports.
 
     Parameters
     ----------
@@ -318,10 +323,16 @@ def plane_distance_from_translation(x_ref_px: np.ndarray, x_views_px, K: np.ndar
     min_baseline_m : the views must be at least this far (m) from the reference, the
         farthest one.
 
-    Each view's ``b_k / d`` (:func:`translation_over_distance`) puts its camera centre at
-    ``c_k / d = -b_k / d`` in the reference frame (``c_ref = 0``, known exactly), and the
-    similarity fit of :func:`plane_distance_from_motion` to the robot's centres gives ``d``.
-    Only the robot's distances matter; the translation's direction need not be known.
+    Each view's ``b_k / d`` (:func:`translation_over_distance`, with the small rotation the
+    robot reports between the views, ``R_k = R_world_cam_k^T R_world_cam_ref``) puts its
+    camera centre at ``c_k / d = -R_k^T b_k / d`` in the reference frame (``c_ref = 0``,
+    known exactly), and the similarity fit of :func:`plane_distance_from_motion` to the
+    robot's centres gives ``d``. The translation's direction need not be known. The
+    rotation is the robot's, not the images' (in a strip a small rotation and a lateral
+    translation look alike): an arm damped near a singularity turned its camera by 0.25 deg
+    in a probe commanded as a pure translation, which, ignored, put d 8 % off (measured).
+    The robot's rotation in the camera frame depends on the camera's mounting rotation, but
+    for a rotation this small only at second order.
 
     Raises
     ------
@@ -346,7 +357,10 @@ def plane_distance_from_translation(x_ref_px: np.ndarray, x_views_px, K: np.ndar
         raise DegenerateGeometryError(
             f"the robot's camera moved {1e3 * baseline:.3g} mm at most (< {1e3 * min_baseline_m:.3g} mm): "
             "no translation, and a rotation alone does not show the plane's distance")
-    S = np.concatenate([np.zeros((1, 3)), [-translation_over_distance(x_ref_px, x, K, normal_ref) for x in xv]])
+    S = np.zeros((len(xv) + 1, 3))
+    for k, (x, T) in enumerate(zip(xv, Tv), start=1):
+        R = T[:3, :3].T @ T_ref[:3, :3]  # X_view = R X_ref + b
+        S[k] = -R.T @ translation_over_distance(x_ref_px, x, K, normal_ref, R)
     if not np.max(np.linalg.norm(S, axis=1)) > 1e-9:
         raise DegenerateGeometryError("the images show no translation of the camera where the robot moved "
                                       f"by {1e3 * baseline:.3g} mm: no plane distance fits")

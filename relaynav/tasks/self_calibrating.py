@@ -20,7 +20,19 @@ image stays near the start image whatever K is, and calibrates from that turn:
 3. estimates K from the kept collineations with the planar self-calibration
    (:func:`relaynav.geometry.self_calibration.estimate_intrinsics_planar`, reference view
    the goal image), as soon as its refusal rules accept the views;
-4. plans from where the turn ends (at rest, back at the start orientation: if the robot
+4. measures the plane's metric distance, which no image shows (``x_k ~ G x_goal`` holds
+   the translation only over it): at rest after the turn, with K accepted, the camera
+   moves ``probe_m`` back along its optical axis and returns (a pure translation: the
+   image only scales about the principal point whatever K is, and the distance the camera
+   moved is the flange's whatever its mounting), the servo loop hands the controller the
+   robot's camera poses (:meth:`SelfCalibratingController.observe_robot`: the xArm6's
+   forward kinematics, the free camera's integrated twists), and the probe's views with the
+   self-calibrated K give its translations over the distance
+   (:func:`relaynav.geometry.plane_distance.plane_distance_from_translation`): only their
+   magnitudes against the robot's are used, so neither the world frame nor the hand-eye
+   rotation enters. Every plan after it is made with that distance (the user's is kept,
+   and the report says why, when the probe does not determine it);
+5. plans from where the turn ends (at rest, back at the start orientation: if the robot
    did not turn about the camera centre, a plan back to the start image first) with the
    turn's most precise K, from the features' mean over a short hold at rest
    (``settle_s``), then keeps views along the plan's path and replans when K changed by
@@ -729,7 +741,7 @@ class SelfCalibratingController:
         rows = rows[plan.kept_rows]
         # a plan back to the start image is short (a drift of 1-3 cm) and starts where the
         # arm drifted to, near a singularity: timed at the plan speeds it lasted 0.5 s and
-        # the damped arm lagged its reference by 4.7 px (measured); at return_speed 1.2 s
+        # the damped arm lagged its reference by 4.7 px (measured); at 0.4 of them 1.2 s, 2.9 px
         f = 1.0 if target_px is None else self.settings.return_speed
         duration = plan.duration(f * self.v_plan, f * self.w_plan)
         self._blend = (None, float(t_s)) if blend else None  # the offset is set at the next command
