@@ -230,3 +230,53 @@ def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tm
     s0 = log.planned_s_star_px[0]
     ok = np.isfinite(s0).all(axis=1)
     assert ok.sum() >= 8 and np.nanmax(np.abs(s0[ok] - log.s_px[k][ok])) < 1.0
+
+
+def _kinematic_turn(probe_distance, observe):
+    """The calibrating turn alone (``turn_only``) of a kinematic camera at the tilted start,
+    K 50 % off, the plane 0.45 m from the goal camera (its reference image), d given 0.9 m."""
+    from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
+    from relaynav.geometry.rotations import matrix_from_rotvec_deg
+    from relaynav.geometry.synthetic import perturb_intrinsics
+    from relaynav.planning import plan_two_view
+    from relaynav.servo.controllers import ServoGains
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.tasks.self_calibrating import SelfCalibratingController
+
+    K = intrinsics_from_fov(640, 480, 60.0)
+    K_user = perturb_intrinsics(K, 0.5, 1)
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-0.2, 0.2, 60), rng.uniform(-0.15, 0.15, 60), np.full(60, 0.45)])  # goal frame
+    T_start = make_pose(matrix_from_rotvec_deg(TILTED[3:]), TILTED[:3])
+    x_goal, x_start = project_points(K, np.eye(4), P)[0], project_points(K, T_start, P)[0]
+    ok = np.all((x_start > 8) & (x_start < [632, 472]), axis=1)
+    P, x_goal, x_start = P[ok], x_goal[ok], x_start[ok]
+    plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
+    rows = plan.kept_rows
+    ctrl = SelfCalibratingController(plan, x_goal[rows], K_user, 0.9, (640, 480), criterion="energy",
+                                     plan_v_max=0.06, plan_w_max=0.36, gains=ServoGains(gain=10.0, v_max=0.1, w_max=0.6),
+                                     period_s=0.04, turn_only=True, probe_distance=probe_distance)
+    cam, feats, t = KinematicCamera(T_start), IdealFeatures(P[rows], K, 640, 480), 0.0
+    while not ctrl.turn_over and t < 20.0:
+        T = cam.T_world_cam()
+        s, valid = feats.measure(T)
+        if observe:
+            ctrl.observe_robot(t, T)
+        cam.apply_camera_twist(ctrl.command(t, s, valid).twist_cam, 0.04)
+        t += 0.04
+    return ctrl, cam, T_start
+
+
+def test_the_turn_alone_can_probe_the_distance_and_keeps_the_user_s_without_poses():
+    """A relay run's turn (``turn_only``) may probe too (``probe_distance``): the distance of
+    its reference camera within 2 % of the truth, the camera back where the probe started;
+    a controller never told the robot's poses keeps the user's distance and says why."""
+    ctrl, cam, T_start = _kinematic_turn(True, True)
+    assert ctrl.turn_over
+    rep = ctrl.report()
+    assert rep.d_source == "probe" and abs(rep.d_final_m / 0.45 - 1) < 0.02, rep.d_note
+    assert np.linalg.norm(cam.T_world_cam()[:3, 3] - T_start[:3, 3]) < 1e-6  # a turn about the centre, a probe back
+    ctrl, _, _ = _kinematic_turn(True, False)
+    rep = ctrl.report()
+    assert ctrl.turn_over and rep.d_source == "user" and rep.d_final_m == 0.9
+    assert "did not report its camera pose" in rep.d_note

@@ -435,9 +435,10 @@ class SelfCalibratingController:
         the same reference image (the goal image), added to every estimate of K (a relay
         run's database views); :attr:`last_estimate` is ``(result, n_path_views)`` of the
         last accepted estimate, the path's views first in its ``inlier_views``.
-    turn_only : the calibrating turn alone: at its end (at rest, after the hold) no plan is
-        made, :attr:`turn_over` is set and the camera holds still (a relay run plans from
-        there with the K found).
+    turn_only : the calibrating turn alone: at its end (at rest, after the hold, and after
+        the probe if ``probe_distance``) no plan is made, :attr:`turn_over` is set and the
+        camera holds still (a relay run plans from there with the K found, and
+        :attr:`d_used` the reference camera's plane distance if probed).
     probe_distance : after the turn, translate along the optical axis and measure the
         plane's distance (``settings.probe_m``); default: unless ``turn_only``. It needs the
         robot's camera poses: the servo loop hands them to :meth:`observe_robot`; a
@@ -802,7 +803,16 @@ class SelfCalibratingController:
             x_px = self.seg.mean_px()
             xv = np.all(np.isfinite(x_px), axis=1)
             drift = mean_distance_px(x_px, self._x_start_px, xv & np.all(np.isfinite(self._x_start_px), axis=1))
-            if self.turn_only:
+            if self._after_hold == "explore" and self._probe_due():
+                # the plane's distance before any plan (the return's too): a pure translation
+                # along the optical axis, out and back (OnlineCalibrationSettings.probe_m;
+                # the return plan made with d x2 was tracked within 1.8 px, measured)
+                self._probed, self.phase = True, "probe"
+                self._probe_start = (x_px, self._T_robot[1].copy())  # the hold's mean, the pose there
+                self.seg = _Probe(self.settings.probe_m, self.settings.probe_speed * self.gains.v_max, self.n,
+                                  self.period_s, t_s)
+                self.seg.record(self._T_robot[1], s_px, v)
+            elif self.turn_only:
                 # the turn alone: whoever plans next plans from here (no return to the start
                 # image either: the next plan starts where the camera is)
                 self.turn_over, self.phase = True, "turned"
@@ -812,15 +822,6 @@ class SelfCalibratingController:
                             + ("the next plan with the self-calibrated K" if self.accepted_t_s is not None else
                                "K not determined, the user's K is kept"))
                 self.seg = _Hold(self.n, t_s, np.inf)
-            elif self._after_hold == "explore" and self._probe_due():
-                # the plane's distance before any plan (the return's too): a pure translation
-                # along the optical axis, out and back (OnlineCalibrationSettings.probe_m;
-                # the return plan made with d x2 was tracked within 1.8 px, measured)
-                self._probed, self.phase = True, "probe"
-                self._probe_start = (x_px, self._T_robot[1].copy())  # the hold's mean, the pose there
-                self.seg = _Probe(self.settings.probe_m, self.settings.probe_speed * self.gains.v_max, self.n,
-                                  self.period_s, t_s)
-                self.seg.record(self._T_robot[1], s_px, v)
             elif (self._after_hold in ("explore", "probe") and self.accepted_t_s is not None
                     and drift >= self.settings.return_px
                     and self._replan(t_s, x_px, xv, "return_to_start", self.std_used, len(self.G_views) + 1,
