@@ -222,6 +222,10 @@ def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tm
     switches = [e["t_s"] for e in r.calibration["events"] if e["replanned"]]
     log = read_run_log(path)
     assert log.plan_start_s == pytest.approx((0.0, *switches))
+    # the log's calibration report carries the plane distance used, its std and source
+    cal = log.calibration
+    assert cal["d_source"] == "probe" and abs(cal["d_final_m"] / r.d_true_m - 1) < 0.02
+    assert cal["d_final_std_m"] is not None and cal["d_user_m"] == pytest.approx(r.d_true_m)
     k = int(np.argmin(np.abs(log.t_s - switches[-1])))
     c_plan, c_then = log.planned_T_world_cam[:, :3, 3], log.T_world_cam[k, :3, 3]
     assert np.linalg.norm(c_plan[0] - c_then) < 2e-3
