@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 
 from relaynav.errors import DegenerateGeometryError, InputError
-from relaynav.geometry.camera import intrinsics_from_fov, make_pose
-from relaynav.geometry.camera import project_points
-from relaynav.geometry.plane_distance import (camera_centres_over_distance, plane_distance_from_motion,
-                                              plane_distance_from_translation, plane_distance_ratio, plane_in_view)
+from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
+from relaynav.geometry.plane_distance import (
+    camera_centres_over_distance,
+    plane_distance_from_motion,
+    plane_distance_from_translation,
+    plane_distance_ratio,
+    plane_in_view,
+)
 from relaynav.geometry.rotations import matrix_from_rotvec_deg
 from relaynav.geometry.synthetic import plane_collineations
 
