@@ -258,8 +258,9 @@ def _kinematic_turn(probe_distance, observe):
     plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
     rows = plan.kept_rows
     ctrl = SelfCalibratingController(plan, x_goal[rows], K_user, 0.9, (640, 480), criterion="energy",
-                                     plan_v_max=0.06, plan_w_max=0.36, gains=ServoGains(gain=10.0, v_max=0.1, w_max=0.6),
-                                     period_s=0.04, turn_only=True, probe_distance=probe_distance)
+                                     plan_v_max=0.06, plan_w_max=0.36,
+                                     gains=ServoGains(gain=10.0, v_max=0.1, w_max=0.6), period_s=0.04,
+                                     turn_only=True, probe_distance=probe_distance)
     cam, feats, t = KinematicCamera(T_start), IdealFeatures(P[rows], K, 640, 480), 0.0
     while not ctrl.turn_over and t < 20.0:
         T = cam.T_world_cam()

@@ -195,17 +195,25 @@ def run_task(cfg: TaskConfig, *, log_path: str | Path | None = None, progress: b
             ctrl = PBVSController(xg, K_hat, d_hat, gains, normal_prior=plan.geometry.n)
         calib, plan_end = None, duration if cfg.controller in ("planned", "potential") else 0.0
         if cfg.calibrate_on_the_way != "off" and cfg.controller in ("planned", "potential"):
-            from relaynav.tasks.self_calibrating import wrap_with_online_calibration
+            from relaynav.tasks.self_calibrating import OnlineCalibrationSettings, wrap_with_online_calibration
 
             def make_plan(x_px, x_goal_px, K_new, d_new):
                 # the controller's plans, from where it is (the arm's joints now, for the
                 # field), with its K and plane distance (the probe's once measured)
                 return _plan(cfg, ep, x_px, x_goal_px, K_new, d_new)
 
+            # The potential field's plan after the turn is its last: a replan on the path for
+            # a refined K (0.02-0.1 % on the turn's, image features) is a new field from where
+            # the arm is, its path apart from the one followed, and the switch's blend left the
+            # features up to 7.6 px off it (0.09 px at most without, its path's line deviation
+            # within 1.02 of the true K's, 20 xArm6 image-mode starts, measured); the planned
+            # controller's replans continue its path (0.09 px at most with them).
+            settings = OnlineCalibrationSettings(max_replans=1) if cfg.controller == "potential" \
+                else OnlineCalibrationSettings()
             ctrl, plan_end, calib = wrap_with_online_calibration(
                 cfg.calibrate_on_the_way, plan, ctrl, xg, K_hat, d_hat, (ep.width_px, ep.height_px),
                 criterion=cfg.criterion, plan_v_max=cfg.plan_v_max, plan_w_max=cfg.plan_w_max, gains=gains,
-                period_s=cfg.dt_s, plan_end_s=plan_end, make_plan=make_plan, name=cfg.controller)
+                period_s=cfg.dt_s, plan_end_s=plan_end, make_plan=make_plan, name=cfg.controller, settings=settings)
         tt = np.linspace(0, 1, 101)
         extra = {} if goal is None else {"goal_pose_source": goal.pose_source}
         log = EpisodeLog(config={**dataclasses.asdict(cfg), "k_source_used": k_source, **extra}, s_goal_px=xg,
