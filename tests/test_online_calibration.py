@@ -53,8 +53,10 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     events = [e["event"] for e in c["events"]]
     assert events[0] == "start" and "excursion_end" in events
     # auto turns back once K is confirmed: the turn is short, the full cone would take 11.6 s
+    # (then the probe of the plane's distance, out and back at half the speed limit, and a hold)
     turn_end = next(e["t_s"] for e in c["events"] if e["event"] == "excursion_end")
-    assert turn_end < 6.0
+    st = OnlineCalibrationSettings()
+    assert turn_end - (2 * 1.5 * st.probe_m / (st.probe_speed * 0.1) + st.settle_s) < 6.0
     # the tracking error is of the plans only: undefined during the turn, defined after it
     assert np.all(np.isnan(s.tracking_error_px[s.t_s < turn_end - 0.05]))
     assert np.all(np.isfinite(s.tracking_error_px[s.t_s > turn_end + 0.05]))
@@ -63,6 +65,39 @@ def test_auto_calibrates_by_a_turn_and_tracks_within_8_px_over_the_whole_run():
     assert 1 <= len(replans) <= 5 and c["n_replans"] <= 5
     (sv, sw), (ov, ow) = _switch_steps(s, replans, OnlineCalibrationSettings().blend_s)
     assert sv <= 2 * ov and sw <= 2 * ow
+
+
+def test_the_plane_distance_is_measured_by_a_probe_and_the_plans_use_it():
+    """d given x2: images alone do not show the metric distance, the robot's reports of its
+    camera's displacement do. After the turn the camera moves back along its optical axis
+    and returns; from those views (with the self-calibrated K) and the distances the
+    robot says it moved, the distance is within 2 % of the simulator's plane distance,
+    the plans after the turn use it, and the plan is tracked as with the true d (the same
+    run with d x2 kept: 1.25 px, measured)."""
+    r = run_task(_task(TILTED, "auto"))
+    m, c, s = r.metrics, r.calibration, r.servo
+    assert m.status == "converged", r.message
+    assert m.final_error_px < 0.5 and m.final_position_error_m < 1e-3
+    assert c["d_user_m"] == pytest.approx(2 * r.d_true_m)  # the user's distance was 2x off
+    assert c["d_source"] == "probe" and abs(c["d_final_m"] / r.d_true_m - 1) < 0.02
+    measured = next(e for e in c["events"] if e["event"] == "distance_measured")
+    plans = [e for e in c["events"] if e["replanned"]]
+    assert plans and all(e["t_s"] >= measured["t_s"] and e["d_m"] == c["d_final_m"] for e in plans)
+    assert all(e["d_m"] == c["d_user_m"] for e in c["events"] if e["t_s"] < measured["t_s"])
+    assert m.max_tracking_error_px < 0.3
+    # the probe, between the turn's confirmation and the measurement, is a pure translation
+    # along the camera's optical axis (the simulator's poses): 4 cm back and return
+    t0 = next(e["t_s"] for e in c["events"] if e["event"] == "confirmed")
+    k = np.flatnonzero((s.t_s > t0) & (s.t_s <= measured["t_s"]))
+    T = s.T_world_cam[k]
+    moving = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) > 1e-6
+    first = k[0] + np.flatnonzero(moving)[0]  # the probe starts when the camera starts translating
+    probe = s.T_world_cam[first:k[-1] + 1]
+    back = (probe[:, :3, 3] - probe[0, :3, 3]) @ probe[0, :3, 2]
+    assert back.min() == pytest.approx(-OnlineCalibrationSettings().probe_m, rel=0.02)
+    assert np.allclose(probe[:, :3, :3], probe[0, :3, :3], atol=1e-6)
+    off_axis = (probe[:, :3, 3] - probe[0, :3, 3]) - np.outer(back, probe[0, :3, 2])
+    assert np.abs(off_axis).max() < 1e-6 and abs(back[-1]) < 1e-4
 
 
 def test_with_half_a_pixel_of_noise_the_estimate_stays_within_2_percent():
@@ -149,6 +184,9 @@ def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
     assert "user's K was kept" in rep["note"]
     assert any(e["event"] == "kept_user_K" and e["replanned"] for e in rep["events"])
     assert rep["n_refused"] == rep["n_estimates"] > 0  # the refusal rules, not a shortcut, decided
+    # no K, no probe: a distance measured with the user's K would be as wrong as it
+    assert rep["d_source"] == "user" and rep["d_final_m"] == rep["d_user_m"] == 0.9
+    assert "K not determined" in rep["d_note"]
 
 
 def test_a_pure_roll_needs_no_calibration():
@@ -184,6 +222,10 @@ def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tm
     switches = [e["t_s"] for e in r.calibration["events"] if e["replanned"]]
     log = read_run_log(path)
     assert log.plan_start_s == pytest.approx((0.0, *switches))
+    # the log's calibration report carries the plane distance used, its std and source
+    cal = log.calibration
+    assert cal["d_source"] == "probe" and abs(cal["d_final_m"] / r.d_true_m - 1) < 0.02
+    assert cal["d_final_std_m"] is not None and cal["d_user_m"] == pytest.approx(r.d_true_m)
     k = int(np.argmin(np.abs(log.t_s - switches[-1])))
     c_plan, c_then = log.planned_T_world_cam[:, :3, 3], log.T_world_cam[k, :3, 3]
     assert np.linalg.norm(c_plan[0] - c_then) < 2e-3
@@ -192,3 +234,54 @@ def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tm
     s0 = log.planned_s_star_px[0]
     ok = np.isfinite(s0).all(axis=1)
     assert ok.sum() >= 8 and np.nanmax(np.abs(s0[ok] - log.s_px[k][ok])) < 1.0
+
+
+def _kinematic_turn(probe_distance, observe):
+    """The calibrating turn alone (``turn_only``) of a kinematic camera at the tilted start,
+    K 50 % off, the plane 0.45 m from the goal camera (its reference image), d given 0.9 m."""
+    from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
+    from relaynav.geometry.rotations import matrix_from_rotvec_deg
+    from relaynav.geometry.synthetic import perturb_intrinsics
+    from relaynav.planning import plan_two_view
+    from relaynav.servo.controllers import ServoGains
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.tasks.self_calibrating import SelfCalibratingController
+
+    K = intrinsics_from_fov(640, 480, 60.0)
+    K_user = perturb_intrinsics(K, 0.5, 1)
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-0.2, 0.2, 60), rng.uniform(-0.15, 0.15, 60), np.full(60, 0.45)])  # goal frame
+    T_start = make_pose(matrix_from_rotvec_deg(TILTED[3:]), TILTED[:3])
+    x_goal, x_start = project_points(K, np.eye(4), P)[0], project_points(K, T_start, P)[0]
+    ok = np.all((x_start > 8) & (x_start < [632, 472]), axis=1)
+    P, x_goal, x_start = P[ok], x_goal[ok], x_start[ok]
+    plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
+    rows = plan.kept_rows
+    ctrl = SelfCalibratingController(plan, x_goal[rows], K_user, 0.9, (640, 480), criterion="energy",
+                                     plan_v_max=0.06, plan_w_max=0.36,
+                                     gains=ServoGains(gain=10.0, v_max=0.1, w_max=0.6), period_s=0.04,
+                                     turn_only=True, probe_distance=probe_distance)
+    cam, feats, t = KinematicCamera(T_start), IdealFeatures(P[rows], K, 640, 480), 0.0
+    while not ctrl.turn_over and t < 20.0:
+        T = cam.T_world_cam()
+        s, valid = feats.measure(T)
+        if observe:
+            ctrl.observe_robot(t, T)
+        cam.apply_camera_twist(ctrl.command(t, s, valid).twist_cam, 0.04)
+        t += 0.04
+    return ctrl, cam, T_start
+
+
+def test_the_turn_alone_can_probe_the_distance_and_keeps_the_user_s_without_poses():
+    """A relay run's turn (``turn_only``) may probe too (``probe_distance``): the distance of
+    its reference camera within 2 % of the truth, the camera back where the probe started;
+    a controller never told the robot's poses keeps the user's distance and says why."""
+    ctrl, cam, T_start = _kinematic_turn(True, True)
+    assert ctrl.turn_over
+    rep = ctrl.report()
+    assert rep.d_source == "probe" and abs(rep.d_final_m / 0.45 - 1) < 0.02, rep.d_note
+    assert np.linalg.norm(cam.T_world_cam()[:3, 3] - T_start[:3, 3]) < 1e-6  # a turn about the centre, a probe back
+    ctrl, _, _ = _kinematic_turn(True, False)
+    rep = ctrl.report()
+    assert ctrl.turn_over and rep.d_source == "user" and rep.d_final_m == 0.9
+    assert "did not report its camera pose" in rep.d_note
