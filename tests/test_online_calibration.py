@@ -148,18 +148,14 @@ def test_a_roll_and_shift_is_calibrated_by_the_turn():
     assert c["accepted_t_s"] is not None and _focal_error(r.K_true, c["K_final_px"]) < 0.02
 
 
-def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
-    """A 1 deg turn with 0.5 px of noise on the features does not determine K (the refusal
-    rules refuse it; exact features would): the plan is made with the user's K and the
-    report says so. Kinematic camera: only the calibration matters here."""
+def _tilted_kinematic_scene():
+    """The tilted start on a kinematic camera: ``(K, K_user (50 % off), P (m, 3) plane points
+    0.45 m ahead of the goal camera, x_goal_px, T_world_start, plan made with K_user and
+    d 0.9 m)``, the points in view at the start."""
     from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
     from relaynav.geometry.rotations import matrix_from_rotvec_deg
     from relaynav.geometry.synthetic import perturb_intrinsics
     from relaynav.planning import plan_two_view
-    from relaynav.servo.controllers import ServoGains
-    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
-    from relaynav.servo.loop import ServoConfig, run_servo
-    from relaynav.tasks.self_calibrating import wrap_with_online_calibration
 
     K = intrinsics_from_fov(640, 480, 60.0)
     K_user = perturb_intrinsics(K, 0.5, 1)
@@ -170,6 +166,19 @@ def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
     ok = np.all((x_start > 8) & (x_start < [632, 472]), axis=1)
     P, x_goal, x_start = P[ok], x_goal[ok], x_start[ok]
     plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
+    return K, K_user, P, x_goal, T_start, plan
+
+
+def test_a_turn_too_small_to_determine_K_says_the_user_K_is_kept():
+    """A 1 deg turn with 0.5 px of noise on the features does not determine K (the refusal
+    rules refuse it; exact features would): the plan is made with the user's K and the
+    report says so. Kinematic camera: only the calibration matters here."""
+    from relaynav.servo.controllers import ServoGains
+    from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
+    from relaynav.servo.loop import ServoConfig, run_servo
+    from relaynav.tasks.self_calibrating import wrap_with_online_calibration
+
+    K, K_user, P, x_goal, T_start, plan = _tilted_kinematic_scene()
     gains = ServoGains(gain=10.0, v_max=0.1, w_max=0.6)
     ctrl, _, calib = wrap_with_online_calibration(
         "auto", plan, None, x_goal[plan.kept_rows], K_user, 0.9, (640, 480), criterion="energy", plan_v_max=0.06,
@@ -239,23 +248,11 @@ def test_the_log_keeps_each_plan_and_its_plan_is_the_one_followed_to_the_goal(tm
 def _kinematic_turn(probe_distance, observe):
     """The calibrating turn alone (``turn_only``) of a kinematic camera at the tilted start,
     K 50 % off, the plane 0.45 m from the goal camera (its reference image), d given 0.9 m."""
-    from relaynav.geometry.camera import intrinsics_from_fov, make_pose, project_points
-    from relaynav.geometry.rotations import matrix_from_rotvec_deg
-    from relaynav.geometry.synthetic import perturb_intrinsics
-    from relaynav.planning import plan_two_view
     from relaynav.servo.controllers import ServoGains
     from relaynav.servo.kinematic import IdealFeatures, KinematicCamera
     from relaynav.tasks.self_calibrating import SelfCalibratingController
 
-    K = intrinsics_from_fov(640, 480, 60.0)
-    K_user = perturb_intrinsics(K, 0.5, 1)
-    rng = np.random.default_rng(0)
-    P = np.column_stack([rng.uniform(-0.2, 0.2, 60), rng.uniform(-0.15, 0.15, 60), np.full(60, 0.45)])  # goal frame
-    T_start = make_pose(matrix_from_rotvec_deg(TILTED[3:]), TILTED[:3])
-    x_goal, x_start = project_points(K, np.eye(4), P)[0], project_points(K, T_start, P)[0]
-    ok = np.all((x_start > 8) & (x_start < [632, 472]), axis=1)
-    P, x_goal, x_start = P[ok], x_goal[ok], x_start[ok]
-    plan = plan_two_view(x_start, x_goal, K_user, d_goal=0.9, on_behind="drop")
+    K, K_user, P, x_goal, T_start, plan = _tilted_kinematic_scene()
     rows = plan.kept_rows
     ctrl = SelfCalibratingController(plan, x_goal[rows], K_user, 0.9, (640, 480), criterion="energy",
                                      plan_v_max=0.06, plan_w_max=0.36,
