@@ -141,7 +141,7 @@ class OnlineCalibrationSettings:
         whatever K is (the features stay in view); the robot's reports of where its camera
         is (:meth:`SelfCalibratingController.observe_robot`) give the probe's metric length,
         the probe's views with the self-calibrated K its length over the distance
-        (:func:`relaynav.geometry.plane_distance.plane_distance_from_motion`). 0: no probe,
+        (:func:`relaynav.geometry.plane_distance.plane_distance_from_translation`). 0: no probe,
         the user's distance is kept.
     probe_speed : the probe's peak speed, a fraction of the camera's limit.
     probe_max_rel_std : the probe's distance is used when its 1-sigma is at most this
