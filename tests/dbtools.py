@@ -16,10 +16,11 @@ def dump_database(db_dir) -> dict:
         conn.close()
 
 
-def relay_runs_off_and_auto(db_dir, log_path=None):
+def relay_runs_off_and_auto(db_dir, log_path=None, depth_error=1.0):
     """The demo task through ``db_dir`` with the user's K 50 % off (seed 2: fy a third of
     fx), once without calibration on the way and once with ``auto`` (its MCAP log to
-    ``log_path`` when given): ``(off, auto)`` :class:`~relaynav.tasks.relay.RelayTaskResult`.
+    ``log_path`` when given, the plane distance given ``depth_error`` times the true one):
+    ``(off, auto)`` :class:`~relaynav.tasks.relay.RelayTaskResult`.
     The first must not converge (a relay plan made with that K is refused by the chain
     check); the second is judged by the caller against the simulator's K and the true goal."""
     import dataclasses
@@ -32,6 +33,6 @@ def relay_runs_off_and_auto(db_dir, log_path=None):
     cfg = TaskConfig(displacement=disp, goal_pose=goal6, features="image", robot="free", k_error=0.5, seed=2,
                      max_time_s=40)
     off = run_relay_task(cfg, db_dir, k_source="user")
-    auto = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto"), db_dir, k_source="user",
-                          log_path=log_path)
+    auto = run_relay_task(dataclasses.replace(cfg, calibrate_on_the_way="auto", depth_error=depth_error), db_dir,
+                          k_source="user", log_path=log_path)
     return off, auto

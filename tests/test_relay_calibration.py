@@ -120,7 +120,7 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
     copy = tmp_path / "db"
     shutil.copytree(db_dir, copy)
     path = tmp_path / "auto.mcap"
-    off, r = relay_runs_off_and_auto(copy, log_path=path)
+    off, r = relay_runs_off_and_auto(copy, log_path=path, depth_error=2.0)
     assert off.metrics.status != "converged"
     m = r.metrics
     assert m.status == "converged", r.message
@@ -141,19 +141,34 @@ def test_relay_run_with_a_wrong_K_turns_and_calibrates_with_the_database(facing_
         views["database_image_ids"])
     assert cal["K_final_std_px"][0] < 0.01 * fx and "turn" in cal["note"] and "database" in cal["note"]
     assert read_calibrated_K(copy) is None                                   # the database is not written
+    # the plane's distance: given 2x, measured by the turn's probe, the goal's through the chain
+    from relaynav.tasks import TaskConfig
+    from relaynav.tasks.episode import plane_distance_m
+
+    scene = load_scene(TaskConfig().scene)
+    goal6, disp = demo_poses()
+    T_goal = pose_from_6(goal6, "goal")
+    T_start = T_goal @ pose_from_6(disp, "displacement")
+    assert cal["d_source"] == "probe", cal["d_note"]
+    assert abs(cal["d_start_m"] / plane_distance_m(scene, T_start) - 1) < 0.02
+    assert abs(cal["d_final_m"] / plane_distance_m(scene, T_goal) - 1) < 0.02
+    assert abs(cal["d_user_m"] / plane_distance_m(scene, T_goal) - 2) < 1e-9
 
     # --- the log: the turn, then the relay run, on one timeline (truth: the simulator's poses)
     rev = review_log(path)   # the log read back, its metrics recomputed from it alone
     log = rev.log
-    goal6, disp = demo_poses()
-    T_goal = pose_from_6(goal6, "goal")
-    T_start = T_goal @ pose_from_6(disp, "displacement")
     n_turn, p = cal["turn"]["steps"], cal["turn"]["tracked_points"]
     assert log.step_status[:n_turn] == (TURN_STATUS,) * n_turn and TURN_STATUS not in log.step_status[n_turn:]
     assert log.steps == n_turn + len(r.servo.t_s) == m.iterations
     assert np.allclose(log.T_world_cam[0], T_start, atol=1e-9)               # the episode's start pose
     c = log.T_world_cam[:, :3, 3]
-    assert np.linalg.norm(c[: n_turn + 1] - c[0], axis=1).max() < 2e-3       # a turn about the centre
+    # a turn about the centre and the probe along the optical axis: off that axis by < 2 mm,
+    # along it at most the probe's length, back at the start at the turn's end
+    axis = T_start[:3, 2]
+    off_axis = (c[: n_turn + 1] - c[0]) - np.outer((c[: n_turn + 1] - c[0]) @ axis, axis)
+    assert np.linalg.norm(off_axis, axis=1).max() < 2e-3
+    assert np.abs((c[: n_turn + 1] - c[0]) @ axis).max() < 0.04 + 2e-3
+    assert np.linalg.norm(c[n_turn] - c[0]) < 2e-3
     turned = [np.degrees(np.arccos(np.clip((np.trace(T_start[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
               for T in log.T_world_cam[:n_turn]]
     assert max(turned) > 3.0                                                 # ... and a turn

@@ -265,7 +265,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             goal = load_goal_image(cfg.goal_image, db, db_dir)   # localized in the database
         ep = open_episode(cfg, stack, width_px=first.width, height_px=first.height, goal=goal)
         K_hat, used = controller_intrinsics(cfg, ep.K_true)
-        calibration, db_cal, turn = None, None, None
+        calibration, db_cal, turn, d_start_m = None, None, None, None
         if cfg.calibrate_on_the_way != "off":
             # The user does not trust their K: the database's views determine it before the
             # run, or, where they do not, a calibrating turn's views and the database's
@@ -281,6 +281,7 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
             K_hat, used, calibration = chosen.K, chosen.source, chosen.report
             db_cal, turn = chosen.database_calibration, chosen.turn
             ep = chosen.episode or ep
+            d_start_m = chosen.d_start_m
         if used in ("db", "db+turn"):
             from relaynav.database.calibrate import read_calibrated_K
 
@@ -332,6 +333,17 @@ def run_relay_task(cfg: TaskConfig, db_dir, *, log_path=None, progress: bool = F
                 chain_data = _link_points(cfg.relay_path, relay_imgs)
             except DegenerateGeometryError as exc:
                 return refused(f"no plan: a relay link does not match with the servo's features: {exc}")
+            if d_start_m is not None:
+                # the turn's probe measured the start camera's distance: the goal's through the
+                # chain's plane collineations, instead of the one given
+                from relaynav.tasks.relay_calibration import goal_plane_distance
+
+                d_hat = goal_plane_distance(chain_data, K_hat, d_start_m)
+                calibration.update(d_user_m=float(ep.d_true_m * cfg.depth_error), d_final_m=d_hat,
+                                   d_note=(f"{calibration['d_note']}; the goal camera's {d_hat:.4f} m through the "
+                                           f"chain's plane collineations (given {ep.d_true_m * cfg.depth_error:.4f} m)"),
+                                   d_final_std_m=(None if chosen.d_start_std_m is None
+                                                  else chosen.d_start_std_m * d_hat / d_start_m))
             try:
                 if cfg.relay_path == "optimal":
                     plan = plan_optimal_relay(chain_data, K_hat, d_goal=d_hat, criterion=cfg.criterion,

@@ -92,7 +92,10 @@ class RelayIntrinsics:
     the K came from or was checked with (its ``K_nominal`` is the database's camera; None
     when the user's K was kept); ``episode``: the episode to run the relay servo in, its start
     at the turn's end (None: no turn, the original start); ``turn``: the turn's steps
-    (:class:`~relaynav.tasks.episode.PreludeSteps`, for the run's log and metrics; None: no turn)."""
+    (:class:`~relaynav.tasks.episode.PreludeSteps`, for the run's log and metrics; None: no turn);
+    ``d_start_m``, ``d_start_std_m``: the plane's distance from the start camera and its
+    1-sigma, m, measured by the turn's probe (None: not measured, the user's is kept; the
+    goal's follows through the chain: :func:`goal_plane_distance`)."""
 
     K: np.ndarray
     source: str
@@ -100,6 +103,8 @@ class RelayIntrinsics:
     database_calibration: object = None
     episode: object = None
     turn: object = None
+    d_start_m: float | None = None
+    d_start_std_m: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,7 +313,7 @@ def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode
         _StartView(x), x, K_start, 1.0, (ep.width_px, ep.height_px), criterion="energy",
         plan_v_max=setup.gains.v_max, plan_w_max=setup.gains.w_max, gains=setup.gains, period_s=setup.period_s,
         full_excursion=mode == "explore", settings=setup.settings, mode=mode, name="calibrating-turn",
-        extra_views=list(G_db), turn_only=True)
+        extra_views=list(G_db), turn_only=True, probe_distance=True)
     # EVALUATION ONLY (the log's true positions): the grid's points on the scene, through the
     # start view's rendered depth; the turn never sees them
     truth = FeatureTruth(points_from_depth(ep.K_true, ep.T_world_start, ep.start_frame.depth_m, x),
@@ -320,6 +325,7 @@ def _run_turn(setup: RelayTurnSetup, K_start: np.ndarray, G_db: np.ndarray, mode
         T = np.array(robot.T_world_cam())
         frame = ep.sim.render()
         s, valid = tracker.measure(T, frame, t_s=t)
+        ctrl.observe_robot(t, T)   # the probe's metric length: where the robot reports its camera
         out = ctrl.command(t, s, valid)
         if ctrl.turn_over:
             break
@@ -462,10 +468,18 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
         final = _event(turn_s, "accepted", K, std, res.n_views,
                        f"the relay plan is made with the joint estimate of {views['path_views']} turn views and "
                        f"{views['database_images']} database views (of {len(G_db)}), reference the start image")
-        return RelayIntrinsics(K, "db+turn", _report(
-            mode, K_user, K, std, events + [final], note, accepted_t_s=ctrl.accepted_t_s,
-            n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused + (cal is None),
-            n_views_kept=len(ctrl.G_views), views=views, turn_s=turn_s, turn=turn_info), joint, ep_end, steps)
+        rep = _report(mode, K_user, K, std, events + [final], note, accepted_t_s=ctrl.accepted_t_s,
+                      n_estimates=ctrl.n_estimates + 1, n_refused=ctrl.n_refused + (cal is None),
+                      n_views_kept=len(ctrl.G_views), views=views, turn_s=turn_s, turn=turn_info)
+        probed = ctrl.d_source == "probe"
+        # the turn's reference camera is the start's (its controller was given no distance)
+        d_note = (f"the start camera's plane distance {ctrl.d_used:.4f} m ± {1e3 * ctrl.d_std_m:.2g} mm from the "
+                  f"turn's {100 * turn.settings.probe_m:g} cm probe along the optical axis" if probed else
+                  ctrl.report().d_note.replace("the user's plane distance is kept", "the one given is kept"))
+        rep.update(d_source=ctrl.d_source, d_note=d_note,
+                   d_start_m=float(ctrl.d_used) if probed else None, d_start_std_m=ctrl.d_std_m if probed else None)
+        return RelayIntrinsics(K, "db+turn", rep, joint, ep_end, steps, float(ctrl.d_used) if probed else None,
+                               ctrl.d_std_m if probed else None)
     refusal = ctrl.last_refusal.split(";")[0] if ctrl.last_refusal else "too few views"
     if cal is not None:
         note = (f"the turn's and the database's views together did not determine K better ({refusal}): the "
@@ -482,6 +496,26 @@ def relay_intrinsics(mode: str, K_user: np.ndarray, db_dir, *, turn: RelayTurnSe
         mode, K_user, K_user, None, events + [final], note, accepted_t_s=None, n_estimates=ctrl.n_estimates + 1,
         n_refused=ctrl.n_refused + 1, n_views_kept=len(ctrl.G_views),
         views={**views, "database_images": 0, "path_views": 0}, turn_s=turn_s, turn=turn_info), None, ep_end, steps)
+
+
+def goal_plane_distance(chain_data, K: np.ndarray, d_start_m: float) -> float:
+    """The plane's distance from the goal camera, m, from the start camera's ``d_start_m``
+    and the relay chain's plane collineations composed start to goal
+    (:class:`~relaynav.planning.relay.RelayChainData`: ``x_prev ~ G x_next`` per link, given
+    or estimated from its points): ``d_start / d_goal`` is ``|det|`` of the composition at
+    its true scale (:func:`relaynav.geometry.plane_distance.plane_distance_ratio`)."""
+    from relaynav.geometry.homography import estimate_collineation
+    from relaynav.geometry.plane_distance import plane_distance_ratio
+
+    G_start_goal = np.eye(3)
+    given = chain_data.G or (None,) * len(chain_data.x_prev)
+    masks = chain_data.plane_mask or (None,) * len(chain_data.x_prev)
+    for G, x_prev, x_next, mask in zip(given, chain_data.x_prev, chain_data.x_next, masks):
+        if G is None:
+            G = estimate_collineation(x_next, x_prev, plane_mask=mask).G_dst_src
+        G = np.asarray(G, dtype=float)
+        G_start_goal = G_start_goal @ (G / np.cbrt(np.linalg.det(G)))
+    return float(d_start_m) / plane_distance_ratio(G_start_goal, K)
 
 
 def _with_reason(event: dict, reason: str) -> dict:
