@@ -107,13 +107,15 @@ def register(sub) -> None:
                         "relay images serving as feature sources; 'relays' = through every relay image's pose")
     p.add_argument("--calibrate-on-the-way", choices=["off", "auto", "explore"], default="off",
                    help="planned and potential controllers: self-calibrate K from a turn of "
-                        "the camera about its centre first, then plan with it and refine it from the path's "
-                        "views (auto: the turn goes back once K is determined and confirmed; explore: a whole 16 deg "
-                        "cone); plans of pure rotations or translations do not depend on K and keep it; "
-                        "with --db: K from the database's views before the run (its stored calibration, "
-                        "else a self-calibration of its pairs, the database not written), or where they do not "
-                        "determine it (or with explore) from the same turn's views and the database's together "
-                        "(default off: the given K)")
+                        "the camera about its centre first, measure the plane's distance by a 4 cm probe along "
+                        "the optical axis (the images against the camera poses the robot reports), then plan "
+                        "with both and refine K from the path's views (auto: the turn goes back once K is "
+                        "determined and confirmed; explore: a whole 16 deg cone); plans of pure rotations or "
+                        "translations do not depend on K and keep it; with --db: K from the database's views "
+                        "before the run (its stored calibration, else a self-calibration of its pairs, the "
+                        "database not written), or where they do not determine it (or with explore) from the "
+                        "same turn's views and the database's together, the goal's distance from the probe "
+                        "through the relay chain (default off: the given K and distance)")
     p.add_argument("--criterion", choices=["energy", "acceleration"], default="energy",
                    help="the planned path's timing: minimum energy or minimum acceleration (default energy)")
     p.add_argument("--features", choices=["image", "ideal"], default="image",
