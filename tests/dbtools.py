@@ -5,6 +5,23 @@ import sqlite3
 from relaynav.database.schema import TABLES
 
 
+def build_test_database(src, out):
+    """Build a database from the image source ``src`` at ``out`` (closing the source):
+    ``(out, K_true)`` with K_true the (3, 3) K of the renderer at the databases' 320x240."""
+    import numpy as np
+
+    from relaynav.database.build import BuildConfig, build_database
+    from relaynav.sim.simulator import Simulator
+
+    try:
+        build_database(src, out, BuildConfig(), progress=False)
+    finally:
+        src.close()
+    with Simulator("poster-wall", robot="free", width=320, height=240) as sim:  # the renderer's exact K
+        K_true = np.array(sim.K)
+    return out, K_true
+
+
 def dump_database(db_dir) -> dict:
     """Every row of every table of ``db_dir/database.sqlite`` (by first column), and the
     schema's ``user_version``: two databases are the same if their dumps are equal."""

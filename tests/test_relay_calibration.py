@@ -13,13 +13,13 @@ import shutil
 import numpy as np
 import pytest
 
-from relaynav.database.build import BuildConfig, SweepSource, build_database
+from relaynav.database.build import SweepSource
 from relaynav.database.calibrate import calibrate_database, read_calibrated_K
 from relaynav.errors import DegenerateGeometryError
 from relaynav.sim.scene import load_scene, sweep_pose
 from relaynav.tasks.demo import DEMO_START
 
-from dbtools import relay_runs_off_and_auto
+from dbtools import build_test_database, relay_runs_off_and_auto
 
 N_VIEWS = 10
 
@@ -34,7 +34,6 @@ def _facing_views() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def facing_db(tmp_path_factory):
-    from relaynav.sim.simulator import Simulator
 
     scene = load_scene("poster-wall")
 
@@ -47,14 +46,7 @@ def facing_db(tmp_path_factory):
             return {**super().settings(), "kind": "poses", "poses": self._params.tolist()}
 
     out = tmp_path_factory.mktemp("facingdb") / "db"
-    src = FacingSource()
-    try:
-        build_database(src, out, BuildConfig(), progress=False)
-    finally:
-        src.close()
-    with Simulator("poster-wall", robot="free", width=320, height=240) as sim:  # the renderer's exact K
-        K_true = np.array(sim.K)
-    return out, K_true
+    return build_test_database(FacingSource(), out)
 
 
 def test_the_facing_database_alone_does_not_determine_K(facing_db):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from relaynav.tasks.demo import demo_poses
-from relaynav.database.build import BuildConfig, SweepSource, build_database
+from relaynav.database.build import SweepSource
 from relaynav.database.calibrate import calibrate_database, read_calibrated_K
 from relaynav.geometry.synthetic import perturb_intrinsics
 from relaynav.tasks.relay import run_relay_task
@@ -17,22 +17,13 @@ from relaynav.tasks import TaskConfig
 from relaynav.sim.footprint import view_overlap
 from relaynav.sim.scene import load_scene, sweep_pose
 
-from dbtools import relay_runs_off_and_auto
+from dbtools import build_test_database, relay_runs_off_and_auto
 
 
 @pytest.fixture(scope="module")
 def db(tmp_path_factory):
     out = tmp_path_factory.mktemp("relaydb") / "db"
-    src = SweepSource("poster-wall", count=100, seed=0)
-    try:
-        build_database(src, out, BuildConfig(), progress=False)
-    finally:
-        src.close()
-    from relaynav.sim.simulator import Simulator
-
-    with Simulator("poster-wall", robot="free", width=320, height=240) as sim:  # the renderer's exact K
-        K_true = np.array(sim.K)
-    return out, K_true
+    return build_test_database(SweepSource("poster-wall", count=100, seed=0), out)
 
 
 def test_demo_start_and_goal_share_nothing():
